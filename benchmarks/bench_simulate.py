@@ -1,0 +1,70 @@
+"""Simulation speed: frames/s for 1920x1080 sets, rendering + disturbances + PNG + truth included.
+
+Goal (issue 2): >= 10 frames/s for a ~20k-triangle part on the 2-core machine, a 200-frame set in < 30 s.
+Usage: python benchmarks/bench_simulate.py [--frames 200] [--runs 3] [--parts dsub9 led5mm]
+Prints one line per part and run, then the medians as a Markdown table row for the README.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from setup_tools.cell import default_cell
+from setup_tools.grasp import default_grasp
+from setup_tools.parts import make_part
+from setup_tools.render import Renderer
+from setup_tools.scene import CellScene, InHandState
+from setup_tools.sensor import DisturbanceRange
+from setup_tools.simulate import BendRange, SimulationSpec, simulate_set
+
+
+def render_ms(part, cell, grasp, n: int = 30) -> float:
+    scene = CellScene(cell, part, grasp, cell.pose(None))
+    with Renderer(cell.camera) as r:
+        times = []
+        for i in range(n):
+            items = scene.items(part, InHandState(dx_mm=0.05 * i).g_T_obj(grasp))
+            t = time.perf_counter()
+            r.render(items, lighting=cell.lighting)
+            times.append(time.perf_counter() - t)
+    return 1000 * float(np.median(times[3:]))
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--frames", type=int, default=200)
+    ap.add_argument("--runs", type=int, default=3)
+    ap.add_argument("--parts", nargs="+", default=["dsub9", "led5mm", "header_2x5"])
+    args = ap.parse_args()
+    cell = default_cell()
+    rows = []
+    for name in args.parts:
+        part = make_part(name)
+        grasp = default_grasp(part, cell.gripper)
+        spec = SimulationSpec(
+            frames=args.frames,
+            bends=BendRange(fraction=0.5),
+            disturbances=DisturbanceRange(noise_sigma=3.0, blur_sigma_px=1.0, exposure=0.3, vignetting=0.2),
+        )
+        seconds = []
+        for run in range(args.runs):
+            with tempfile.TemporaryDirectory() as tmp:
+                s = simulate_set(part, cell, grasp, spec, Path(tmp) / "set", show_progress=False)
+            seconds.append(s["seconds"])
+            print(f"{name}: run {run + 1}: {args.frames} frames in {s['seconds']:.2f} s ({s['frames_per_s']:.1f} frames/s)")
+        med = statistics.median(seconds)
+        rows.append((name, len(part.faces), render_ms(part, cell, grasp), args.frames / med, med))
+    print("\n| part | triangles | render only, ms (median) | frames/s, whole set (median of runs) | 200-frame set, s |")
+    print("|---|---|---|---|---|")
+    for name, tris, rms, fps, med in rows:
+        print(f"| {name} | {tris} | {rms:.1f} | {fps:.1f} | {200 / fps:.1f} |")
+
+
+if __name__ == "__main__":
+    main()

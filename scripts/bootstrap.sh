@@ -1,0 +1,36 @@
+#!/usr/bin/env bash
+# Set up the development environment: Debian packages (when root), a venv, the project with extras.
+# Usage: scripts/bootstrap.sh VENV EXTRAS   e.g. scripts/bootstrap.sh .venv setup,dev
+set -euo pipefail
+venv=${1:-.venv}
+extras=${2:-setup,dev}
+
+# EGL rendering on the CPU (Mesa llvmpipe), venv support, and what systemd-python builds against.
+debs=(python3-venv libegl1 libgl1 libegl-mesa0 libgl1-mesa-dri libsystemd-dev pkg-config)
+
+missing=()
+for p in "${debs[@]}"; do
+  dpkg-query -W -f='${Status}' "$p" 2>/dev/null | grep -q "install ok installed" || missing+=("$p")
+done
+if ((${#missing[@]})); then
+  if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null; then
+    echo "bootstrap: installing Debian packages: ${missing[*]}"
+    apt-get update -qq
+    DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends "${missing[@]}" >/dev/null
+  else
+    echo "bootstrap: missing Debian packages: ${missing[*]}" >&2
+    echo "bootstrap: install them with: sudo apt-get install ${missing[*]}" >&2
+    exit 1
+  fi
+fi
+
+python=${PYTHON:-python3}
+if ! "$python" -c 'import sys; sys.exit(sys.version_info < (3, 10))'; then
+  echo "bootstrap: Python >= 3.10 is needed, $python is $("$python" --version 2>&1)" >&2
+  exit 1
+fi
+[ -x "$venv/bin/python" ] || "$python" -m venv "$venv"
+"$venv/bin/python" -m pip install -q --upgrade pip >/dev/null
+# torch only for training: pin the CPU build (a plain 'torch' pulls a multi-GB CUDA build)
+"$venv/bin/python" -m pip install -q -e ".[${extras}]"
+echo "bootstrap: $venv ready with extras [$extras]"

@@ -1,0 +1,1 @@
+"""pinspect workstation tools: CAD model + grasp + cell -> part bundle, and the simulated cell."""
