@@ -1,6 +1,6 @@
 """Simulation speed: frames/s for 1920x1080 sets, rendering + disturbances + PNG + truth included.
 
-Goal (issue 2): >= 10 frames/s for a ~20k-triangle part on the 2-core machine, a 200-frame set in < 30 s.
+Goal (issue 2): >= 10 frames/s for a >= 20k-triangle part (dsub9-dense) on the 2-core machine, a 200-frame set in < 30 s.
 Usage: python benchmarks/bench_simulate.py [--frames 200] [--runs 3] [--parts dsub9 led5mm]
 Prints one line per part and run, then the medians as a Markdown table row for the README.
 """
@@ -11,6 +11,7 @@ import argparse
 import statistics
 import tempfile
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -22,6 +23,21 @@ from setup_tools.render import Renderer
 from setup_tools.scene import CellScene, InHandState
 from setup_tools.sensor import DisturbanceRange
 from setup_tools.simulate import BendRange, SimulationSpec, simulate_set
+
+
+def dense(part, min_faces: int = 20000):
+    """The part with every triangle split in four until it has >= ``min_faces`` (labels carried over)."""
+    import trimesh.remesh
+
+    v, f, labels, mats, groups = part.vertices_mm, part.faces, part.face_labels, part.face_materials, part.face_groups
+    while len(f) < min_faces:
+        v, new_f, children = trimesh.remesh.subdivide(v, f, return_index=True)
+        parent = np.empty(len(new_f), dtype=np.int64)
+        for old, new in children.items():
+            parent[new] = old
+        f, labels, mats, groups = new_f, labels[parent], mats[parent], groups[parent]
+    return replace(part, name=f"{part.name}-dense", vertices_mm=v, faces=f, face_labels=labels, face_materials=mats,
+                   face_groups=groups, vertex_normals=None)
 
 
 def render_ms(part, cell, grasp, n: int = 30) -> float:
@@ -40,12 +56,13 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--frames", type=int, default=200)
     ap.add_argument("--runs", type=int, default=3)
-    ap.add_argument("--parts", nargs="+", default=["dsub9", "led5mm", "header_2x5"])
+    ap.add_argument("--parts", nargs="+", default=["dsub9-dense", "dsub9", "led5mm", "header_2x5"],
+                    help="part names; NAME-dense subdivides NAME to >= 20k triangles")
     args = ap.parse_args()
     cell = default_cell()
     rows = []
     for name in args.parts:
-        part = make_part(name)
+        part = dense(make_part(name[: -len("-dense")])) if name.endswith("-dense") else make_part(name)
         grasp = default_grasp(part, cell.gripper)
         spec = SimulationSpec(
             frames=args.frames,

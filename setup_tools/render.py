@@ -128,22 +128,24 @@ class RenderResult:
     depth_mm : float32 camera-frame z of the visible surface, 0 on background
     face_id : int32 index into the concatenated faces of the rendered items, -1 on background
     face_offsets : (len(items) + 1,) start of each item's faces in ``face_id``
+    content : (rows, cols) slices of the rectangle that was rendered; outside it every pixel is
+        background (radiance = the background constant), which lets later stages skip it
     """
 
     gray: np.ndarray
     depth_mm: np.ndarray
     face_id: np.ndarray
     face_offsets: np.ndarray
-
-    def item_mask(self, item: int) -> np.ndarray:
-        lo, hi = self.face_offsets[item], self.face_offsets[item + 1]
-        return (self.face_id >= lo) & (self.face_id < hi)
+    content: tuple = (slice(None), slice(None))
 
     def label_image(self, item: int, face_labels: np.ndarray) -> np.ndarray:
         """(H, W) int32 face label of ``item`` (BODY / pin index), -2 where the item is not visible."""
-        mask = self.item_mask(item)
+        lo, hi = self.face_offsets[item], self.face_offsets[item + 1]
+        ids = self.face_id[self.content]
+        mask = (ids >= lo) & (ids < hi)
         out = np.full(self.face_id.shape, -2, dtype=np.int32)
-        out[mask] = face_labels[self.face_id[mask] - self.face_offsets[item]]
+        window = out[self.content]
+        window[mask] = face_labels[ids[mask] - lo]
         return out
 
 
@@ -170,6 +172,7 @@ class Renderer:
         self._targets: dict[tuple[int, int], _Targets] = {}
         self._vaos: dict[int, tuple] = {}
         self._distortion_maps = _distortion_maps(camera, self._canvas_origin) if camera.has_distortion else None
+        self._distorted_rects: dict[tuple, tuple[slice, slice]] = {}
 
     def close(self) -> None:
         self._ctx.release()
@@ -240,16 +243,17 @@ class Renderer:
                     prog["id_offset"].value = offset + start
                     vao.render(vertices=3 * (stop - start), first=3 * start)
         gray_roi, ids_roi, depth_roi = targets.resolve(ctx)
-        gray, ids, depth = self._compose(roi, gray_roi, ids_roi, depth_roi, lighting.background_radiance)
+        gray, ids, depth, content = self._compose(roi, gray_roi, ids_roi, depth_roi, lighting.background_radiance)
 
         # GL drew faces sorted by material; map the drawn index back to the mesh's own face index.
         face_id = ids
         face_id -= 1
         if any(len(p) and not np.array_equal(p, np.arange(len(p))) for p in permutations):
             lookup = np.concatenate([p + o for p, o in zip(permutations, offsets[:-1])]).astype(np.int32)
-            fg = face_id >= 0
-            face_id[fg] = lookup[face_id[fg]]
-        return RenderResult(gray=gray, depth_mm=depth, face_id=face_id, face_offsets=np.asarray(offsets))
+            window = face_id[content]
+            fg = window >= 0
+            window[fg] = lookup[window[fg]]
+        return RenderResult(gray=gray, depth_mm=depth, face_id=face_id, face_offsets=np.asarray(offsets), content=content)
 
     def _roi(self, items: list[RenderItem]) -> tuple[int, int, int, int]:
         """Canvas rectangle (u0, v0, w, h) holding every item: the projected hull of each mesh's box."""
@@ -292,22 +296,31 @@ class Renderer:
         depth = np.zeros((H, W), dtype=np.float32)
         u0, v0, w, h = roi
         if self._distortion_maps is None:
-            gray[v0 : v0 + h, u0 : u0 + w] = gray_roi
-            ids[v0 : v0 + h, u0 : u0 + w] = ids_roi
-            depth[v0 : v0 + h, u0 : u0 + w] = depth_roi
-            return gray, ids, depth
+            sl = np.s_[v0 : v0 + h, u0 : u0 + w]
+            gray[sl], ids[sl], depth[sl] = gray_roi, ids_roi, depth_roi
+            return gray, ids, depth, sl
+        sl = self._distorted_rects.get(roi)
+        if sl is None:
+            sl = self._distorted_rects[roi] = self._distorted_rect(roi)
+        if sl[0].stop <= sl[0].start:
+            return gray, ids, depth, sl
+        mx, my = self._distortion_maps
+        sx, sy = mx[sl] - np.float32(u0), my[sl] - np.float32(v0)
+        gray[sl] = cv2.remap(gray_roi, sx, sy, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=background)
+        ids[sl] = cv2.remap(ids_roi.astype(np.float32), sx, sy, cv2.INTER_NEAREST).astype(np.int32)
+        depth[sl] = cv2.remap(depth_roi, sx, sy, cv2.INTER_NEAREST)
+        return gray, ids, depth, sl
+
+    def _distorted_rect(self, roi) -> tuple[slice, slice]:
+        """The output-image rectangle whose pixels sample the canvas rectangle ``roi``."""
+        u0, v0, w, h = roi
         mx, my = self._distortion_maps
         inside = (mx >= u0) & (mx <= u0 + w - 1) & (my >= v0) & (my <= v0 + h - 1)
         rows = np.flatnonzero(inside.any(axis=1))
         cols = np.flatnonzero(inside.any(axis=0))
         if rows.size == 0:
-            return gray, ids, depth
-        sl = np.s_[rows[0] : rows[-1] + 1, cols[0] : cols[-1] + 1]
-        sx, sy = mx[sl] - np.float32(u0), my[sl] - np.float32(v0)
-        gray[sl] = cv2.remap(gray_roi, sx, sy, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=background)
-        ids[sl] = cv2.remap(ids_roi.astype(np.float32), sx, sy, cv2.INTER_NEAREST).astype(np.int32)
-        depth[sl] = cv2.remap(depth_roi, sx, sy, cv2.INTER_NEAREST)
-        return gray, ids, depth
+            return np.s_[0:0, 0:0]
+        return np.s_[rows[0] : rows[-1] + 1, cols[0] : cols[-1] + 1]
 
 
 _ROI_STEP = 64

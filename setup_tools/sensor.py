@@ -1,6 +1,6 @@
 """The simulated camera's optics and sensor: radiance image -> 8- or 16-bit grey frame.
 
-Order follows the physics: vignetting and blur (lens) act on radiance, then
+Order follows the physics: blur and vignetting (lens) act on radiance, then
 exposure and gain scale the signal, sensor noise is added, and the result is
 clipped and quantised.  Noise sigma is given in 8-bit grey levels whatever the
 output depth, so that sets of both depths are comparable.
@@ -69,21 +69,36 @@ class Sensor:
         self._r2 = (u[None, :] ** 2 + v[:, None] ** 2) / 2.0
         self._noise = np.empty((height, width), dtype=np.float32)
 
-    def expose(self, radiance: np.ndarray, d: Disturbance, *, bit_depth: int, rng: np.random.Generator) -> np.ndarray:
-        """(H, W) float32 radiance -> (H, W) uint8 (bit_depth 8) or uint16 (bit_depth 16)."""
+    def expose(self, radiance: np.ndarray, d: Disturbance, *, bit_depth: int, rng: np.random.Generator,
+               content: tuple = (slice(None), slice(None))) -> np.ndarray:
+        """(H, W) float32 radiance -> (H, W) uint8 (bit_depth 8) or uint16 (bit_depth 16).
+
+        ``content``: the (rows, cols) slices outside which the radiance is constant; blur, which
+        leaves a constant unchanged, is computed only there (plus a 4 sigma margin).
+        """
         if bit_depth not in (8, 16):
             raise ValueError(f"bit_depth must be 8 or 16, got {bit_depth}")
-        img = radiance
-        if d.vignetting > 0:
-            img = img * (1.0 - np.float32(d.vignetting) * self._r2)
+        img = radiance.copy()
         if d.blur_sigma_px > 0:
-            img = cv2.GaussianBlur(img, (0, 0), d.blur_sigma_px, borderType=cv2.BORDER_REPLICATE)
-        scale = 1.0 if bit_depth == 8 else 257.0
-        img = img * np.float32(FULL_SCALE_GREY * d.exposure * d.gain * scale)
+            m = int(np.ceil(4 * d.blur_sigma_px)) + 1
+            rows, cols = content
+            h, w = img.shape
+            sl = np.s_[max(0, (rows.start or 0) - m) : min(h, (h if rows.stop is None else rows.stop) + m),
+                       max(0, (cols.start or 0) - m) : min(w, (w if cols.stop is None else cols.stop) + m)]
+            img[sl] = cv2.GaussianBlur(img[sl], (0, 0), d.blur_sigma_px, borderType=cv2.BORDER_REPLICATE)
+        scale = np.float32(FULL_SCALE_GREY * d.exposure * d.gain * (1.0 if bit_depth == 8 else 257.0))
+        if d.vignetting > 0:
+            # smooth enough to commute with the blur: one multiply by the whole gain field
+            img *= self._r2 * np.float32(-d.vignetting * scale) + scale
+        else:
+            img *= scale
         if d.noise_sigma > 0:
             cv2.setRNGSeed(int(rng.integers(0, 2**31 - 1)))
-            cv2.randn(self._noise, 0.0, d.noise_sigma * scale)
-            img = img + self._noise
-        top = 255.0 if bit_depth == 8 else 65535.0
-        np.clip(img, 0.0, top, out=img)
-        return (img + 0.5).astype(np.uint8 if bit_depth == 8 else np.uint16)
+            cv2.randn(self._noise, 0.0, d.noise_sigma * (1.0 if bit_depth == 8 else 257.0))
+            img += self._noise
+        if bit_depth == 8:
+            np.maximum(img, 0.0, out=img)
+            return cv2.convertScaleAbs(img)  # rounds and saturates at 255
+        np.clip(img, 0.0, 65535.0, out=img)
+        img += 0.5
+        return img.astype(np.uint16)

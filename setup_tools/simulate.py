@@ -173,7 +173,8 @@ def simulate_set(
             mesh = bent.mesh if bent else part
             g_T_obj = plan.state.g_T_obj(grasp)
             result = renderer.render(scene.items(mesh, g_T_obj), lighting=cell.lighting)
-            image = sensor.expose(result.gray, plan.disturbance, bit_depth=spec.bit_depth, rng=np.random.default_rng(plan.noise_seed))
+            image = sensor.expose(result.gray, plan.disturbance, bit_depth=spec.bit_depth,
+                                  rng=np.random.default_rng(plan.noise_seed), content=result.content)
             truth = _truth(i, part, mesh, bent, plan, scene, g_T_obj, result, spec)
             name = f"frame_{i:04d}"
             pending.append(writer.submit(_write_frame, partial, name, image, truth))

@@ -1,0 +1,273 @@
+"""The part bundle: one versioned, verifiable file holding everything the device needs for a part.
+
+A bundle (``PART-VERSION.pinb``) is a zip archive with exactly these members:
+
+- ``manifest.yaml``: schema version, part id and version, creation time, tool
+  version, CAD file and sha256, grasp, camera, inspection pose, search ranges,
+  pins, inspection method and cut-offs (written by ``setup_tools``);
+- ``arrays/NAME.npy``: plain numeric arrays (loaded with ``allow_pickle=False``);
+- ``preview.png`` (optional): a picture for a person;
+- ``SHA256SUMS``: ``<hex>  <member>`` for every other member;
+- ``SHA256SUMS.sig`` (optional): ed25519 signature of ``SHA256SUMS``.
+
+Reading verifies before anything is used: member names (no absolute paths, no
+``..``, no links, nothing unlisted), sizes (an archive bomb is refused before it
+is inflated), checksums, schema version and, when trusted keys are given, the
+signature.  Every refusal is a ``BundleError`` with one line naming the file.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import os
+import re
+import stat
+import tempfile
+import zipfile
+import zlib
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import yaml
+
+from service.errors import UserError
+
+SCHEMA_VERSION = 1
+SUFFIX = ".pinb"
+MANIFEST = "manifest.yaml"
+SUMS = "SHA256SUMS"
+SIGNATURE = "SHA256SUMS.sig"
+PREVIEW = "preview.png"
+_ARRAY_NAME = re.compile(r"^arrays/([A-Za-z0-9_.-]{1,100})\.npy$")
+MAX_MEMBER_BYTES = 256 * 2**20
+MAX_TOTAL_BYTES = 1024 * 2**20
+MAX_MEMBERS = 4096
+_ZIP_TIME = (1980, 1, 1, 0, 0, 0)  # fixed member timestamps: same content, same bytes
+
+
+class BundleError(UserError):
+    """A bundle that must not be used (corrupt, tampered, foreign or unsigned); one-line message."""
+
+
+@dataclass(frozen=True)
+class Bundle:
+    """A verified bundle: its manifest, arrays and preview."""
+
+    path: Path
+    manifest: dict
+    arrays: dict
+    preview_png: bytes | None
+    signed_by: str | None  # hex of the trusted public key that verified it, if any
+
+    @property
+    def part_id(self) -> str:
+        return self.manifest["part"]["id"]
+
+    @property
+    def version(self) -> int:
+        return int(self.manifest["part"]["version"])
+
+    def array(self, name: str) -> np.ndarray:
+        try:
+            return self.arrays[name]
+        except KeyError:
+            raise BundleError(f"{self.path}: bundle has no array '{name}'") from None
+
+    def nbytes(self) -> int:
+        """Memory held by the arrays."""
+        return int(sum(a.nbytes for a in self.arrays.values()))
+
+
+def _sha256(data: bytes) -> str:
+    return hashlib.sha256(data).hexdigest()
+
+
+def write_bundle(
+    path: str | Path,
+    manifest: dict,
+    arrays: dict,
+    *,
+    preview_png: bytes | None = None,
+    signing_key: bytes | None = None,
+) -> Path:
+    """Write a bundle atomically (temp file + rename); ``signing_key``: raw 32-byte ed25519 private key."""
+    path = Path(path)
+    if manifest.get("schema_version") != SCHEMA_VERSION:
+        raise ValueError(f"manifest schema_version must be {SCHEMA_VERSION}")
+    members: list[tuple[str, bytes]] = [(MANIFEST, yaml.safe_dump(manifest, sort_keys=False).encode())]
+    for name in sorted(arrays):
+        a = np.ascontiguousarray(arrays[name])
+        if a.dtype == object:
+            raise ValueError(f"array '{name}' has dtype object; bundles hold numeric arrays only")
+        member = f"arrays/{name}.npy"
+        if not _ARRAY_NAME.match(member):
+            raise ValueError(f"bad array name {name!r}")
+        buf = io.BytesIO()
+        np.save(buf, a, allow_pickle=False)
+        members.append((member, buf.getvalue()))
+    if preview_png is not None:
+        members.append((PREVIEW, preview_png))
+    sums = "".join(f"{_sha256(data)}  {name}\n" for name, data in members).encode()
+    members.append((SUMS, sums))
+    if signing_key is not None:
+        members.append((SIGNATURE, sign(sums, signing_key)))
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            with zipfile.ZipFile(f, "w") as z:
+                for name, data in members:
+                    info = zipfile.ZipInfo(name, date_time=_ZIP_TIME)
+                    info.compress_type = zipfile.ZIP_DEFLATED
+                    info.external_attr = (stat.S_IFREG | 0o644) << 16
+                    z.writestr(info, data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return path
+
+
+def read_bundle(path: str | Path, *, trusted_keys: tuple[bytes, ...] = (), require_signature: bool | None = None) -> Bundle:
+    """Open and verify a bundle; raises ``BundleError`` for anything that must not be used.
+
+    ``trusted_keys``: raw 32-byte ed25519 public keys.  When any is given a valid
+    signature by one of them is required (``require_signature`` overrides).
+    """
+    path = Path(path)
+    require = bool(trusted_keys) if require_signature is None else require_signature
+    members = _read_members(path)
+    names = set(members)
+    if MANIFEST not in names or SUMS not in names:
+        raise BundleError(f"{path}: not a pinspect bundle (no {MANIFEST} / {SUMS})")
+    listed = _parse_sums(path, members[SUMS])
+    unlisted = names - set(listed) - {SUMS, SIGNATURE}
+    if unlisted:
+        raise BundleError(f"{path}: member '{sorted(unlisted)[0]}' is not in {SUMS}")
+    for name, digest in listed.items():
+        if name not in members:
+            raise BundleError(f"{path}: {SUMS} lists '{name}', which the archive lacks")
+        if _sha256(members[name]) != digest:
+            raise BundleError(f"{path}: checksum mismatch for '{name}' (the bundle was changed or damaged)")
+    signed_by = None
+    if SIGNATURE in members:
+        signed_by = _check_signature(path, members[SUMS], members[SIGNATURE], trusted_keys) if trusted_keys else None
+    if require and signed_by is None:
+        raise BundleError(f"{path}: bundle is not signed by a trusted key")
+    try:
+        manifest = yaml.safe_load(members[MANIFEST].decode())
+    except (yaml.YAMLError, UnicodeDecodeError) as e:
+        raise BundleError(f"{path}: {MANIFEST} is not valid YAML: {str(e).splitlines()[0]}") from None
+    if not isinstance(manifest, dict):
+        raise BundleError(f"{path}: {MANIFEST} is not a mapping")
+    if manifest.get("schema_version") != SCHEMA_VERSION:
+        raise BundleError(
+            f"{path}: schema version {manifest.get('schema_version')!r}, this software reads {SCHEMA_VERSION}"
+        )
+    part = manifest.get("part")
+    if not isinstance(part, dict) or not isinstance(part.get("id"), str) or not isinstance(part.get("version"), int):
+        raise BundleError(f"{path}: {MANIFEST}: part.id (text) and part.version (whole number) are required")
+    arrays = {}
+    for name, data in members.items():
+        m = _ARRAY_NAME.match(name)
+        if m:
+            try:
+                arrays[m.group(1)] = np.load(io.BytesIO(data), allow_pickle=False)
+            except ValueError as e:
+                raise BundleError(f"{path}: array '{name}' is not a plain numeric .npy: {e}") from None
+    return Bundle(path=path, manifest=manifest, arrays=arrays, preview_png=members.get(PREVIEW), signed_by=signed_by)
+
+
+def _read_members(path: Path) -> dict[str, bytes]:
+    """All members, checked for names, types and sizes before they are inflated."""
+    try:
+        z = zipfile.ZipFile(path)
+    except FileNotFoundError:
+        raise BundleError(f"{path}: file not found") from None
+    except (zipfile.BadZipFile, OSError) as e:
+        raise BundleError(f"{path}: not a readable bundle archive ({e})") from None
+    with z:
+        infos = z.infolist()
+        if len(infos) > MAX_MEMBERS:
+            raise BundleError(f"{path}: {len(infos)} members, more than a bundle may hold")
+        total = 0
+        seen = set()
+        for info in infos:
+            name = info.filename
+            if name in seen:
+                raise BundleError(f"{path}: member '{name}' appears twice")
+            seen.add(name)
+            if name.startswith("/") or "\\" in name or ".." in name.split("/") or re.match(r"^[A-Za-z]:", name):
+                raise BundleError(f"{path}: unsafe member name '{name}'")
+            if not (name in (MANIFEST, SUMS, SIGNATURE, PREVIEW) or _ARRAY_NAME.match(name)):
+                raise BundleError(f"{path}: unexpected member '{name}'")
+            mode = info.external_attr >> 16
+            if mode and not stat.S_ISREG(mode):
+                raise BundleError(f"{path}: member '{name}' is not a regular file (links are refused)")
+            if info.file_size > MAX_MEMBER_BYTES:
+                raise BundleError(f"{path}: member '{name}' is {info.file_size} bytes, over the {MAX_MEMBER_BYTES} limit")
+            total += info.file_size
+            if total > MAX_TOTAL_BYTES:
+                raise BundleError(f"{path}: members add up to over {MAX_TOTAL_BYTES} bytes")
+        out = {}
+        for info in infos:
+            try:
+                with z.open(info) as f:
+                    data = f.read(info.file_size + 1)
+            except (zipfile.BadZipFile, OSError, EOFError, zlib.error) as e:
+                raise BundleError(f"{path}: member '{info.filename}' is damaged ({e})") from None
+            if len(data) != info.file_size:
+                raise BundleError(f"{path}: member '{info.filename}' does not match its declared size")
+            out[info.filename] = data
+    return out
+
+
+def _parse_sums(path: Path, data: bytes) -> dict[str, str]:
+    out = {}
+    try:
+        text = data.decode("ascii")
+    except UnicodeDecodeError:
+        raise BundleError(f"{path}: {SUMS} is not ASCII text") from None
+    for n, line in enumerate(text.splitlines(), 1):
+        m = re.fullmatch(r"([0-9a-f]{64})  (\S+)", line)
+        if not m:
+            raise BundleError(f"{path}: {SUMS} line {n} is malformed")
+        out[m.group(2)] = m.group(1)
+    return out
+
+
+def sign(data: bytes, private_key: bytes) -> bytes:
+    """ed25519 signature of ``data`` with a raw 32-byte private key (needs the `cryptography` package)."""
+    from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
+
+    return Ed25519PrivateKey.from_private_bytes(private_key).sign(data)
+
+
+def _check_signature(path: Path, sums: bytes, signature: bytes, trusted_keys) -> str:
+    from cryptography.exceptions import InvalidSignature
+    from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PublicKey
+
+    for key in trusted_keys:
+        try:
+            Ed25519PublicKey.from_public_bytes(key).verify(signature, sums)
+            return key.hex()
+        except (InvalidSignature, ValueError):
+            continue
+    raise BundleError(f"{path}: signature does not verify with any trusted key")
+
+
+def generate_key_pair() -> tuple[bytes, bytes]:
+    """(private, public) raw 32-byte ed25519 keys."""
+    from cryptography.hazmat.primitives import serialization
+    from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
+
+    key = Ed25519PrivateKey.generate()
+    raw = serialization.Encoding.Raw
+    private = key.private_bytes(raw, serialization.PrivateFormat.Raw, serialization.NoEncryption())
+    public = key.public_key().public_bytes(raw, serialization.PublicFormat.Raw)
+    return private, public

@@ -1,0 +1,92 @@
+"""The command lines as a user runs them: real processes, exit codes, one-line errors, --json."""
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from setup_tools.cad import read_cad
+from setup_tools.cell import default_cell
+from setup_tools.grasp import default_grasp
+from setup_tools.parts import make_part
+
+
+def run(*args, module="setup_tools.cli"):
+    return subprocess.run([sys.executable, "-m", module, *map(str, args)], capture_output=True, text=True, timeout=120)
+
+
+def assert_user_error(p, *fragments):
+    assert p.returncode == 2, p.stderr
+    lines = p.stderr.strip().splitlines()
+    assert len(lines) == 1 and "Traceback" not in p.stderr, p.stderr
+    for f in fragments:
+        assert f in lines[0], lines[0]
+
+
+def test_parts_list_json_names_every_family():
+    p = run("parts", "list", "--json")
+    assert p.returncode == 0, p.stderr
+    rows = {r["name"]: r for r in json.loads(p.stdout)["parts"]}
+    for name, pins in [("led5mm", 2), ("header_1x4", 4), ("header_2x5", 10), ("dsub9", 9), ("to220", 3), ("cap_radial", 2), ("dip8", 8)]:
+        assert rows[name]["pins"] == pins
+
+
+def test_parts_export_step_keeps_each_pin_a_solid(tmp_path):
+    out = tmp_path / "dsub9.step"
+    p = run("parts", "export", "dsub9", "-o", out, "--json")
+    assert p.returncode == 0, p.stderr
+    assert json.loads(p.stdout)["pins"] == 9
+    loaded = read_cad(out)
+    assert sum(name.startswith("pin ") for name in loaded.group_names) == 9
+    np.testing.assert_allclose(loaded.part.bounds_mm(), make_part("dsub9").bounds_mm(), atol=1e-3)
+
+
+def test_simulate_json_summary_and_contact_sheet(tmp_path):
+    p = run("simulate", "header_1x4", "--frames", 3, "--out", tmp_path / "s", "--noise", 2, "--bent-fraction", 1,
+            "--contact-sheet", "--json")
+    assert p.returncode == 0, p.stderr
+    summary = json.loads(p.stdout)
+    assert summary["ok"] and summary["frames"] == 3 and summary["part"] == "header_1x4"
+    assert (tmp_path / "s" / "contact_sheet.png").is_file()
+    assert len(list((tmp_path / "s").glob("frame_*.png"))) == 3 == len(list((tmp_path / "s").glob("frame_*.json")))
+
+
+def test_simulate_a_cad_file_with_a_grasp_file(tmp_path):
+    cad = tmp_path / "led.stl"
+    assert run("parts", "export", "led5mm", "-o", cad).returncode == 0
+    grasp = default_grasp(make_part("led5mm"), default_cell().gripper)
+    gfile = tmp_path / "grasp.yaml"
+    gfile.write_text("g_T_obj: " + json.dumps(grasp.g_T_obj.tolist()) + "\n")
+    p = run("simulate", cad, "--grasp", gfile, "--frames", 2, "--out", tmp_path / "s", "--json")
+    assert p.returncode == 0, p.stderr
+    assert json.loads(p.stdout)["grasp"]["source"] == str(gfile)
+
+
+@pytest.mark.parametrize(
+    "args, fragments",
+    [
+        (["simulate", "ledd", "--out", "{tmp}/s"], ["unknown part 'ledd'", "led5mm"]),
+        (["simulate", "{tmp}/missing.step", "--out", "{tmp}/s"], ["missing.step"]),
+        (["simulate", "led5mm", "--out", "{tmp}/s", "--cell", "{tmp}/cell.yaml"], ["cell.yaml:2", "camera.fx"]),
+        (["simulate", "led5mm", "--out", "{tmp}/s", "--grasp", "{tmp}/far.yaml"], ["far.yaml", "part leaves the"]),
+        (["simulate", "led5mm", "--out", "{tmp}/s", "--grasp", "{tmp}/bad.yaml"], ["bad.yaml", "g_T_obj"]),
+        (["simulate", "led5mm", "--out", "{tmp}/s", "--bent-fraction", "2"], ["bent fraction"]),
+        (["parts", "export", "led5mm", "-o", "{tmp}/x.iges"], ["x.iges"]),
+    ],
+)
+def test_user_mistakes_are_one_line_errors(tmp_path, args, fragments):
+    (tmp_path / "cell.yaml").write_text("camera:\n  fx: fast\n")
+    g = default_grasp(make_part("led5mm"), default_cell().gripper).g_T_obj.copy()
+    g[0, 3] += 80.0
+    (tmp_path / "far.yaml").write_text("g_T_obj: " + json.dumps(g.tolist()) + "\n")
+    (tmp_path / "bad.yaml").write_text("g_T_obj: [[1, 0], [0, 1]]\n")
+    p = run(*[a.format(tmp=tmp_path) for a in args])
+    assert_user_error(p, *fragments)
+    assert not (tmp_path / "s").exists()
+
+
+def test_device_cli_version():
+    p = run("version", "--json", module="service.cli")
+    assert p.returncode == 0 and json.loads(p.stdout)["version"]
