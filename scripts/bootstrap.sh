@@ -5,8 +5,9 @@ set -euo pipefail
 venv=${1:-.venv}
 extras=${2:-setup,dev}
 
-# EGL rendering on the CPU (Mesa llvmpipe), venv support, and what systemd-python builds against.
-debs=(python3-venv libegl1 libgl1 libegl-mesa0 libgl1-mesa-dri libsystemd-dev pkg-config)
+# EGL rendering on the CPU (Mesa llvmpipe), venv support, what systemd-python builds against,
+# and KiCad's 3-D models (the pin network's test data).
+debs=(python3-venv libegl1 libgl1 libegl-mesa0 libgl1-mesa-dri libsystemd-dev pkg-config kicad-packages3d)
 
 missing=()
 for p in "${debs[@]}"; do

@@ -20,10 +20,8 @@ from __future__ import annotations
 
 import hashlib
 import io
-import os
 import re
 import stat
-import tempfile
 import zipfile
 import zlib
 from dataclasses import dataclass
@@ -32,6 +30,7 @@ from pathlib import Path
 import numpy as np
 import yaml
 
+from service.atomic_file import atomic_write
 from service.errors import UserError
 
 SCHEMA_VERSION = 1
@@ -114,22 +113,15 @@ def write_bundle(
     if signing_key is not None:
         members.append((SIGNATURE, sign(sums, signing_key)))
 
+    buf = io.BytesIO()
+    with zipfile.ZipFile(buf, "w") as z:
+        for name, data in members:
+            info = zipfile.ZipInfo(name, date_time=_ZIP_TIME)
+            info.compress_type = zipfile.ZIP_DEFLATED
+            info.external_attr = (stat.S_IFREG | 0o644) << 16
+            z.writestr(info, data)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            with zipfile.ZipFile(f, "w") as z:
-                for name, data in members:
-                    info = zipfile.ZipInfo(name, date_time=_ZIP_TIME)
-                    info.compress_type = zipfile.ZIP_DEFLATED
-                    info.external_attr = (stat.S_IFREG | 0o644) << 16
-                    z.writestr(info, data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    atomic_write(path, buf.getvalue())
     return path
 
 
@@ -206,8 +198,8 @@ def _read_members(path: Path) -> dict[str, bytes]:
                 raise BundleError(f"{path}: unsafe member name '{name}'")
             if not (name in (MANIFEST, SUMS, SIGNATURE, PREVIEW) or _ARRAY_NAME.match(name)):
                 raise BundleError(f"{path}: unexpected member '{name}'")
-            mode = info.external_attr >> 16
-            if mode and not stat.S_ISREG(mode):
+            kind = stat.S_IFMT(info.external_attr >> 16)  # 0 when the archiver recorded no file type
+            if kind and kind != stat.S_IFREG:
                 raise BundleError(f"{path}: member '{name}' is not a regular file (links are refused)")
             if info.file_size > MAX_MEMBER_BYTES:
                 raise BundleError(f"{path}: member '{name}' is {info.file_size} bytes, over the {MAX_MEMBER_BYTES} limit")

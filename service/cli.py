@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import argparse
+import asyncio
 import importlib.metadata
+import logging
 import platform
 
 import cv2
@@ -11,6 +13,8 @@ import numpy as np
 
 from service import __version__
 from service.cli_support import Report, add_json_flag, run
+from service.daemon_config import DEFAULT_PATH, load_config
+from service.errors import UserError
 
 # Optional device packages (the `device` extra), reported by `pinspect version`.
 _DEVICE_PACKAGES = ("pymodbus", "pyserial", "depthai", "systemd-python")
@@ -35,6 +39,91 @@ def _version(args) -> Report:
     return Report(data, "\n".join(lines))
 
 
+def _run(args) -> Report:
+    from service import app
+    from service.daemon_log import configure_logging
+
+    cfg = load_config(args.config)
+    if args.validate_config:
+        return Report({"config": str(args.config), "valid": True}, f"{args.config}: valid")
+    handler = configure_logging()
+    try:
+        asyncio.run(app.serve(cfg))
+    finally:
+        logging.getLogger().removeHandler(handler)
+    return Report({"config": str(args.config), "stopped": True})
+
+
+def _plc_sim(args) -> Report:
+    try:
+        from service.plc_sim import run_plc_sim
+    except ImportError as e:
+        raise UserError(f"plc-sim needs the device extra (pip install 'pinspect[device]'): {e}") from None
+    logging.getLogger("pymodbus").setLevel(logging.ERROR)  # its connect warnings repeat our one-line errors
+    out = asyncio.run(
+        run_plc_sim(
+            args.host,
+            args.port,
+            cycles=args.cycles,
+            recipe=args.recipe,
+            unit_id=args.unit_id,
+            word_order=args.word_order,
+            timeout_s=args.timeout,
+        )
+    )
+    lines = []
+    if out["recipe_load"]:
+        r = out["recipe_load"]
+        lines.append(f"recipe {r['recipe']}: {'loaded' if r['loaded'] else 'FAILED (' + r['error_name'] + ')'}")
+    for c in out["cycles"]:
+        lines.append(
+            f"#{c['tag']}: {c['code_name']:<17} dx {c['dx_mm']:+.3f} mm  dy {c['dy_mm']:+.3f} mm  "
+            f"dθ {c['dtheta_deg']:+.3f}°  score {c['match_score']:.3f}  failed pins {c['failed_pin_count']}  "
+            f"{c['trigger_to_valid_ms']:.1f} ms"
+        )
+    t = out["summary"]["trigger_to_valid_ms"]
+    if t:
+        lines.append(f"{len(out['cycles'])} cycles, trigger -> RESULT_VALID median {t['median']:.2f} ms, p99 {t['p99']:.2f} ms")
+    if not out["ok"]:
+        lines.append(f"error: {out['error']}")
+    return Report(out, "\n".join(lines), ok=out["ok"])
+
+
+def _status(args) -> Report:
+    from service.state import StateDir
+
+    if args.state_dir:
+        state_dir = args.state_dir
+    else:
+        state_dir = load_config(args.config)["state"]["dir"]
+    s = StateDir(state_dir).summary()
+    d = s["daemon"]
+    if d is None:
+        lines = [f"{state_dir}: the daemon has not run here"]
+    else:
+        running = f"running (pid {d['pid']})" if d.get("running") else "not running"
+        recipe = f"recipe {d['active_recipe']} ({d['part']['id']} v{d['part']['version']})" if d.get("part") else "no recipe"
+        camera = "camera ok" if d.get("camera_ok") else f"camera fault: {d.get('camera_fault')}"
+        lines = [f"pinspect: {running}, modbus {d.get('modbus')}, {recipe}, {camera}"]
+    r = s["last_result"]
+    if r:
+        lines.append(
+            f"last result #{r['result_id']} ({r['at']}): {r['code_name']}, dx {r['dx_mm']:+.3f} mm, "
+            f"dy {r['dy_mm']:+.3f} mm, dθ {r['dtheta_deg']:+.3f}°, failed pins {r['failed_pins']}"
+        )
+    for number, t in s["teach_references"].items():
+        lines.append(f"recipe {number}: reference taught {t['taught_at']} ({t['part_id']} v{t['part_version']})")
+    lines.append(f"last rejected image: {s['last_rejected_image'] or 'none'}")
+    return Report(s, "\n".join(lines))
+
+
+def _port(text: str) -> int:
+    value = int(text)
+    if not 1 <= value <= 65535:
+        raise argparse.ArgumentTypeError(f"port must be 1..65535, got {value}")
+    return value
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="pinspect", description="pinspect device: in-hand pose and pin inspection")
     parser.add_argument("--version", action="version", version=f"pinspect {__version__}")
@@ -42,6 +131,30 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("version", help="software and package versions on this device")
     add_json_flag(p)
     p.set_defaults(func=_version)
+
+    p = sub.add_parser("run", help="the device daemon: camera, bundles, Modbus, systemd notify")
+    p.add_argument("--config", default=str(DEFAULT_PATH), help=f"device config YAML (default {DEFAULT_PATH})")
+    p.add_argument("--validate-config", action="store_true", help="check the config and exit")
+    add_json_flag(p)
+    p.set_defaults(func=_run)
+
+    p = sub.add_parser("plc-sim", help="play the PLC: recipe load and N trigger handshakes over Modbus TCP")
+    p.add_argument("--host", default="127.0.0.1")
+    p.add_argument("--port", type=_port, default=502)
+    p.add_argument("--cycles", type=int, default=1, help="trigger handshakes to run (default 1)")
+    p.add_argument("--recipe", type=int, help="load this recipe number first")
+    p.add_argument("--unit-id", type=int, default=1, help="Modbus unit id (default 1)")
+    p.add_argument("--word-order", choices=("big", "little"), default="big", help="32-bit word order of the device")
+    p.add_argument("--timeout", type=float, default=5.0, help="seconds to wait for each handshake step")
+    add_json_flag(p)
+    p.set_defaults(func=_plc_sim)
+
+    p = sub.add_parser("status", help="what the daemon's state folder says: recipe, last result, last rejected image")
+    where = p.add_mutually_exclusive_group()
+    where.add_argument("--config", default=str(DEFAULT_PATH), help=f"device config YAML (default {DEFAULT_PATH})")
+    where.add_argument("--state-dir", help="read this state folder instead of the config's")
+    add_json_flag(p)
+    p.set_defaults(func=_status)
     return parser
 
 

@@ -12,12 +12,12 @@ from __future__ import annotations
 
 import io
 import os
-import secrets
 import time
 from pathlib import Path
 
 import numpy as np
 
+from service.atomic_file import atomic_write
 from service.errors import UserError
 from setup_tools.cad import connected_pieces
 from setup_tools.mesh import BODY, PartMesh
@@ -78,31 +78,13 @@ def _export_format(path: Path, format: str | None) -> str:
 
 
 def _write_atomic(path: Path, data: bytes) -> None:
-    """Temp file in the target folder, fsync, os.replace: a reader never sees half a file.
-
-    The temp file is created with mode 0o666 so the umask applies as for any new
-    file (``tempfile.mkstemp`` would leave it readable by its owner only).
-    """
-    folder = path.parent
-    if not folder.is_dir():
-        raise UserError(f"{path}: folder {folder} does not exist")
-    temp = folder / f".{path.name}.{secrets.token_hex(4)}.tmp"
+    """Atomic replace (``service.atomic_file``), with file-system errors as one-line user errors."""
+    if not path.parent.is_dir():
+        raise UserError(f"{path}: folder {path.parent} does not exist")
     try:
-        fd = os.open(temp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
+        atomic_write(path, data)
     except OSError as exc:
         raise UserError(f"{path}: cannot write ({exc.strerror or exc})") from exc
-    try:
-        with os.fdopen(fd, "wb") as out:
-            out.write(data)
-            out.flush()
-            os.fsync(out.fileno())
-        os.replace(temp, path)
-    except OSError as exc:
-        os.unlink(temp)
-        raise UserError(f"{path}: cannot write ({exc.strerror or exc})") from exc
-    except BaseException:
-        os.unlink(temp)
-        raise
 
 
 def _trimesh(part: PartMesh, index: np.ndarray | None = None, *, scale: float = 1.0):

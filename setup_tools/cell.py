@@ -3,12 +3,18 @@
 Example (every key optional; the defaults are the paper's cell)::
 
     camera: {width: 1920, height: 1080, fx: 1733, fy: 1733, cx: 959.5, cy: 539.5, dist: [0, 0, 0, 0, 0]}
-    gripper: {finger_width_mm: 8, finger_thickness_mm: 4, finger_length_mm: 30, pad_height_mm: 5}
+    gripper: {finger_width_mm: 4, finger_thickness_mm: 4, finger_length_mm: 30, pad_height_mm: 5}
     lighting: {mode: front}
     in_hand_range: {dx_mm: 2.5, dy_mm: 2.5, dtheta_deg: 10}
     inspection_poses:
       - {name: front, view: {azimuth_deg: 0, elevation_deg: 0, distance_mm: 150}}
       - {name: calibrated, cam_T_g: [[1,0,0,0],[0,1,0,0],[0,0,1,150],[0,0,0,1]]}
+    robot: {tcp_T_g: [[1,0,0,0],[0,1,0,0],[0,0,1,120],[0,0,0,1]]}   # optional, for hand-eye calibration
+
+For ``pinspect-setup calibrate hand-eye`` a pose may also carry the robot's
+``base_T_tcp`` at that view; the calibration writes ``robot.base_T_cam`` and
+each such pose's ``cam_T_g = inv(base_T_cam) @ base_T_tcp @ tcp_T_g``.
+``camera.rms_px`` records the error of the intrinsics calibration.
 
 A ``view`` places the camera on a sphere around the grasp origin: it starts on
 the closing axis (g's -z side, looking along +z, image up = g's +y, i.e. away
@@ -55,13 +61,14 @@ CAMERA_SCHEMA = Section(
         "cx": Value("number", (_W - 1) / 2, "principal point u, px"),
         "cy": Value("number", (_H - 1) / 2, "principal point v, px"),
         "dist": Value("vector", lambda: [0.0] * 5, "OpenCV distortion k1 k2 p1 p2 [k3 ...]", check=_dist_check),
+        "rms_px": Value("number", None, "RMS reprojection error of the calibration that gave these values, px", check=non_negative),
     },
     optional=True,
 )
 
 GRIPPER_SCHEMA = Section(
     {
-        "finger_width_mm": Value("number", 8.0, "finger width along the grasp x axis, mm", check=positive),
+        "finger_width_mm": Value("number", 4.0, "finger width along the grasp x axis, mm", check=positive),
         "finger_thickness_mm": Value("number", 4.0, "finger thickness along the closing axis, mm", check=positive),
         "finger_length_mm": Value("number", 30.0, "finger length from its tip towards the palm, mm", check=positive),
         "pad_height_mm": Value("number", 5.0, "height of the contact pad; the grasp origin is its centre, mm", check=positive),
@@ -89,11 +96,19 @@ CELL_SCHEMA = Section(
             },
             optional=True,
         ),
+        "robot": Section(
+            {
+                "tcp_T_g": Value("matrix", None, "grasp frame on the robot tool (from the gripper's drawing), 4x4, mm", length=4),
+                "base_T_cam": Value("matrix", None, "camera pose in the robot base (hand-eye calibration), 4x4, mm", length=4),
+            },
+            optional=True,
+        ),
         "inspection_poses": ListOf(
             Section(
                 {
                     "name": Value("str"),
                     "cam_T_g": Value("matrix", None, "calibrated camera pose, 4x4, mm", length=4),
+                    "base_T_tcp": Value("matrix", None, "robot tool pose at this inspection pose, 4x4, mm", length=4),
                     "view": Section(
                         {
                             "azimuth_deg": Value("number", 0.0),
@@ -116,7 +131,7 @@ CELL_SCHEMA = Section(
 class GripperSpec:
     """Parametric parallel fingers (or one finger's CAD file), mm."""
 
-    finger_width_mm: float = 8.0
+    finger_width_mm: float = 4.0
     finger_thickness_mm: float = 4.0
     finger_length_mm: float = 30.0
     pad_height_mm: float = 5.0
@@ -127,6 +142,7 @@ class GripperSpec:
 class InspectionPose:
     name: str
     cam_T_g: np.ndarray
+    base_T_tcp: np.ndarray | None = None  # where the robot holds the tool for this view (hand-eye calibration)
 
 
 @dataclass(frozen=True)
@@ -147,6 +163,8 @@ class Cell:
     inspection_poses: tuple[InspectionPose, ...]
     source: str = "defaults"
     raw: dict = field(default_factory=dict, repr=False, compare=False)
+    tcp_T_g: np.ndarray | None = None  # robot.tcp_T_g
+    base_T_cam: np.ndarray | None = None  # robot.base_T_cam
 
     def pose(self, name: str | None) -> InspectionPose:
         """The named inspection pose (the first one when ``name`` is None)."""
@@ -209,12 +227,25 @@ def cell_from_dict(d: dict, *, source: str) -> Cell:
             names.add(p["name"])
             if (p["cam_T_g"] is None) == (p["view"] is None):
                 raise ConfigError(f"{where}: give exactly one of cam_T_g or view")
+            base_T_tcp = _rigid(p["base_T_tcp"], f"{where}.base_T_tcp")
             if p["cam_T_g"] is not None:
-                m = np.asarray(p["cam_T_g"], dtype=np.float64)
-                if not T.is_rigid(m, atol=1e-4):
-                    raise ConfigError(f"{where}.cam_T_g: not a rigid transform (rotation must be orthonormal, last row 0 0 0 1)")
-                poses.append(InspectionPose(p["name"], m))
+                poses.append(InspectionPose(p["name"], _rigid(p["cam_T_g"], f"{where}.cam_T_g"), base_T_tcp))
             else:
                 v = p["view"]
-                poses.append(InspectionPose(p["name"], view_pose(v["azimuth_deg"], v["elevation_deg"], v["distance_mm"])))
-    return Cell(camera, gripper, lighting, in_hand, tuple(poses), source=source, raw=d)
+                poses.append(InspectionPose(p["name"], view_pose(v["azimuth_deg"], v["elevation_deg"], v["distance_mm"]), base_T_tcp))
+    robot = d["robot"]
+    return Cell(
+        camera, gripper, lighting, in_hand, tuple(poses), source=source, raw=d,
+        tcp_T_g=_rigid(robot["tcp_T_g"], f"{source}: robot.tcp_T_g"),
+        base_T_cam=_rigid(robot["base_T_cam"], f"{source}: robot.base_T_cam"),
+    )
+
+
+def _rigid(m, where: str) -> np.ndarray | None:
+    """A validated 4x4 list (or None) as float64, refused unless it is a rigid transform."""
+    if m is None:
+        return None
+    m = np.asarray(m, dtype=np.float64)
+    if not T.is_rigid(m, atol=1e-4):
+        raise ConfigError(f"{where}: not a rigid transform (rotation must be orthonormal, last row 0 0 0 1)")
+    return m

@@ -1,4 +1,4 @@
-"""``pinspect-setup``: the workstation command line (sample parts, simulated sets)."""
+"""``pinspect-setup``: the workstation command line (sample parts, simulated sets, pin segmentation)."""
 
 from __future__ import annotations
 
@@ -105,6 +105,176 @@ def _simulate(args) -> Report:
     return Report(summary, text)
 
 
+def _calibrate_intrinsics(args) -> Report:
+    import cv2
+
+    from setup_tools.calibration.board import detect_images, parse_board_spec
+    from setup_tools.calibration.cell_file import merge_camera, write_camera_file
+    from setup_tools.calibration.intrinsics import calibrate_intrinsics, coverage, coverage_image
+
+    board = parse_board_spec(args.board)
+    detections, size = detect_images(args.images, board, show_progress=not args.json)
+    result = calibrate_intrinsics(
+        detections, list(args.images), board, size, dist_coeffs=args.dist_coeffs, drop_outliers=args.drop_outliers
+    )
+    out = write_camera_file(args.output, result.camera, rms_px=result.rms_px)
+    picture = Path(args.coverage) if args.coverage else out.with_suffix(".coverage.png")
+    if not cv2.imwrite(str(picture), coverage_image(result.camera, detections)):
+        raise UserError(f"{picture}: cannot write the coverage picture (use a .png path in a writable folder)")
+    share = coverage(result.camera, detections)
+    notes = []
+    if args.cell:
+        merge_camera(args.cell, result.camera, rms_px=result.rms_px)
+        notes.append(f"camera section of {args.cell} replaced (YAML comments in that file are not kept)")
+    if share < 0.5:
+        notes.append(f"corners cover only {share:.0%} of the image: distortion is extrapolated outside; add views near the image edges")
+    cam = result.camera.to_dict()
+    data = {
+        "board": board.describe(), "camera": cam, "rms_px": result.rms_px, "std_px": result.std_px, "coverage": share,
+        "views": [vars(v) for v in result.views], "outliers": result.outliers, "board_not_found": result.missing,
+        "output": str(out), "coverage_picture": str(picture), "cell": args.cell, "notes": notes,
+    }
+    used = sum(v.used for v in result.views)
+    lines = [
+        f"{used} of {len(result.views)} views used, RMS {result.rms_px:.3f} px, corners cover {share:.0%} of the image",
+        f"fx {cam['fx']:.2f} +- {result.std_px['fx']:.2f}  fy {cam['fy']:.2f} +- {result.std_px['fy']:.2f}  "
+        f"cx {cam['cx']:.2f} +- {result.std_px['cx']:.2f}  cy {cam['cy']:.2f} +- {result.std_px['cy']:.2f} px",
+        "dist " + " ".join(f"{d:.5f}" for d in cam["dist"]),
+    ]
+    lines += [f"outlier view kept (--drop-outliers solves without it): {v.name} RMS {v.rms_px:.3f} px" if v.used
+              else f"outlier view dropped: {v.name} RMS {v.rms_px:.3f} px" for v in result.views if v.outlier]
+    if result.missing:
+        lines.append(f"board not found in: {', '.join(result.missing)}")
+    lines += [f"wrote {out}", f"coverage picture: {picture}"] + notes
+    return Report(data, "\n".join(lines))
+
+
+def _calibrate_hand_eye(args) -> Report:
+    from service import transforms as T
+    from setup_tools.calibration.board import detect_images, parse_board_spec
+    from setup_tools.calibration.cell_file import write_hand_eye
+    from setup_tools.calibration.hand_eye import calibrate_hand_eye, match_poses, read_robot_poses
+    from setup_tools.cell import load_cell
+
+    cell = load_cell(args.cell)
+    board = parse_board_spec(args.board)
+    base_T_tcp = match_poses(read_robot_poses(args.poses), list(args.images), source=args.poses)
+    detections, size = detect_images(args.images, board, show_progress=not args.json)
+    if size != cell.camera.size:
+        raise UserError(
+            f"{args.cell}: the images are {size[0]}x{size[1]} but the cell's camera is {cell.camera.width}x{cell.camera.height}: "
+            "run 'calibrate intrinsics' on images of this camera first (with --cell)"
+        )
+    notes = []
+    if cell.raw["camera"]["rms_px"] is None:
+        notes.append(f"{args.cell}: the camera section carries no rms_px, i.e. it is not from 'calibrate intrinsics': the result is only as good as those intrinsics")
+    result = calibrate_hand_eye(cell.camera, board, detections, base_T_tcp, list(args.images))
+    written = write_hand_eye(args.cell, result.base_T_cam)
+    notes.append(f"{args.cell} rewritten: robot.base_T_cam" + (f" and cam_T_g of {', '.join(written)}" if written else "")
+                 + " (YAML comments in that file are not kept)")
+    if result.rms_px > 0.5:
+        notes.append(f"RMS {result.rms_px:.2f} px is high: check the intrinsics, the board spec and that each robot pose belongs to its image")
+    if not written:
+        notes.append("no inspection pose has base_T_tcp: add the robot's tool pose per inspection pose and robot.tcp_T_g, then run again to get cam_T_g")
+    cam_centre = result.base_T_cam[:3, 3]
+    data = {
+        "board": board.describe(), "base_T_cam": result.base_T_cam.tolist(), "tcp_T_board": result.tcp_T_board.tolist(),
+        "rms_px": result.rms_px, "start_method": result.start, "methods_rms_px": result.methods,
+        "residuals": [vars(r) for r in result.residuals], "cam_T_g": {k: v.tolist() for k, v in written.items()},
+        "cell": args.cell, "notes": notes,
+    }
+    lines = [
+        f"camera in the robot base at ({cam_centre[0]:.2f}, {cam_centre[1]:.2f}, {cam_centre[2]:.2f}) mm, "
+        f"RMS {result.rms_px:.3f} px (refined from {result.start}; "
+        + ", ".join(f"{k} {v:.3f}" for k, v in result.methods.items() if k != "refined") + " px)",
+    ]
+    for r in result.residuals:
+        lines.append(f"  {r.name}: board not found" if r.rms_px is None else
+                     f"  {r.name}: {r.rms_px:.3f} px, PnP off by {r.translation_mm:.3f} mm / {r.rotation_deg:.3f} deg")
+    for name, m in written.items():
+        t = T.apply(m, [[0.0, 0.0, 0.0]])[0]
+        lines.append(f"cam_T_g of {name}: grasp origin at ({t[0]:.2f}, {t[1]:.2f}, {t[2]:.2f}) mm in the camera")
+    return Report(data, "\n".join(lines + notes))
+
+
+def _dataset(args) -> Report:
+    import json
+
+    from setup_tools.segmentation.dataset import build_dataset, load_split, make_split
+
+    if args.new_split:
+        split = make_split(per_library=args.per_library, test_fraction=args.test_fraction, seed=args.seed)
+        try:
+            Path(args.split).write_text(json.dumps(split, indent=1) + "\n")
+        except OSError as exc:
+            raise UserError(f"{args.split}: cannot write the split ({exc.strerror or exc})") from None
+    summary = build_dataset(load_split(args.split), cache_dir=Path(args.cache_dir), workers=args.workers,
+                            show_progress=not args.json)
+    text = (f"{summary['train_models']} train and {summary['test_models']} test KiCad models, "
+            f"{summary['procedural_test_parts']} procedural test parts in {summary['cache_dir']} "
+            f"({summary['wall_seconds']:.0f} s)")
+    return Report(summary, text)
+
+
+def _train(args) -> Report:
+    try:
+        from setup_tools.segmentation import train as training
+    except ImportError as exc:
+        raise UserError(f"training needs the 'train' extra (torch): {exc}") from None
+    argv = ["--steps", str(args.steps), "--split", args.split, "--cache-dir", args.cache_dir, "--out", args.out]
+    if training.main(argv) != 0:
+        raise UserError("training failed")
+    return Report({"onnx": args.out}, f"wrote {args.out}")
+
+
+def _segment(args) -> Report:
+    from setup_tools.cell import load_cell
+    from setup_tools.grasp import load_grasp
+    from setup_tools.segmentation.instances import grasp_insertion_direction, segment_part
+    from setup_tools.segmentation.views import write_ply, write_png
+
+    part = load_part(args.cad, units=args.units)
+    direction = None
+    if args.grasp:
+        grasp = load_grasp(args.grasp, part, load_cell(args.cell).gripper)
+        direction = grasp_insertion_direction(grasp.g_T_obj)
+    seg = segment_part(part, model=args.model, insertion_direction=direction, runs=args.runs)
+    out = Path(args.out) if args.out else Path(".cache/segment") / part.name
+    data = seg.to_dict()
+    data["ply"] = str(write_ply(seg.part, out / f"{part.name}_pins.ply"))
+    data["png"] = str(write_png(seg.part, out / f"{part.name}_pins.png"))
+    lines = [f"{part.name}: {len(seg.pins)} pins ({seg.seconds:.2f} s)"]
+    lines += [f"  pin {p['id']:>3}: base {p['base_mm']}  length {p['length_mm']:.2f} mm  "
+              f"diameter {p['diameter_mm']:.2f} mm" for p in data["pins"]]
+    if seg.dropped_pins:
+        lines.append(f"  {len(seg.dropped_pins)} more not along the grasp's insertion direction")
+    lines += [f"warning: {w}" for w in seg.warnings]
+    lines.append(f"views: {data['ply']}  {data['png']}")
+    return Report(data, "\n".join(lines))
+
+
+def _evaluate_segmentation(args) -> Report:
+    import json
+
+    from setup_tools.segmentation.dataset import load_split
+    from setup_tools.segmentation.evaluate import evaluate_split
+
+    result = evaluate_split(load_split(args.split), cache_dir=Path(args.cache_dir), show_progress=not args.json,
+                            model=args.model, runs=args.runs)
+    if args.output:
+        try:
+            Path(args.output).write_text(json.dumps(result, indent=1) + "\n")
+        except OSError as exc:
+            raise UserError(f"{args.output}: cannot write ({exc.strerror or exc})") from None
+    rows = []
+    for name in ("kicad_test", "procedural", "procedural_led_header_dsub"):
+        m = result[name]
+        rows.append(f"{name:<28} models {m['models']:>3}  accuracy {m['point_accuracy']:.4f}  "
+                    f"precision {m['pin_precision']:.4f}  recall {m['pin_recall']:.4f}  IoU {m['pin_iou']:.4f}  "
+                    f"exact count {m['exact_count_rate']:.3f}  median {m['seconds_median']:.2f} s")
+    return Report(result, "\n".join(rows))
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="pinspect-setup", description="pinspect workstation tools")
     sub = parser.add_subparsers(metavar="COMMAND")
@@ -148,7 +318,181 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--overwrite", action="store_true", help="replace an existing output folder")
     add_json_flag(p)
     p.set_defaults(func=_simulate)
+    cal = sub.add_parser("calibrate", help="cell calibration: camera intrinsics, camera-to-robot (hand-eye)")
+    csub = cal.add_subparsers(metavar="ACTION")
+    board_help = ("board: charuco:squares=11x8,square_mm=8,marker_mm=6,dict=DICT_5X5_100 | "
+                  "chessboard:inner=9x6,square_mm=20 | a board YAML file")
+    p = csub.add_parser("intrinsics", help="camera matrix and distortion from board images")
+    p.add_argument("images", nargs="+", help="board images (15 or more recommended)")
+    p.add_argument("--board", required=True, help=board_help)
+    p.add_argument("-o", "--output", required=True, help="camera YAML to write (a cell file holding the camera section)")
+    p.add_argument("--cell", help="also replace the camera section of this cell file (created when missing)")
+    p.add_argument("--coverage", help="coverage picture PNG (default: OUTPUT with .coverage.png)")
+    p.add_argument("--dist-coeffs", type=int, choices=[4, 5, 8], default=5, help="distortion model: k1 k2 p1 p2 [k3] or rational (default 5)")
+    p.add_argument("--drop-outliers", action="store_true", help="solve again without views whose error exceeds 3x the median")
+    add_json_flag(p)
+    p.set_defaults(func=_calibrate_intrinsics)
+    p = csub.add_parser("hand-eye", help="camera pose in the robot base (fixed camera, board on the tool); writes cam_T_g into the cell")
+    p.add_argument("images", nargs="+", help="board images, one per robot pose")
+    p.add_argument("--cell", required=True, help="cell file: its camera is used; robot.base_T_cam and cam_T_g are written into it")
+    p.add_argument("--poses", required=True, help="robot poses base_T_tcp per image (.csv: x,y,z mm + rx,ry,rz deg, or m00..m33; .yaml)")
+    p.add_argument("--board", required=True, help=board_help)
+    add_json_flag(p)
+    p.set_defaults(func=_calibrate_hand_eye)
+    _add_segmentation_commands(sub)
+    _add_bundle_commands(sub)
     return parser
+
+
+def _labelled_part(spec: str, *, units: str | None, grasp_file: str | None, cell):
+    """The part with pin labels: procedural parts carry them; CAD goes through the pin network."""
+    part = load_part(spec, units=units)
+    if part.pins:
+        return part
+    from setup_tools.grasp import load_grasp
+    from setup_tools.segmentation.instances import grasp_insertion_direction, segment_part
+
+    direction = None
+    if grasp_file:
+        direction = grasp_insertion_direction(load_grasp(grasp_file, part, cell.gripper).g_T_obj)
+    return segment_part(part, insertion_direction=direction).part
+
+
+def _build(args) -> Report:
+    from setup_tools.build import build_bundle
+    from setup_tools.cell import load_cell
+    from setup_tools.grasp import default_grasp, load_grasp
+
+    cell = load_cell(args.cell)
+    part = _labelled_part(args.cad, units=args.units, grasp_file=args.grasp, cell=cell)
+    grasp = load_grasp(args.grasp, part, cell.gripper) if args.grasp else default_grasp(part, cell.gripper)
+    cad = Path(args.cad) if Path(args.cad).exists() else None
+    report = build_bundle(part, cell, grasp, args.output, pose_name=args.pose, part_id=args.part_id,
+                          version=args.version, cad_file=cad, hole_diameter_mm=args.hole_diameter)
+    d = report.to_dict()
+    stages = "  ".join(f"{k} {v:.2f} s" for k, v in report.stages_s.items())
+    return Report(d, f"wrote {report.bundle} ({report.part_id} v{report.version}, pose {report.pose}, "
+                     f"{report.templates} templates, {report.model_points} model points)\n{stages}")
+
+
+def _inspect_bundle(args) -> Report:
+    from service.bundle import read_bundle
+
+    b = read_bundle(args.bundle)
+    m = b.manifest
+    data = {
+        "part": m["part"],
+        "created": m.get("created"),
+        "tool_version": m.get("tool_version"),
+        "cad": m.get("cad"),
+        "inspection_pose": m["inspection_pose"]["name"],
+        "search": m["search"],
+        "pins": [{k: p[k] for k in ("index", "diameter_mm", "hole_diameter_mm", "allowed_deviation_mm")} for p in m["pins"]],
+        "arrays": {k: list(v.shape) for k, v in sorted(b.arrays.items())},
+        "bytes_in_memory": b.nbytes(),
+        "signed": b.signed_by is not None,
+    }
+    s = m["search"]
+    text = "\n".join([
+        f"{b.path}: {m['part']['id']} version {m['part']['version']} (created {m.get('created')}, tool {m.get('tool_version')})",
+        f"  inspection pose {data['inspection_pose']}; search +-{s['dx_mm']} mm, +-{s['dy_mm']} mm, "
+        f"+-{s['dtheta_deg']} deg; {len(b.array('tmpl_angles_deg'))} templates",
+        *(f"  pin {p['index']}: diameter {p['diameter_mm']:.2f} mm, hole {p['hole_diameter_mm']:.2f} mm, "
+          f"allowed tip deviation {p['allowed_deviation_mm']:.3f} mm" for p in data["pins"]),
+        f"  {b.nbytes() / 1e6:.1f} MB of arrays",
+    ])
+    return Report(data, text)
+
+
+def _evaluate(args) -> Report:
+    from service.bundle import read_bundle
+    from setup_tools.evaluate import evaluate_set
+
+    result = evaluate_set(read_bundle(args.bundle), args.set, show_progress=not args.json)
+    s = result["summary"]
+    if not args.frames:
+        result.pop("frames_detail")
+    text = (
+        f"{result['frames']} frames: found {100 * s['found_rate']:.1f} %, within 0.2 mm {100 * s['found_within_0.2mm_rate']:.1f} %\n"
+        f"  position error mean {s['pos_err_mean_mm']:.4f} mm, max {s['pos_err_max_mm']:.4f} mm; "
+        f"angle max {s['angle_err_max_deg']:.4f} deg; pin tip max {s['tip_err_max_mm']:.4f} mm\n"
+        f"  decisions correct {s['decisions_correct']}/{result['frames']} "
+        f"(false accepts {s['false_accepts']}, false rejects {s['false_rejects']})\n"
+        f"  matching p50 {s['match_ms_p50']:.1f} ms, p99 {s['match_ms_p99']:.1f} ms"
+    )
+    return Report(result, text)
+
+
+def _add_bundle_commands(sub) -> None:
+    """``build``, ``inspect-bundle``, ``evaluate``: the part bundle and its accuracy."""
+    p = sub.add_parser("build", help="CAD (or a procedural part) + grasp + cell -> part bundle")
+    p.add_argument("cad", help="CAD file or procedural part name")
+    p.add_argument("-o", "--output", required=True, help="bundle file to write (.pinb)")
+    p.add_argument("--cell", help="cell description YAML (default: the paper-like cell)")
+    p.add_argument("--grasp", help="grasp YAML with g_T_obj (default: automatic grasp on the body)")
+    p.add_argument("--pose", help="inspection pose name (default: the cell's first)")
+    p.add_argument("--hole-diameter", type=float, help="hole diameter for every pin, mm (default pin + 0.4 mm)")
+    p.add_argument("--units", choices=["m", "mm", "in"], help="units of a CAD file that does not state them")
+    p.add_argument("--part-id", help="part id (default: the part name)")
+    p.add_argument("--version", type=int, default=1, help="part version (default 1)")
+    add_json_flag(p)
+    p.set_defaults(func=_build)
+
+    p = sub.add_parser("inspect-bundle", help="summarise a bundle (verifies it first)")
+    p.add_argument("bundle")
+    add_json_flag(p)
+    p.set_defaults(func=_inspect_bundle)
+
+    p = sub.add_parser("evaluate", help="run the device pipeline on a simulated set and score it against the truth")
+    p.add_argument("bundle")
+    p.add_argument("set", help="simulated set folder")
+    p.add_argument("--frames", action="store_true", help="include per-frame results in the JSON")
+    add_json_flag(p)
+    p.set_defaults(func=_evaluate)
+
+
+def _add_segmentation_commands(sub) -> None:
+    """``dataset``, ``train``, ``segment``, ``evaluate-segmentation``: the pin network."""
+    from setup_tools.segmentation import CACHE_DIR, DEFAULT_MODEL, SPLIT_FILE
+
+    p = sub.add_parser("dataset", help="labelled pin clouds from the KiCad models of the split (+ procedural)")
+    p.add_argument("--split", default=str(SPLIT_FILE), help="split file (default: the committed one)")
+    p.add_argument("--new-split", action="store_true", help="draw a new split into --split first")
+    p.add_argument("--per-library", type=int, default=28, help="models drawn per library for a new split")
+    p.add_argument("--test-fraction", type=float, default=0.2, help="share held out for test in a new split")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--cache-dir", default=str(CACHE_DIR), help=f"output folder (default {CACHE_DIR})")
+    p.add_argument("--workers", type=int, default=2, help="processes loading STEP files (default 2)")
+    add_json_flag(p)
+    p.set_defaults(func=_dataset)
+
+    p = sub.add_parser("train", help="train the pin network and export it to ONNX (needs the train extra)")
+    p.add_argument("--steps", type=int, default=4000)
+    p.add_argument("--split", default=str(SPLIT_FILE))
+    p.add_argument("--cache-dir", default=str(CACHE_DIR))
+    p.add_argument("--out", default=str(DEFAULT_MODEL), help="ONNX file to write")
+    add_json_flag(p)
+    p.set_defaults(func=_train)
+
+    p = sub.add_parser("segment", help="find the pins of a CAD model (ONNX network, vertex vote, instances)")
+    p.add_argument("cad", help="CAD file (STEP, STL, PLY, OBJ, GLB) or a procedural part name")
+    p.add_argument("--grasp", help="grasp YAML: keep only pins along its insertion direction (g's -y)")
+    p.add_argument("--cell", help="cell description YAML, for the gripper of --grasp (default: the paper-like cell)")
+    p.add_argument("--units", choices=["m", "mm", "in"], help="units of a mesh file that does not state them")
+    p.add_argument("--model", default=str(DEFAULT_MODEL), help="ONNX pin network (default: the shipped one)")
+    p.add_argument("--runs", type=int, default=4, help="point clouds (turned about z) averaged (default 4)")
+    p.add_argument("--out", help="folder for the coloured PLY and the PNG (default .cache/segment/NAME)")
+    add_json_flag(p)
+    p.set_defaults(func=_segment)
+
+    p = sub.add_parser("evaluate-segmentation", help="score the pin network on the test split and procedural parts")
+    p.add_argument("--model", default=str(DEFAULT_MODEL))
+    p.add_argument("--split", default=str(SPLIT_FILE))
+    p.add_argument("--cache-dir", default=str(CACHE_DIR))
+    p.add_argument("--runs", type=int, default=4)
+    p.add_argument("--output", help="also write the full result (per model) as JSON here")
+    add_json_flag(p)
+    p.set_defaults(func=_evaluate_segmentation)
 
 
 def main(argv: list[str] | None = None) -> int:

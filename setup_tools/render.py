@@ -152,9 +152,17 @@ class RenderResult:
 class Renderer:
     """Renders PartMesh items for one camera model; reuse it across frames (context set-up ~0.3 s)."""
 
-    def __init__(self, camera: CameraModel, *, samples: int = 4, near_mm: float = 10.0, far_mm: float = 2000.0):
+    def __init__(self, camera: CameraModel, *, samples: int = 4, jitter: int = 4, near_mm: float = 10.0,
+                 far_mm: float = 2000.0):
+        """``samples``: MSAA samples per pass; ``jitter``: sub-pixel shifted passes averaged for the grey
+        image.  The 4x MSAA pattern already sits on quarter pixels, so the jitters step by
+        1/(4 * jitter) px on a rotated grid: 4 passes place samples on 16 distinct columns and rows,
+        and an edge is rendered to ~1/16 px, as a real sensor integrates it."""
         import moderngl
 
+        k = np.arange(jitter)
+        step = 1.0 / (4 * jitter)
+        self._jitter = [(float((i - (jitter - 1) / 2) * step), float((((i * 3) % jitter) - (jitter - 1) / 2) * step)) for i in k]
         self.camera = camera
         self._near_far = (near_mm, far_mm)
         self._canvas_origin, canvas = _pinhole_canvas(camera)
@@ -222,9 +230,9 @@ class Renderer:
 
         roi = self._roi(items)
         targets = self._targets_for(roi[2], roi[3])
-        prog["origin"].value = (self._canvas_origin[0] + roi[0], self._canvas_origin[1] + roi[1])
+        origin = (self._canvas_origin[0] + roi[0], self._canvas_origin[1] + roi[1])
         prog["canvas"].value = (targets.size[0], targets.size[1])
-        targets.clear(lighting.background_radiance)
+        targets.clear_ids()
         ctx.enable(ctx.DEPTH_TEST)
         ctx.disable(ctx.CULL_FACE)
 
@@ -233,7 +241,8 @@ class Renderer:
         for item in items:
             permutations.append(self._vao(item.mesh)[4][0])
             offsets.append(offsets[-1] + len(item.mesh.faces))
-        for fbo in targets.passes:
+
+        def draw(fbo):
             fbo.use()
             for item, offset in zip(items, offsets):
                 _, _, _, vao, (_, runs) = self._vao(item.mesh)
@@ -242,7 +251,20 @@ class Renderer:
                     prog["material"].value = _MATERIALS.get(material, _MATERIALS[PLASTIC])
                     prog["id_offset"].value = offset + start
                     vao.render(vertices=3 * (stop - start), first=3 * start)
-        gray_roi, ids_roi, depth_roi = targets.resolve(ctx)
+
+        # grey: multisampled passes at sub-pixel jitters, averaged (a finer edge than 4 samples give)
+        gray_roi = None
+        for ju, jv in self._jitter:
+            prog["origin"].value = (origin[0] + ju, origin[1] + jv)
+            targets.clear_gray(lighting.background_radiance)
+            draw(targets.passes[0])
+            g = targets.read_gray(ctx)
+            gray_roi = g.copy() if gray_roi is None else gray_roi + g
+        gray_roi *= np.float32(1.0 / len(self._jitter))
+        # ids and depth: one pass, the face under each pixel centre
+        prog["origin"].value = origin
+        draw(targets.passes[1])
+        ids_roi, depth_roi = targets.read_ids_depth()
         gray, ids, depth, content = self._compose(roi, gray_roi, ids_roi, depth_roi, lighting.background_radiance)
 
         # GL drew faces sorted by material; map the drawn index back to the mesh's own face index.
@@ -348,18 +370,23 @@ class _Targets:
         self._depth = ctx.framebuffer(color_attachments=[depth])
         self._resources = [ms_gray, ms_depth, gray, ids, depth, ss_gray, ss_depth]
 
-    def clear(self, background: float) -> None:
+    def clear_gray(self, background: float) -> None:
         self.passes[0].clear(background, 0.0, 0.0, 0.0, depth=1.0)
+
+    def clear_ids(self) -> None:
         self.passes[1].clear(0.0, 0.0, 0.0, 0.0, depth=1.0)
 
-    def resolve(self, ctx) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Average the grey samples and read the three images."""
+    def read_gray(self, ctx) -> np.ndarray:
+        """Average the grey samples (resolve) and read them."""
         w, h = self.size
         ctx.copy_framebuffer(self._gray, self.passes[0])
-        gray = np.frombuffer(self._gray.read(components=1, dtype="f4"), dtype=np.float32).reshape(h, w)
+        return np.frombuffer(self._gray.read(components=1, dtype="f4"), dtype=np.float32).reshape(h, w)
+
+    def read_ids_depth(self) -> tuple[np.ndarray, np.ndarray]:
+        w, h = self.size
         ids = np.frombuffer(self._ids.read(components=1, dtype="i4"), dtype=np.int32).reshape(h, w)
         depth = np.frombuffer(self._depth.read(components=1, dtype="f4"), dtype=np.float32).reshape(h, w)
-        return gray, ids, depth
+        return ids, depth
 
     def release(self) -> None:
         for fb in self.passes + (self._gray, self._ids, self._depth):

@@ -1,0 +1,152 @@
+"""Daemon handshake speed and soak: N trigger cycles over Modbus TCP on loopback, memory watched.
+
+Goals (issue 7): handshake overhead (trigger -> RESULT_VALID minus the device's
+own cycle time) <= 5 ms p99 on loopback; >= 10 cycles/s sustained with the
+replay camera and the LED bundle; memory flat over >= 2,000 cycles.
+
+The daemon runs in a child process (fork) with a replay camera; the PLC side
+is ``service.plc_sim`` in this process.  Without ``--bundle`` the inspection
+is a constant-time stand-in (measures the daemon, not the matcher); with
+``--bundle B --set DIR`` it is the real ``service.pipeline.Inspector``.
+
+Usage: python benchmarks/bench_daemon.py [--cycles 2000] [--bundle led5mm.pinb --set sets/led]
+Prints one JSON object.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import multiprocessing
+import statistics
+import tempfile
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+import yaml
+
+from service.app import Daemon, default_inspector_factory
+from service.bundle import write_bundle
+from service.daemon_config import load_config
+from service.plc_sim import run_plc_sim
+from service.result import InspectionResult, PinVerdict, ResultCode
+
+
+class _ConstantInspector:
+    """Accepts every frame after touching its pixels once (mean), like a real first stage would."""
+
+    def __init__(self, bundle):
+        self.bundle = bundle
+
+    def inspect(self, image, *, reference_g_T_obj=None):
+        v = float(image.mean())
+        return InspectionResult(ResultCode.ACCEPT, dx_mm=v / 1000, match_score=0.9, pins=(PinVerdict(0, True),))
+
+
+def _child(config_path: str, real: bool, port_queue) -> None:
+    cfg = load_config(config_path)
+    factory = default_inspector_factory if real else _ConstantInspector
+
+    async def main():
+        stop = asyncio.Event()
+        d = Daemon(cfg, inspector_factory=factory)
+        task = asyncio.create_task(d.run(stop))
+        await d.started.wait()
+        port_queue.put(d.endpoint.tcp_address[1])
+        await task
+
+    asyncio.run(main())
+
+
+_CHUNK = 500
+
+
+def _rss_kib(pid: int) -> int:
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1])
+    return -1
+
+
+def _percentile(values, q):
+    s = sorted(values)
+    return s[min(len(s) - 1, round(q * (len(s) - 1)))]
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--cycles", type=int, default=2000)
+    ap.add_argument("--bundle", help="a real part bundle (uses service.pipeline.Inspector)")
+    ap.add_argument("--set", help="replay folder (a simulated set); default: generated frames")
+    ap.add_argument("--frame-size", default="1920x1080", help="generated frames WxH (default 1920x1080)")
+    args = ap.parse_args()
+
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        bundle = args.bundle
+        if bundle is None:
+            bundle = str(write_bundle(tmp / "bench.pinb", {"schema_version": 1, "part": {"id": "bench", "version": 1}}, {}))
+        frames = args.set
+        if frames is None:
+            w, h = (int(x) for x in args.frame_size.split("x"))
+            (tmp / "frames").mkdir()
+            rng = np.random.default_rng(0)
+            for i in range(8):
+                cv2.imwrite(str(tmp / "frames" / f"frame_{i:04d}.png"), rng.integers(0, 255, (h, w), dtype=np.uint8))
+            frames = str(tmp / "frames")
+        config = {
+            "modbus": {"host": "127.0.0.1", "port": 0},
+            "camera": {"source": "replay", "path": frames},
+            "recipes": [{"number": 1, "bundle": bundle}],
+            "startup_recipe": 1,
+            "state": {"dir": str(tmp / "state")},
+        }
+        (tmp / "pinspect.yaml").write_text(yaml.safe_dump(config))
+        ctx = multiprocessing.get_context("fork")
+        ports = ctx.Queue()
+        child = ctx.Process(target=_child, args=(str(tmp / "pinspect.yaml"), args.bundle is not None, ports), daemon=True)
+        child.start()
+        port = ports.get(timeout=120)
+        try:
+            warm = asyncio.run(run_plc_sim("127.0.0.1", port, cycles=50, timeout_s=10))
+            rss = [_rss_kib(child.pid)]
+            cyc, wall = [], 0.0
+            for start in range(0, args.cycles, _CHUNK):  # RSS sampled every _CHUNK cycles
+                t0 = time.perf_counter()
+                out = asyncio.run(run_plc_sim("127.0.0.1", port, cycles=min(_CHUNK, args.cycles - start), timeout_s=10))
+                wall += time.perf_counter() - t0
+                assert out["ok"], out.get("error")
+                cyc += out["cycles"]
+                rss.append(_rss_kib(child.pid))
+        finally:
+            child.terminate()
+            child.join(5)
+    assert warm["ok"], warm.get("error")
+    codes: dict = {}
+    for c in cyc:
+        codes[c["code_name"]] = codes.get(c["code_name"], 0) + 1
+    t = [c["trigger_to_valid_ms"] for c in cyc]
+    overhead = [c["trigger_to_valid_ms"] - c["device_cycle_ms"] for c in cyc]
+    print(
+        json.dumps(
+            {
+                "cycles": len(cyc),
+                "inspector": "service.pipeline.Inspector" if args.bundle else "constant stand-in",
+                "frames": args.set or f"generated {args.frame_size}",
+                "cycles_per_s": len(cyc) / wall,
+                "trigger_to_valid_ms": {"median": statistics.median(t), "p99": _percentile(t, 0.99), "max": max(t)},
+                "device_cycle_ms_median": statistics.median(c["device_cycle_ms"] for c in cyc),
+                "overhead_ms": {"median": statistics.median(overhead), "p99": _percentile(overhead, 0.99)},
+                "codes": codes,
+                "rss_kib_every_500_cycles": rss,
+                "rss_growth_kib": rss[-1] - rss[0],
+            }
+        )
+    )
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,50 @@
+# pinspect device config (/etc/pinspect/pinspect.yaml). Every key but camera.source is optional;
+# unknown keys are refused; errors name file:line: key. Check with: pinspect run --config FILE --validate-config
+# Lengths in mm, angles in degrees, times in seconds unless the key says otherwise.
+
+modbus:
+  host: 0.0.0.0          # bind address (127.0.0.1: local only)
+  port: 502              # 502 needs CAP_NET_BIND_SERVICE for a non-root service
+  unit_id: 0             # TCP unit id answered; 0 = any
+  word_order: big        # 32-bit values: big = high word first (TEST_F32 = 1.0 at 132 reads 0x3F80 0x0000)
+  # rtu:                 # optional: the same registers on a serial line
+  #   port: /dev/ttyUSB0
+  #   baudrate: 19200
+  #   parity: N          # N | E | O
+  #   stopbits: 1
+  #   unit_id: 1         # RTU address 1..247
+
+camera:
+  source: depthai        # depthai | replay (a simulated set's frame_NNNN.png) | folder (an image file or folder)
+  path: ""               # replay / folder: where the images are (relative to this file's folder)
+  loop: true             # replay / folder: start again after the last frame
+  reconnect_initial_s: 1 # retry a missing camera after 1 s, doubling ...
+  reconnect_max_s: 30    # ... up to 30 s
+  depthai:
+    device: ""           # device id or IP; empty = first found
+    socket: CAM_A
+    width: 1920          # px
+    height: 1080         # px
+    fps: 10
+    focus: 130           # manual lens position 0..255 (leave out for continuous auto focus)
+    exposure_us: 4000    # manual exposure (leave out for auto exposure)
+    iso: 400             # sensor gain with manual exposure, 100..1600
+    search_timeout_ms: 2000
+
+recipes:                 # the PLC's RECIPE number -> part bundle
+  - {number: 1, bundle: /var/lib/pinspect/bundles/led5mm-1.pinb}
+  - {number: 2, bundle: /var/lib/pinspect/bundles/header_1x4-1.pinb}
+startup_recipe: 1        # loaded at start; 0 = none (the PLC loads one with RECIPE_LOAD)
+
+timeouts:
+  grab_s: 2.0            # trigger -> a frame exposed after the trigger
+  inspect_s: 2.0         # frame -> result
+  recipe_load_s: 30.0    # bundle read + inspector set-up
+
+heartbeat_ms: 250        # HEARTBEAT (103) +1 period
+
+state:
+  dir: /var/lib/pinspect # teach references, status, last result, rejected frames
+  keep_rejected: true    # keep frames of rejected parts as PNG ...
+  rejected_max_files: 200  # ... the newest 200 ...
+  rejected_max_mb: 500     # ... and at most 500 MB

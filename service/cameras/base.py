@@ -1,0 +1,64 @@
+"""The camera interface every source implements (replay, folder, depthai).
+
+A camera is used from one worker thread only (``service.worker``); its calls may
+block.  Frames are grayscale numpy arrays (H, W), uint8 or uint16.
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+
+import numpy as np
+
+
+class CameraError(Exception):
+    """A grab that gave no usable frame; ``lost`` True: the camera is gone and must be reopened."""
+
+    def __init__(self, message: str, *, lost: bool = True):
+        super().__init__(message)
+        self.lost = lost
+
+
+class GrabTimeout(CameraError):
+    """No frame exposed after the trigger arrived in time; the camera itself may be fine."""
+
+    def __init__(self, message: str):
+        super().__init__(message, lost=False)
+
+
+class Camera(ABC):
+    """One image source; ``open`` may be called again after ``close`` (reconnection)."""
+
+    name: str = "camera"
+
+    @abstractmethod
+    def open(self) -> None:
+        """Connect and configure; raises ``CameraError`` when the source is not available."""
+
+    @abstractmethod
+    def grab(self, *, after_ns: int, timeout_s: float) -> np.ndarray:
+        """The next frame whose exposure started after ``after_ns`` (``time.monotonic_ns()`` clock).
+
+        Raises ``GrabTimeout`` when no such frame arrives within ``timeout_s``,
+        ``CameraError`` (``lost=False``) for one bad frame, (``lost=True``) when the
+        camera is gone.
+        """
+
+    @abstractmethod
+    def close(self) -> None:
+        """Release the device; safe to call when not open."""
+
+
+def as_gray(image: np.ndarray, source: str) -> np.ndarray:
+    """Check and convert a decoded frame to grayscale (H, W) uint8/uint16; raises ``CameraError(lost=False)``."""
+    import cv2
+
+    if image is None or not isinstance(image, np.ndarray) or image.size == 0:
+        raise CameraError(f"{source}: unreadable frame", lost=False)
+    if image.ndim == 3 and image.shape[2] in (3, 4):
+        image = cv2.cvtColor(image, cv2.COLOR_BGR2GRAY if image.shape[2] == 3 else cv2.COLOR_BGRA2GRAY)
+    elif image.ndim == 3 and image.shape[2] == 1:
+        image = image[:, :, 0]
+    if image.ndim != 2 or image.dtype not in (np.uint8, np.uint16):
+        raise CameraError(f"{source}: frame must be 8/16-bit grayscale, got {image.dtype} {image.shape}", lost=False)
+    return np.ascontiguousarray(image)

@@ -1,0 +1,81 @@
+"""Image-file cameras: a simulated set replayed in order, and any image file or folder.
+
+``ReplayCamera`` serves a ``pinspect-setup simulate`` set's ``frame_NNNN.png`` in
+frame-number order and ignores the ``.json`` truth files (the device never sees
+the truth).  ``FolderCamera`` serves one image file, or every image in a folder
+sorted by name.  Both loop when asked; past the end without looping a grab is a
+lost camera (CAMERA_FAULT), as a disconnected camera would be.  Frames are read
+at grab time, so their exposure is always "after the trigger".
+"""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from service.cameras.base import Camera, CameraError, as_gray
+
+_FRAME = re.compile(r"^frame_(\d+)\.png$")
+_IMAGE_SUFFIXES = (".png", ".tif", ".tiff", ".bmp", ".jpg", ".jpeg", ".pgm")
+
+
+class _FileListCamera(Camera):
+    def __init__(self, path: str | Path, *, loop: bool = True):
+        self.path = Path(path)
+        self.loop = loop
+        self._files: list[Path] = []
+        self._next = 0
+
+    def _list(self) -> list[Path]:
+        raise NotImplementedError
+
+    def open(self) -> None:
+        files = self._list()
+        if not files:
+            raise CameraError(f"{self.name}: no frames in {self.path}")
+        self._files, self._next = files, 0
+
+    def grab(self, *, after_ns: int, timeout_s: float) -> np.ndarray:
+        # read at grab time: the frame is "exposed" after the trigger by construction
+        if not self._files:
+            raise CameraError(f"{self.name}: not open")
+        if self._next >= len(self._files):
+            if not self.loop:
+                raise CameraError(f"{self.name}: all {len(self._files)} frames of {self.path} served (loop: false)")
+            self._next = 0
+        f = self._files[self._next]
+        self._next += 1
+        if not f.is_file():
+            raise CameraError(f"{self.name}: {f} has gone")
+        return as_gray(cv2.imread(str(f), cv2.IMREAD_UNCHANGED), str(f))
+
+    def close(self) -> None:
+        self._files = []
+
+
+class ReplayCamera(_FileListCamera):
+    """A simulated set's frames (``frame_NNNN.png``) in frame-number order."""
+
+    name = "replay"
+
+    def _list(self) -> list[Path]:
+        if not self.path.is_dir():
+            raise CameraError(f"replay: {self.path} is not a folder")
+        found = [(int(m.group(1)), p) for p in self.path.iterdir() if (m := _FRAME.match(p.name))]
+        return [p for _, p in sorted(found)]
+
+
+class FolderCamera(_FileListCamera):
+    """One image file, or every image file of a folder sorted by name."""
+
+    name = "folder"
+
+    def _list(self) -> list[Path]:
+        if self.path.is_file():
+            return [self.path]
+        if not self.path.is_dir():
+            raise CameraError(f"folder: {self.path} does not exist")
+        return sorted(p for p in self.path.iterdir() if p.suffix.lower() in _IMAGE_SUFFIXES and p.is_file())

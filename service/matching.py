@@ -1,0 +1,383 @@
+"""Constrained 3-DOF shape-based matching: where is the part in the fingers?
+
+The part can only slide in the grasp plane and turn about the closing axis, so
+the search runs over (dx, dy, dtheta) only:
+
+1. coarse: a pyramid level (1/4 resolution) of the search window; per template
+   angle, every image shift is scored with the polarity-invariant similarity of
+   Steger (mean |cos| between model and image gradient directions), using
+   orientation response maps; finger regions count as unseen;
+2. mid: the best candidates are re-scored at 1/2 resolution with the 3-D model
+   projected at half-step angles;
+3. fine: least-squares refinement of (dx, dy, dtheta) with the full camera model:
+   the 3-D model edge points are re-projected, their edges found to sub-pixel
+   precision along the projected normals (``service.edges``), and the
+   point-to-edge distances minimised with Tukey-weighted Gauss-Newton.
+
+"Not found" is a value (``found`` False with its score), never an exception.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+from service import transforms as T
+from service.camera import CameraModel
+from service.edges import edge_offsets, smoothed
+
+N_BINS = 8
+COARSE_LEVEL = 2
+MID_LEVEL = 1
+MAG_THRESHOLD = 10.0  # Sobel magnitude (8-bit grey scale) below which a pixel has no direction
+_TUKEY_MIN_PX = 0.5  # Tukey cut-off: 4.685 robust sigmas, never below this
+MIN_POINTS = 12  # fewer visible model points than this: no pose
+HIDDEN_TIEBREAK = 0.1
+
+
+@dataclass(frozen=True)
+class MatchResult:
+    """Pose of the part in the grasp frame, or not found.
+
+    dx_mm, dy_mm, dtheta_deg: the in-hand offset from the nominal grasp (grasp frame)
+    g_T_obj: (4, 4) the measured in-hand pose
+    score: Steger similarity at the final pose, 0..1 (polarity-invariant)
+    """
+
+    found: bool
+    score: float
+    dx_mm: float = 0.0
+    dy_mm: float = 0.0
+    dtheta_deg: float = 0.0
+    g_T_obj: np.ndarray | None = None
+    residual_px: float = float("nan")
+    points: int = 0
+    timings_ms: dict = field(default_factory=dict)
+    reason: str = ""
+
+
+class MatchModel:
+    """A bundle's matching data, prepared once per loaded bundle.
+
+    arrays: the bundle arrays (``tmpl_*``, ``finger_mask_bits``); manifest sections:
+    camera, inspection_pose.cam_T_g, grasp.g_T_obj, search {dx_mm, dy_mm, dtheta_deg, min_score, window}.
+    """
+
+    def __init__(self, manifest: dict, arrays: dict):
+        self.camera = CameraModel.from_dict(manifest["camera"])
+        self.cam_T_g = np.asarray(manifest["inspection_pose"]["cam_T_g"], dtype=np.float64)
+        self.g_T_nominal = np.asarray(manifest["grasp"]["g_T_obj"], dtype=np.float64)
+        s = manifest["search"]
+        self.range_mm = (float(s["dx_mm"]), float(s["dy_mm"]))
+        self.range_rad = float(np.radians(s["dtheta_deg"]))
+        self.min_score = float(s["min_score"])
+        self.angles = np.radians(np.asarray(arrays["tmpl_angles_deg"], dtype=np.float64))
+        self.points = np.asarray(arrays["tmpl_points_obj"], dtype=np.float64)
+        self.tangents = np.asarray(arrays["tmpl_tangents_obj"], dtype=np.float64)
+        self.far_points = np.asarray(arrays["tmpl_far_points_obj"], dtype=np.float64)
+        self.flip_normals = np.asarray(arrays["tmpl_flip_normals_obj"], dtype=np.float64)
+        self.flippable = np.isfinite(self.far_points[:, 0])
+        self.offsets = np.asarray(arrays["tmpl_offsets"])
+        self.refine_rows = [
+            np.flatnonzero(arrays["tmpl_refine"][self.offsets[k] : self.offsets[k + 1]]) + self.offsets[k]
+            for k in range(len(self.angles))
+        ]
+        self.level_index = {lv: np.asarray(arrays[f"tmpl_level{lv}_index"]) for lv in (COARSE_LEVEL, MID_LEVEL)}
+        self.level_offsets = {lv: np.asarray(arrays[f"tmpl_level{lv}_offsets"]) for lv in (COARSE_LEVEL, MID_LEVEL)}
+        w, h = self.camera.size
+        self.finger_mask = np.unpackbits(arrays["finger_mask_bits"], count=w * h).reshape(h, w).astype(bool)
+        # distance (px) of every pixel from the fingers: an edge search must not reach a finger's edge
+        self.finger_distance = cv2.distanceTransform((~self.finger_mask).astype(np.uint8), cv2.DIST_L2, 3)
+        u0, v0, u1, v1 = (int(x) for x in s["window"])
+        scale = 2**COARSE_LEVEL
+        # the window, cut to whole coarse pixels so that every level maps exactly onto level 0
+        u1 = u0 + (u1 - u0) // scale * scale
+        v1 = v0 + (v1 - v0) // scale * scale
+        self.window = (u0, v0, u1, v1)
+        self.angle_step = float(np.median(np.diff(self.angles))) if len(self.angles) > 1 else np.radians(1.0)
+        self._shift_jacobian = self._image_shift_per_mm()
+        self._coarse = self._coarse_templates()
+
+    # ---------------------------------------------------------------- geometry
+    def g_T_obj(self, dx_mm: float, dy_mm: float, dtheta_rad: float) -> np.ndarray:
+        return T.in_hand_offset(dx_mm, dy_mm, dtheta_rad) @ self.g_T_nominal
+
+    def project(self, pose, points_obj: np.ndarray) -> np.ndarray:
+        """(N, 3) object points -> (N, 2) pixels at in-hand pose (dx, dy, dtheta_rad)."""
+        cam = T.apply(self.cam_T_g @ self.g_T_obj(*pose), points_obj)
+        return self.camera.project(cam)
+
+    def model_points(self, rows: np.ndarray, pose) -> np.ndarray:
+        """Object-frame model points of ``rows`` as seen from ``pose``: an outline on a face seen
+        edge-on at the template pose lies on the face's far edge once the face turns to the camera."""
+        p = self.points[rows]
+        flip = self.flippable[rows]
+        if flip.any():
+            centre_obj = T.invert(self.cam_T_g @ self.g_T_obj(*pose))[:3, 3]
+            r = rows[flip]
+            facing = np.einsum("ij,ij->i", self.flip_normals[r], centre_obj - p[flip]) > 0
+            p = p.copy()
+            p[np.flatnonzero(flip)[facing]] = self.far_points[r[facing]]
+        return p
+
+    def template_of(self, dtheta_rad: float) -> int:
+        return int(np.argmin(np.abs(self.angles - dtheta_rad)))
+
+    def _image_shift_per_mm(self) -> np.ndarray:
+        """2x2: image shift (du, dv) in level-0 px per mm of (dx, dy), at the nominal pose."""
+        k = self.template_of(0.0)
+        pts = self.points[self.offsets[k] : self.offsets[k + 1]]
+        centre = pts.mean(axis=0, keepdims=True)
+        base = self.project((0.0, 0.0, 0.0), centre)[0]
+        jx = self.project((0.1, 0.0, 0.0), centre)[0] - base
+        jy = self.project((0.0, 0.1, 0.0), centre)[0] - base
+        return np.column_stack([jx, jy]) / 0.1
+
+    def _coarse_templates(self) -> list:
+        """Per template: level-2 pixel coords (window-relative, ints) and orientation bins at zero shift."""
+        out = []
+        scale = 2**COARSE_LEVEL
+        u0, v0 = self.window[:2]
+        for k, angle in enumerate(self.angles):
+            sel = self.level_index[COARSE_LEVEL][self.level_offsets[COARSE_LEVEL][k] : self.level_offsets[COARSE_LEVEL][k + 1]]
+            uv, grad = self._projected(sel, (0.0, 0.0, angle))
+            pix = np.round((uv - (u0, v0)) / scale).astype(np.int64)  # pyrDown: level-L pixel i sits at 2^L i
+            out.append((pix, _orientation_bin(grad)))
+        return out
+
+    def _projected(self, rows: np.ndarray, pose) -> tuple[np.ndarray, np.ndarray]:
+        """Pixels and unit image gradient directions (dark -> bright) of model rows at ``pose``."""
+        p = self.model_points(rows, pose)
+        uv = self.project(pose, p)
+        tip = self.project(pose, p + 0.05 * self.tangents[rows])
+        t = tip - uv
+        grad = np.stack([t[:, 1], -t[:, 0]], 1)
+        grad /= np.maximum(np.linalg.norm(grad, axis=1, keepdims=True), 1e-12)
+        return uv, grad
+
+    # ---------------------------------------------------------------- matching
+    def match(self, image: np.ndarray) -> MatchResult:
+        """Find the part in a (H, W) grey frame (uint8, or uint16 scaled to 8-bit levels)."""
+        t0 = time.perf_counter()
+        timings = {}
+        if image.ndim != 2 or image.shape != (self.camera.height, self.camera.width):
+            raise ValueError(f"image must be {self.camera.height}x{self.camera.width} grey, got shape {image.shape}")
+        u0, v0, u1, v1 = self.window
+        crop = image[v0:v1, u0:u1].astype(np.float32)
+        if image.dtype == np.uint16:
+            crop *= np.float32(1 / 257)
+        level0 = smoothed(crop)
+        level1 = cv2.pyrDown(level0)
+        level2 = cv2.pyrDown(level1)
+        timings["pyramid"] = _ms(t0)
+
+        t = time.perf_counter()
+        candidates = self._coarse_search(level2)
+        timings["coarse"] = _ms(t)
+        if not candidates:
+            return MatchResult(False, 0.0, timings_ms={**timings, "total": _ms(t0)}, reason="no edges in the window")
+
+        t = time.perf_counter()
+        pose, mid_score = self._mid_search(level1, candidates)
+        timings["mid"] = _ms(t)
+
+        t = time.perf_counter()
+        gu = cv2.Sobel(level0, cv2.CV_32F, 1, 0, ksize=3)
+        gv = cv2.Sobel(level0, cv2.CV_32F, 0, 1, ksize=3)
+        pose, residual, n_points = self._refine(level0, pose)
+        score = self._score(gu, gv, pose)
+        timings["refine"] = _ms(t)
+        timings["total"] = _ms(t0)
+        dx, dy, dth = pose
+        in_range = abs(dx) <= self.range_mm[0] * 1.1 + 0.1 and abs(dy) <= self.range_mm[1] * 1.1 + 0.1 and abs(dth) <= self.range_rad * 1.1
+        found = score >= self.min_score and n_points > 0
+        reason = "" if found else f"score {score:.2f} below {self.min_score:.2f}"
+        if found and not in_range:
+            reason = "pose outside the search range"
+        return MatchResult(
+            found=found and in_range,
+            score=float(score),
+            dx_mm=float(dx),
+            dy_mm=float(dy),
+            dtheta_deg=float(np.degrees(dth)),
+            g_T_obj=self.g_T_obj(dx, dy, dth),
+            residual_px=float(residual),
+            points=int(n_points),
+            timings_ms=timings,
+            reason=reason,
+        )
+
+    def _response_maps(self, level_img: np.ndarray, scale: int, pad: int):
+        """Padded (N_BINS, P) orientation responses and (P,) validity (inside window, off the fingers)."""
+        gu = cv2.Sobel(level_img, cv2.CV_32F, 1, 0, ksize=3)
+        gv = cv2.Sobel(level_img, cv2.CV_32F, 0, 1, ksize=3)
+        mag = cv2.magnitude(gu, gv)
+        strong = mag > MAG_THRESHOLD
+        inv = np.where(strong, 1.0 / np.maximum(mag, 1e-6), 0.0).astype(np.float32)
+        cu, cv_ = gu * inv, gv * inv
+        h, w = level_img.shape
+        maps = np.zeros((N_BINS, h + 2 * pad, w + 2 * pad), np.float32)
+        kernel = np.ones((3, 3), np.uint8)
+        for b in range(N_BINS):
+            a = np.pi * b / N_BINS
+            maps[b, pad : pad + h, pad : pad + w] = cv2.dilate(np.abs(cu * np.cos(a) + cv_ * np.sin(a)), kernel)
+        u0, v0, u1, v1 = self.window
+        fingers = self.finger_mask[v0:v1, u0:u1]
+        if scale > 1:
+            fingers = cv2.resize(fingers.astype(np.uint8), (w, h), interpolation=cv2.INTER_AREA) > 0
+        valid = np.zeros((h + 2 * pad, w + 2 * pad), np.float32)
+        valid[pad : pad + h, pad : pad + w] = ~fingers
+        maps[:, valid == 0] = 0.0
+        return maps.reshape(N_BINS, -1), valid.ravel(), w + 2 * pad
+
+    def _coarse_search(self, level2: np.ndarray, *, keep: int = 4) -> list:
+        """Best (template, du, dv) at level 2 by Steger similarity: a list of (score, dx, dy, dtheta)."""
+        scale = 2**COARSE_LEVEL
+        corners = np.array([[sx, sy] for sx in (-1, 1) for sy in (-1, 1)]) * self.range_mm
+        shifts_px = corners @ self._shift_jacobian.T / scale
+        reach = int(np.ceil(np.abs(shifts_px).max())) + 2
+        maps, valid, stride = self._response_maps(level2, scale, reach)
+        du, dv = np.meshgrid(np.arange(-reach, reach + 1), np.arange(-reach, reach + 1))
+        shift_flat = (dv * stride + du).ravel()
+        best = []
+        for k, (pix, bins) in enumerate(self._coarse):
+            if abs(self.angles[k]) > self.range_rad + self.angle_step:
+                continue
+            base = (pix[:, 1] + reach) * stride + pix[:, 0] + reach
+            idx = base[:, None] + shift_flat[None, :]
+            np.clip(idx, 0, maps.shape[1] - 1, out=idx)
+            seen = valid[idx].sum(axis=0)
+            total = maps[bins[:, None], idx].sum(axis=0)
+            score = np.where(seen >= MIN_POINTS, _ranking(total, seen, len(pix)), 0.0)
+            j = int(np.argmax(score))
+            best.append((float(score[j]), k, int(du.ravel()[j]), int(dv.ravel()[j])))
+        best.sort(reverse=True)
+        out = []
+        inv_j = np.linalg.inv(self._shift_jacobian)
+        for s, k, a, b in best[:keep]:
+            if s <= 0:
+                continue
+            dx, dy = inv_j @ (np.array([a, b], dtype=np.float64) * scale)
+            out.append((s, float(dx), float(dy), float(self.angles[k])))
+        return out
+
+    def _mid_search(self, level1: np.ndarray, candidates: list) -> tuple[tuple, float]:
+        """Re-score candidates at level 1: angles +-half a step, shifts +-2 px; returns the best pose."""
+        scale = 2**MID_LEVEL
+        pad = 4
+        maps, valid, stride = self._response_maps(level1, scale, pad)
+        h, w = level1.shape
+        u0, v0 = self.window[:2]
+        du, dv = np.meshgrid(np.arange(-2, 3), np.arange(-2, 3))
+        shift_flat = (dv * stride + du).ravel()
+        inv_j = np.linalg.inv(self._shift_jacobian)
+        best = (-1.0, candidates[0][1:])
+        for _, dx, dy, dth in candidates:
+            for a in (dth - self.angle_step / 2, dth, dth + self.angle_step / 2):
+                k = self.template_of(a)
+                rows = self.level_index[MID_LEVEL][self.level_offsets[MID_LEVEL][k] : self.level_offsets[MID_LEVEL][k + 1]]
+                uv, grad = self._projected(rows, (dx, dy, a))
+                pix = np.round((uv - (u0, v0)) / scale).astype(np.int64)  # pyrDown: level-L pixel i sits at 2^L i
+                inside = (pix[:, 0] >= 0) & (pix[:, 1] >= 0) & (pix[:, 0] < w) & (pix[:, 1] < h)
+                if inside.sum() < MIN_POINTS:
+                    continue
+                pix, bins = pix[inside], _orientation_bin(grad[inside])
+                base = (pix[:, 1] + pad) * stride + pix[:, 0] + pad
+                idx = base[:, None] + shift_flat[None, :]
+                seen = valid[idx].sum(axis=0)
+                score = _ranking(maps[bins[:, None], idx].sum(axis=0), seen, len(rows))
+                score[seen < MIN_POINTS] = 0
+                j = int(np.argmax(score))
+                if score[j] > best[0]:
+                    ddx, ddy = inv_j @ (np.array([du.ravel()[j], dv.ravel()[j]], dtype=np.float64) * scale)
+                    best = (float(score[j]), (dx + ddx, dy + ddy, a))
+        return best[1], best[0]
+
+    def _valid_points(self, uv: np.ndarray, margin: float) -> np.ndarray:
+        """Points at least ``margin`` px inside the window and away from the fingers."""
+        u0, v0, u1, v1 = self.window
+        ok = (uv[:, 0] >= u0 + margin) & (uv[:, 1] >= v0 + margin) & (uv[:, 0] < u1 - 1 - margin) & (uv[:, 1] < v1 - 1 - margin)
+        iu = np.clip(np.round(uv[:, 0]).astype(int), 0, self.camera.width - 1)
+        iv = np.clip(np.round(uv[:, 1]).astype(int), 0, self.camera.height - 1)
+        return ok & (self.finger_distance[iv, iu] > margin)
+
+    def _refine(self, level0: np.ndarray, pose, *, iterations: int = 6) -> tuple[tuple, float, int]:
+        """Gauss-Newton on point-to-edge distances along the projected normals (Tukey weights)."""
+        pose = np.asarray(pose, dtype=np.float64)
+        u0, v0 = self.window[:2]
+        residual, n_used = float("nan"), 0
+        steps = (1e-3, 1e-3, 1e-5)  # mm, mm, rad for numeric derivatives
+        for it in range(iterations):
+            k = self.template_of(pose[2])
+            rows = self.refine_rows[k]
+            uv, grad = self._projected(rows, pose)
+            search = 4.0 if it < 2 else 2.0
+            ok = self._valid_points(uv, search + 2)
+            uv, grad, rows = uv[ok], grad[ok], rows[ok]
+            if len(rows) < MIN_POINTS:
+                return tuple(pose), residual, 0
+            t, _ = edge_offsets(level0, uv - (u0, v0), grad, search_px=search, polarity=np.ones(len(uv)), min_strength=2.0)
+            found = np.isfinite(t)
+            if found.sum() < MIN_POINTS:
+                return tuple(pose), residual, 0
+            uv, grad, rows, t = uv[found], grad[found], rows[found], t[found]
+            # residual r = n . (p(pose) - q) with q = p + t n: r = -t; derivatives of p along n
+            jac = np.empty((len(rows), 3))
+            pts = self.model_points(rows, pose)
+            for j in range(3):
+                d = np.zeros(3)
+                d[j] = steps[j]
+                uv_d = self.project(pose + d, pts)
+                jac[:, j] = np.einsum("ij,ij->i", uv_d - uv, grad) / steps[j]
+            r = -t
+            scale = 1.4826 * np.median(np.abs(r - np.median(r)))
+            c = max(4.685 * scale, _TUKEY_MIN_PX)
+            w = np.where(np.abs(r) < c, (1 - (r / c) ** 2) ** 2, 0.0)
+            jw = jac * w[:, None]
+            delta = np.linalg.lstsq(jw.T @ jac + 1e-9 * np.eye(3), -(jw.T @ r), rcond=None)[0]
+            pose = pose + delta
+            residual = float(np.sqrt(np.sum(w * r**2) / max(np.sum(w), 1e-9)))
+            n_used = int(np.count_nonzero(w))
+            if abs(delta[0]) < 1e-5 and abs(delta[1]) < 1e-5 and abs(delta[2]) < 1e-7:
+                break
+        return tuple(pose), residual, n_used
+
+    def _score(self, gu: np.ndarray, gv: np.ndarray, pose) -> float:
+        """Steger's polarity-invariant similarity of the level-0 model at ``pose`` (unseen points excluded)."""
+        k = self.template_of(pose[2])
+        uv, grad = self._projected(self.refine_rows[k], pose)
+        ok = self._valid_points(uv, 1)
+        if ok.sum() < MIN_POINTS:
+            return 0.0
+        uv, grad = uv[ok], grad[ok]
+        u0, v0 = self.window[:2]
+        mx = (uv[:, 0] - u0).astype(np.float32).reshape(1, -1)
+        my = (uv[:, 1] - v0).astype(np.float32).reshape(1, -1)
+        iu = cv2.remap(gu, mx, my, cv2.INTER_LINEAR).ravel()
+        iv = cv2.remap(gv, mx, my, cv2.INTER_LINEAR).ravel()
+        mag = np.hypot(iu, iv)
+        cos = np.abs(iu * grad[:, 0] + iv * grad[:, 1]) / np.maximum(mag, 1e-6)
+        return float(np.mean(np.where(mag > MAG_THRESHOLD, cos, 0.0)))
+
+
+def _ranking(total: np.ndarray, seen: np.ndarray, n: int) -> np.ndarray:
+    """Similarity of the seen points, plus a small reward for seen evidence.
+
+    Points a hypothesis puts under the fingers are unknowable and do not count
+    against it; but between hypotheses that match equally well, the one that
+    explains more of the model wins (else a part could hide in the fingers).
+    """
+    return total / np.maximum(seen, 1) + HIDDEN_TIEBREAK * seen / n
+
+
+def _orientation_bin(grad: np.ndarray) -> np.ndarray:
+    """Polarity-free orientation of unit gradients in N_BINS bins over 180 degrees."""
+    a = np.mod(np.arctan2(grad[:, 1], grad[:, 0]), np.pi)
+    return (np.round(a / (np.pi / N_BINS)).astype(np.int64)) % N_BINS
+
+
+def _ms(t0: float) -> float:
+    return round(1000 * (time.perf_counter() - t0), 3)

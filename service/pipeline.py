@@ -1,0 +1,86 @@
+"""One inspection: frame -> match -> pin checks -> correction -> frozen InspectionResult.
+
+Correction for insertion (the paper's Eqs. 4-6).  The robot inserts a part held
+at the reference in-hand pose ``g_T_obj_ref`` (taught, or the bundle's nominal
+grasp) with the gripper at ``base_T_g_ins``.  With the part measured at
+``g_T_obj_cur`` the gripper must go to
+
+    base_T_g_new = base_T_g_ins @ g_T_obj_ref @ inv(g_T_obj_cur)
+
+so the correction, as a motion of the gripper frame, is
+``C = g_T_obj_ref @ inv(g_T_obj_cur)``; on the grasp manifold it is planar
+(translation in the finger plane, rotation about the closing axis).  Reported
+in the TCP frame: ``tcp_T_g @ C @ inv(tcp_T_g)`` as (dx mm, dy mm, dtheta deg)
+about the TCP's z axis (``tcp_T_g`` from the bundle; identity when the cell
+gives none, i.e. TCP axes = grasp axes).
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from service import transforms as T
+from service.bundle import Bundle
+from service.matching import MatchModel
+from service.pin_check import PinModel, check_pins
+from service.result import InspectionResult, ResultCode
+
+
+def planar_correction(g_T_obj_ref: np.ndarray, g_T_obj_cur: np.ndarray, tcp_T_g: np.ndarray) -> tuple[float, float, float]:
+    """(dx mm, dy mm, dtheta deg) of ``tcp_T_g @ g_T_obj_ref @ inv(g_T_obj_cur) @ inv(tcp_T_g)``."""
+    c = tcp_T_g @ g_T_obj_ref @ T.invert(g_T_obj_cur) @ T.invert(tcp_T_g)
+    return float(c[0, 3]), float(c[1, 3]), float(np.degrees(np.arctan2(c[1, 0], c[0, 0])))
+
+
+class Inspector:
+    """The device's inspection for one loaded bundle (prepared once, then one call per trigger)."""
+
+    def __init__(self, bundle: Bundle):
+        self.bundle = bundle
+        self.model = MatchModel(bundle.manifest, bundle.arrays)
+        self.pins = [PinModel.from_manifest(p) for p in bundle.manifest["pins"]]
+        self.tcp_T_g = np.asarray(bundle.manifest["grasp"].get("tcp_T_g") or np.eye(4), dtype=np.float64)
+
+    def inspect(self, image: np.ndarray, *, reference_g_T_obj: np.ndarray | None = None) -> InspectionResult:
+        """Inspect one grey frame; every failure is a reject with its ResultCode (never an exception)."""
+        t0 = time.perf_counter()
+        cam = self.model.camera
+        if image.ndim != 2 or image.shape != (cam.height, cam.width):
+            return InspectionResult(ResultCode.CAMERA_FAULT, message=f"frame {image.shape}, bundle expects {cam.height}x{cam.width}")
+        m = self.model.match(image)
+        timings = dict(m.timings_ms)
+        if not m.found:
+            code = ResultCode.POSE_OUT_OF_RANGE if m.reason == "pose outside the search range" else ResultCode.PART_NOT_FOUND
+            return InspectionResult(code, match_score=m.score, timings_ms={**timings, "total": _ms(t0)}, message=m.reason,
+                                    dx_mm=m.dx_mm if code == ResultCode.POSE_OUT_OF_RANGE else 0.0)
+        t = time.perf_counter()
+        pins = check_pins(image, cam, self.model.cam_T_g @ m.g_T_obj, self.pins)
+        timings["pins"] = _ms(t)
+        ref = self.model.g_T_nominal if reference_g_T_obj is None else np.asarray(reference_g_T_obj, dtype=np.float64)
+        dx, dy, dth = planar_correction(ref, m.g_T_obj, self.tcp_T_g)
+        failed = [p for p in pins if not p.ok]
+        worst = max((p.tip_deviation_mm / p.limit_mm for p in pins if p.tip_deviation_mm is not None and p.limit_mm), default=0.0)
+        code = ResultCode.PIN_DEFECT if failed else ResultCode.ACCEPT
+        message = "; ".join(
+            f"pin {p.index} tip deviation {p.tip_deviation_mm:.3f} mm, limit {p.limit_mm:.3f} mm" if p.observable
+            else f"pin {p.index} not observable" for p in failed
+        )
+        timings["total"] = _ms(t0)
+        return InspectionResult(
+            code=code,
+            dx_mm=dx,
+            dy_mm=dy,
+            dtheta_deg=dth,
+            match_score=m.score,
+            worst_pin_score=float(worst),
+            pins=tuple(pins),
+            timings_ms=timings,
+            message=message,
+            g_T_obj=tuple(float(x) for x in m.g_T_obj.ravel()),
+        )
+
+
+def _ms(t0: float) -> float:
+    return round(1000 * (time.perf_counter() - t0), 3)

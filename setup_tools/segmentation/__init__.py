@@ -1,0 +1,18 @@
+"""Pin segmentation: CAD mesh -> point cloud -> ONNX network -> vertex vote -> pin instances.
+
+Modules: ``labels`` (the pin-label definition for real CAD and procedural parts),
+``sampling`` (area-weighted points with normals, the network's input frame, the
+neighbour graph), ``dataset`` (KiCad libraries, the committed split, cached
+labelled meshes and clouds), ``network`` (the PyTorch model; the only module
+importing torch besides ``train``), ``train`` (training and ONNX export),
+``infer`` (onnxruntime), ``instances`` (voting, connected components, pins:
+:func:`segment_part`), ``evaluate`` (the metrics).
+"""
+
+from pathlib import Path
+
+# Light constants for the command line (importing them loads no heavy module).
+PACKAGE_DIR = Path(__file__).parent
+SPLIT_FILE = PACKAGE_DIR / "split.json"
+DEFAULT_MODEL = PACKAGE_DIR / "pin_segmenter.onnx"
+CACHE_DIR = Path(".cache/segmentation")

@@ -1,0 +1,126 @@
+"""Scoring segmentation against labelled clouds: point accuracy, pin precision / recall, IoU, exact counts.
+
+A predicted pin matches a true pin when their point sets (on the labelled cloud)
+overlap with IoU >= ``IOU_MATCH``; each is matched at most once, best IoU first.
+Precision = matched / predicted pins, recall = matched / true pins, pooled over
+models; per-pin IoU = the mean over true pins of the IoU with their match (0 when
+unmatched); exact count = the share of models with as many predicted as true pins.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+IOU_MATCH = 0.5
+
+
+@dataclass(frozen=True)
+class ModelScore:
+    name: str
+    group: str
+    points: int
+    correct: int
+    true_pins: int
+    predicted_pins: int
+    matched: int
+    iou_sum: float
+    seconds: float
+
+    def to_dict(self) -> dict:
+        return {"name": self.name, "group": self.group, "accuracy": round(self.correct / self.points, 5),
+                "true_pins": self.true_pins, "predicted_pins": self.predicted_pins, "matched": self.matched,
+                "seconds": round(self.seconds, 3)}
+
+
+def score_points(truth: np.ndarray, predicted: np.ndarray) -> tuple[int, int, int, int, float]:
+    """(correct points, true pins, predicted pins, matched pins, sum of matched IoU) for one cloud.
+
+    ``truth`` and ``predicted``: (N,) instance per point, 0 = body.  Correct = pin/body agree.
+    """
+    correct = int(np.count_nonzero((truth > 0) == (predicted > 0)))
+    t_ids = np.unique(truth[truth > 0])
+    p_ids = np.unique(predicted[predicted > 0])
+    pairs = []
+    for t in t_ids:
+        tm = truth == t
+        for p in np.unique(predicted[tm & (predicted > 0)]):
+            pm = predicted == p
+            pairs.append((np.count_nonzero(tm & pm) / np.count_nonzero(tm | pm), t, p))
+    used_t, used_p, iou_sum = set(), set(), 0.0
+    for iou, t, p in sorted(pairs, reverse=True):
+        if iou >= IOU_MATCH and t not in used_t and p not in used_p:
+            used_t.add(t)
+            used_p.add(p)
+            iou_sum += iou
+    return correct, len(t_ids), len(p_ids), len(used_t), iou_sum
+
+
+def summarise(scores: list) -> dict:
+    """Pooled metrics over ``scores`` (ModelScore list)."""
+    if not scores:
+        return {"models": 0}
+    points = sum(s.points for s in scores)
+    true_pins = sum(s.true_pins for s in scores)
+    predicted = sum(s.predicted_pins for s in scores)
+    matched = sum(s.matched for s in scores)
+    seconds = np.array([s.seconds for s in scores])
+    return {
+        "models": len(scores),
+        "point_accuracy": round(sum(s.correct for s in scores) / points, 5),
+        "pin_precision": round(matched / predicted, 5) if predicted else None,
+        "pin_recall": round(matched / true_pins, 5) if true_pins else None,
+        "pin_iou": round(sum(s.iou_sum for s in scores) / true_pins, 5) if true_pins else None,
+        "exact_count_rate": round(float(np.mean([s.predicted_pins == s.true_pins for s in scores])), 5),
+        "true_pins": true_pins,
+        "seconds_median": round(float(np.median(seconds)), 3),
+        "seconds_max": round(float(seconds.max()), 3),
+    }
+
+
+def evaluate_model(labelled, cloud: dict, *, group: str, **segment_options) -> ModelScore:
+    """Segment one LabelledModel and score it on its labelled ``cloud`` (points_mm, instance, face_index)."""
+    from setup_tools.segmentation.instances import segment_part
+
+    seg = segment_part(labelled.part(), **segment_options)
+    predicted = seg.point_labels(cloud["points_mm"], cloud["face_index"])
+    correct, true_pins, predicted_pins, matched, iou_sum = score_points(cloud["instance"], predicted)
+    return ModelScore(labelled.name, group, len(predicted), correct, true_pins, predicted_pins, matched, iou_sum,
+                      seg.seconds)
+
+
+def evaluate_split(split: dict, *, cache_dir: Path, show_progress: bool = True, **segment_options) -> dict:
+    """Metrics on the split's KiCad test models and on the procedural test parts, with per-model rows.
+
+    Needs the clouds written by ``dataset.build_dataset`` (UserError naming the first missing one).
+    """
+    from service.errors import UserError
+    from setup_tools.progress import progress
+    from setup_tools.segmentation.dataset import kicad_model, procedural_model, procedural_test_parts, split_models
+
+    jobs = [(lib, lambda lib=lib, path=path: kicad_model(lib, path, cache_dir=cache_dir), path.stem)
+            for lib, path in split_models(split, "test")]
+    jobs += [("procedural", lambda part=part: procedural_model(part), part.name) for part in procedural_test_parts()]
+    scores = []
+    for group, load, name in progress(jobs, desc="evaluating", enabled=show_progress):
+        labelled = load()
+        if not labelled.labelled:
+            continue
+        cloud_path = cache_dir / "clouds" / group / f"{name}.npz"
+        if not cloud_path.exists():
+            raise UserError(f"{cloud_path}: no labelled cloud; run 'pinspect-setup dataset' first")
+        cloud = dict(np.load(cloud_path))
+        scores.append(evaluate_model(labelled, cloud, group=group, **segment_options))
+    kicad = [s for s in scores if s.group != "procedural"]
+    procedural = [s for s in scores if s.group == "procedural"]
+    key_parts = [s for s in procedural if s.name.startswith(("led5mm", "header_", "dsub9"))]
+    by_library = {lib: summarise([s for s in kicad if s.group == lib]) for lib in sorted({s.group for s in kicad})}
+    return {
+        "kicad_test": summarise(kicad),
+        "procedural": summarise(procedural),
+        "procedural_led_header_dsub": summarise(key_parts),
+        "by_library": by_library,
+        "models": [s.to_dict() for s in scores],
+    }

@@ -1,0 +1,155 @@
+"""Image sources: replay order and looping, folder/file sources, bad frames, depthai without a device,
+and the runner's reconnection with backoff off the event loop."""
+
+import asyncio
+import sys
+import time
+
+import cv2
+import numpy as np
+import pytest
+
+from service.cameras import CameraError, FolderCamera, GrabTimeout, ReplayCamera, make_camera
+from service.cameras.base import Camera
+from service.cameras.depthai_camera import DepthaiCamera
+from service.cameras.runner import CameraRunner
+
+DEPTHAI = {
+    "device": "", "socket": "CAM_A", "width": 640, "height": 400, "fps": 10.0,
+    "focus": 120, "exposure_us": 2000, "iso": 400, "search_timeout_ms": 200,
+}
+
+
+def _grab(cam):
+    return cam.grab(after_ns=time.monotonic_ns(), timeout_s=0.5)
+
+
+def test_replay_serves_frames_in_number_order_and_ignores_truth(tmp_path):
+    for n, v in ((10, 30), (2, 10), (3, 20)):
+        cv2.imwrite(str(tmp_path / f"frame_{n:04d}.png"), np.full((4, 5), v, np.uint8))
+        (tmp_path / f"frame_{n:04d}.json").write_text("{}")
+    (tmp_path / "set.json").write_text("{}")
+    (tmp_path / "contact_sheet.png").write_bytes(b"not a frame")
+    cam = ReplayCamera(tmp_path, loop=True)
+    cam.open()
+    assert [int(_grab(cam)[0, 0]) for _ in range(4)] == [10, 20, 30, 10]
+    once = ReplayCamera(tmp_path, loop=False)
+    once.open()
+    [_grab(once) for _ in range(3)]
+    with pytest.raises(CameraError) as e:
+        _grab(once)
+    assert e.value.lost and "loop: false" in str(e.value)
+
+
+def test_replay_of_a_missing_or_empty_folder_is_a_camera_fault(tmp_path):
+    for path in (tmp_path / "nope", tmp_path):
+        with pytest.raises(CameraError) as e:
+            ReplayCamera(path).open()
+        assert e.value.lost
+
+
+def test_folder_source_file_16_bit_and_colour(tmp_path):
+    cv2.imwrite(str(tmp_path / "a.png"), np.full((6, 7), 40000, np.uint16))
+    cv2.imwrite(str(tmp_path / "b.png"), np.dstack([np.full((6, 7), v, np.uint8) for v in (0, 255, 0)]))
+    cam = FolderCamera(tmp_path)
+    cam.open()
+    a, b = _grab(cam), _grab(cam)
+    assert a.dtype == np.uint16 and a.shape == (6, 7) and a[0, 0] == 40000
+    assert b.dtype == np.uint8 and b.shape == (6, 7) and b[0, 0] == 150  # BGR (0,255,0) -> grey
+    one = FolderCamera(tmp_path / "a.png")
+    one.open()
+    assert _grab(one).shape == (6, 7)
+
+
+def test_a_corrupt_frame_is_a_bad_frame_not_a_lost_camera(tmp_path):
+    (tmp_path / "frame_0000.png").write_bytes(b"\x89PNG\r\n\x1a\n broken")
+    cam = ReplayCamera(tmp_path)
+    cam.open()
+    with pytest.raises(CameraError) as e:
+        _grab(cam)
+    assert not e.value.lost and "unreadable" in str(e.value)
+
+
+def test_depthai_package_missing_is_a_clear_fault(monkeypatch):
+    monkeypatch.setitem(sys.modules, "depthai", None)  # import depthai -> ImportError
+    with pytest.raises(CameraError) as e:
+        make_camera({"source": "depthai", "depthai": DEPTHAI}).open()
+    assert "depthai package is not installed" in str(e.value)
+
+
+def test_depthai_without_a_device_is_a_fault_not_a_crash(monkeypatch):
+    pytest.importorskip("depthai")
+    monkeypatch.setenv("DEPTHAI_SEARCH_TIMEOUT", "200")
+    cam = DepthaiCamera(DEPTHAI)
+    with pytest.raises(CameraError) as e:
+        cam.open()
+    assert e.value.lost and str(e.value).startswith("depthai: ")
+    cam.close()
+    with pytest.raises(CameraError):
+        _grab(cam)
+
+
+def test_depthai_rejects_an_unknown_socket():
+    pytest.importorskip("depthai")
+    with pytest.raises(CameraError, match="unknown camera socket 'CAM_Z'"):
+        DepthaiCamera({**DEPTHAI, "socket": "CAM_Z"}).open()
+
+
+class _Flaky(Camera):
+    """Fails to open ``failures`` times, then serves; ``hang_s`` makes a grab hang."""
+
+    name = "flaky"
+
+    def __init__(self, failures=0, hang_s=0.0):
+        self.failures, self.hang_s, self.opens = failures, hang_s, []
+
+    def open(self):
+        self.opens.append(time.monotonic())
+        if len(self.opens) <= self.failures:
+            raise CameraError("flaky: not there")
+
+    def grab(self, *, after_ns, timeout_s):
+        time.sleep(self.hang_s)
+        return np.zeros((2, 2), np.uint8)
+
+    def close(self):
+        pass
+
+
+def test_runner_reconnects_with_doubling_backoff_and_keeps_the_loop_free():
+    cam = _Flaky(failures=3)
+    changes = []
+
+    async def main():
+        runner = CameraRunner(cam, initial_s=0.05, max_s=0.1, on_change=lambda ok, m: changes.append(ok))
+        runner.start()
+        ticks = 0
+        while not runner.ok:  # the loop keeps running while the camera is retried
+            ticks += 1
+            await asyncio.sleep(0.005)
+        frame = await runner.grab(after_ns=time.monotonic_ns(), timeout_s=1)
+        await runner.stop()
+        return ticks, frame
+
+    ticks, frame = asyncio.run(main())
+    gaps = np.diff(cam.opens)
+    assert len(cam.opens) == 4 and ticks > 10
+    assert gaps[0] == pytest.approx(0.05, abs=0.04) and gaps[1] == pytest.approx(0.1, abs=0.04)
+    assert gaps[2] == pytest.approx(0.1, abs=0.04)  # capped at max_s
+    assert changes == [False, True]  # each change reported once, not every retry
+    assert frame.shape == (2, 2)
+
+
+def test_runner_grab_that_hangs_times_out_without_blocking():
+    async def main():
+        runner = CameraRunner(_Flaky(hang_s=0.8), initial_s=0.05, max_s=0.1, on_change=lambda ok, m: None)
+        runner.start()
+        await runner.first_attempt.wait()
+        t0 = time.monotonic()
+        with pytest.raises(GrabTimeout):
+            await runner.grab(after_ns=time.monotonic_ns(), timeout_s=0.05)
+        elapsed = time.monotonic() - t0
+        await runner.stop(timeout_s=0.1)
+        return elapsed
+
+    assert asyncio.run(main()) < 0.75  # grab timeout + the runner's 0.5 s slack for a hung driver
