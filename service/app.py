@@ -50,6 +50,7 @@ log = logging.getLogger("pinspect")
 
 _CAMERA_FIRST_OPEN_S = 15.0  # longest wait for the camera's first open before going online anyway
 _WATCHDOG_SLACK_S = 2.0  # a command may run this much past its own timeouts before the watchdog stops
+_SWITCH_INTERVAL_S = 0.0005  # GIL hand-over while the daemon runs (Python's default is 5 ms)
 _LAST_RESULT_PERIOD_S = 1.0  # last_result.json is rewritten at most this often (flash wear), the newest wins
 
 
@@ -117,6 +118,7 @@ class Daemon:
         self._latest_result: dict | None = None
         self._saved_result: dict | None = None
         self._result_pending = asyncio.Event()
+        self._switch_interval = sys.getswitchinterval()
 
     # --- start and stop ------------------------------------------------------------------------
     async def run(self, stop: asyncio.Event) -> None:
@@ -127,6 +129,10 @@ class Daemon:
             self.state.prepare()
         except OSError as e:
             raise UserError(f"state.dir {self.state.path}: not writable ({e.strerror or e})") from None
+        # worker threads (camera decode, inspection, state files) must not hold the GIL for the
+        # default 5 ms while a Modbus request waits: hand it over every 0.5 ms (restored at stop)
+        self._switch_interval = sys.getswitchinterval()
+        sys.setswitchinterval(_SWITCH_INTERVAL_S)
         self.camera.start()
         m = self.cfg["modbus"]
         rtu = RtuSettings(**m["rtu"]) if m["rtu"] else None
@@ -178,6 +184,7 @@ class Daemon:
             log.warning("could not save the final state: %s", e)
         self._io.close()
         self._inspect.close()
+        sys.setswitchinterval(self._switch_interval)
         log.info("stopped in %.0f ms after %d cycles", 1000 * (time.monotonic() - t0), self.cycles)
 
     # --- status for systemd, the state folder and the log ---------------------------------------
@@ -443,9 +450,6 @@ def _implausible(result) -> str | None:
 
 async def serve(config: dict, **kwargs) -> None:
     """Run a ``Daemon`` until SIGTERM or SIGINT (the entry point of ``pinspect run``)."""
-    # worker threads (state files, inspection) must not hold the GIL for the default 5 ms while a
-    # Modbus request waits: hand it over every 0.5 ms instead
-    sys.setswitchinterval(0.0005)
     stop = asyncio.Event()
     loop = asyncio.get_running_loop()
     for sig in (signal.SIGTERM, signal.SIGINT):

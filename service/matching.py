@@ -25,7 +25,6 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
-from service import transforms as T
 from service.camera import CameraModel
 from service.edges import edge_offsets, smoothed
 
@@ -36,6 +35,7 @@ MAG_THRESHOLD = 10.0  # Sobel magnitude (8-bit grey scale) below which a pixel h
 _TUKEY_MIN_PX = 0.5  # Tukey cut-off: 4.685 robust sigmas, never below this
 MIN_POINTS = 12  # fewer visible model points than this: no pose
 HIDDEN_TIEBREAK = 0.1
+_BENT_PIN_PX = 0.4  # a pin whose points sit this far (median) from their edges pulls the pose: drop it
 
 
 @dataclass(frozen=True)
@@ -81,6 +81,7 @@ class MatchModel:
         self.flip_normals = np.asarray(arrays["tmpl_flip_normals_obj"], dtype=np.float64)
         self.flippable = np.isfinite(self.far_points[:, 0])
         self.offsets = np.asarray(arrays["tmpl_offsets"])
+        self.labels = np.asarray(arrays["tmpl_labels"])
         self.refine_rows = [
             np.flatnonzero(arrays["tmpl_refine"][self.offsets[k] : self.offsets[k + 1]]) + self.offsets[k]
             for k in range(len(self.angles))
@@ -103,12 +104,15 @@ class MatchModel:
 
     # ---------------------------------------------------------------- geometry
     def g_T_obj(self, dx_mm: float, dy_mm: float, dtheta_rad: float) -> np.ndarray:
-        return T.in_hand_offset(dx_mm, dy_mm, dtheta_rad) @ self.g_T_nominal
+        """``Trans(dx, dy, 0) @ Rot_z(dtheta) @ g_T_nominal`` (written out: this runs per projection)."""
+        c, s = np.cos(dtheta_rad), np.sin(dtheta_rad)
+        offset = np.array([[c, -s, 0.0, dx_mm], [s, c, 0.0, dy_mm], [0.0, 0.0, 1.0, 0.0], [0.0, 0.0, 0.0, 1.0]])
+        return offset @ self.g_T_nominal
 
     def project(self, pose, points_obj: np.ndarray) -> np.ndarray:
         """(N, 3) object points -> (N, 2) pixels at in-hand pose (dx, dy, dtheta_rad)."""
-        cam = T.apply(self.cam_T_g @ self.g_T_obj(*pose), points_obj)
-        return self.camera.project(cam)
+        m = self.cam_T_g @ self.g_T_obj(*pose)
+        return self.camera.project(points_obj @ m[:3, :3].T + m[:3, 3])
 
     def model_points(self, rows: np.ndarray, pose) -> np.ndarray:
         """Object-frame model points of ``rows`` as seen from ``pose``: an outline on a face seen
@@ -116,7 +120,8 @@ class MatchModel:
         p = self.points[rows]
         flip = self.flippable[rows]
         if flip.any():
-            centre_obj = T.invert(self.cam_T_g @ self.g_T_obj(*pose))[:3, 3]
+            m = self.cam_T_g @ self.g_T_obj(*pose)
+            centre_obj = -m[:3, :3].T @ m[:3, 3]
             r = rows[flip]
             facing = np.einsum("ij,ij->i", self.flip_normals[r], centre_obj - p[flip]) > 0
             p = p.copy()
@@ -181,14 +186,29 @@ class MatchModel:
             return MatchResult(False, 0.0, timings_ms={**timings, "total": _ms(t0)}, reason="no edges in the window")
 
         t = time.perf_counter()
-        pose, mid_score = self._mid_search(level1, candidates)
+        hypotheses = self._mid_search(level1, candidates)
         timings["mid"] = _ms(t)
 
+        # refine the two best distinct hypotheses and keep the better fit: when little of the part
+        # is visible (pushed into the fingers, a pin bent) the coarse ranking alone can be wrong
         t = time.perf_counter()
         gu = cv2.Sobel(level0, cv2.CV_32F, 1, 0, ksize=3)
         gv = cv2.Sobel(level0, cv2.CV_32F, 0, 1, ksize=3)
-        pose, residual, n_points = self._refine(level0, pose)
-        score = self._score(gu, gv, pose)
+        tried = []
+        for _, start in hypotheses:
+            if any(abs(start[2] - p[2]) < self.angle_step / 2 and np.hypot(start[0] - p[0], start[1] - p[1]) < 0.15
+                   for p in tried):
+                continue
+            tried.append(start)
+            if len(tried) > 2:
+                break
+        best = None
+        for start in tried[:2]:
+            pose, residual, n_points = self._refine(level0, start)
+            score = self._score(gu, gv, pose)
+            if best is None or score > best[0] + 0.01:
+                best = (score, pose, residual, n_points)
+        score, pose, residual, n_points = best
         timings["refine"] = _ms(t)
         timings["total"] = _ms(t0)
         dx, dy, dth = pose
@@ -233,27 +253,28 @@ class MatchModel:
         maps[:, valid == 0] = 0.0
         return maps.reshape(N_BINS, -1), valid.ravel(), w + 2 * pad
 
-    def _coarse_search(self, level2: np.ndarray, *, keep: int = 4) -> list:
+    def _coarse_search(self, level2: np.ndarray, *, keep: int = 3) -> list:
         """Best (template, du, dv) at level 2 by Steger similarity: a list of (score, dx, dy, dtheta)."""
         scale = 2**COARSE_LEVEL
         corners = np.array([[sx, sy] for sx in (-1, 1) for sy in (-1, 1)]) * self.range_mm
         shifts_px = corners @ self._shift_jacobian.T / scale
-        reach = int(np.ceil(np.abs(shifts_px).max())) + 2
+        reach = int(np.ceil(np.abs(shifts_px).max())) + 1
         maps, valid, stride = self._response_maps(level2, scale, reach)
         du, dv = np.meshgrid(np.arange(-reach, reach + 1), np.arange(-reach, reach + 1))
         shift_flat = (dv * stride + du).ravel()
-        best = []
-        for k, (pix, bins) in enumerate(self._coarse):
-            if abs(self.angles[k]) > self.range_rad + self.angle_step:
-                continue
-            base = (pix[:, 1] + reach) * stride + pix[:, 0] + reach
-            idx = base[:, None] + shift_flat[None, :]
-            np.clip(idx, 0, maps.shape[1] - 1, out=idx)
-            seen = valid[idx].sum(axis=0)
-            total = maps[bins[:, None], idx].sum(axis=0)
-            score = np.where(seen >= MIN_POINTS, _ranking(total, seen, len(pix)), 0.0)
-            j = int(np.argmax(score))
-            best.append((float(score[j]), k, int(du.ravel()[j]), int(dv.ravel()[j])))
+        ks = [k for k in range(len(self.angles)) if abs(self.angles[k]) <= self.range_rad + self.angle_step]
+        pix = np.concatenate([self._coarse[k][0] for k in ks])
+        bins = np.concatenate([self._coarse[k][1] for k in ks])
+        starts = np.cumsum([0] + [len(self._coarse[k][0]) for k in ks[:-1]])
+        sizes = np.array([len(self._coarse[k][0]) for k in ks])
+        base = (pix[:, 1] + reach) * stride + pix[:, 0] + reach
+        idx = base[:, None] + shift_flat[None, :]
+        np.clip(idx, 0, maps.shape[1] - 1, out=idx)
+        seen = np.add.reduceat(valid[idx], starts, axis=0)  # (templates, shifts)
+        total = np.add.reduceat(maps.ravel()[bins[:, None] * maps.shape[1] + idx], starts, axis=0)
+        score = np.where(seen >= MIN_POINTS, _ranking(total, seen, sizes[:, None]), 0.0)
+        j = np.argmax(score, axis=1)
+        best = [(float(score[t, j[t]]), k, int(du.ravel()[j[t]]), int(dv.ravel()[j[t]])) for t, k in enumerate(ks)]
         best.sort(reverse=True)
         out = []
         inv_j = np.linalg.inv(self._shift_jacobian)
@@ -264,8 +285,9 @@ class MatchModel:
             out.append((s, float(dx), float(dy), float(self.angles[k])))
         return out
 
-    def _mid_search(self, level1: np.ndarray, candidates: list) -> tuple[tuple, float]:
-        """Re-score candidates at level 1: angles +-half a step, shifts +-2 px; returns the best pose."""
+    def _mid_search(self, level1: np.ndarray, candidates: list) -> list[tuple[float, tuple]]:
+        """Re-score candidates at level 1 (angles +-half a step, shifts +-2 px): (score, pose) per
+        candidate, best first."""
         scale = 2**MID_LEVEL
         pad = 4
         maps, valid, stride = self._response_maps(level1, scale, pad)
@@ -274,8 +296,9 @@ class MatchModel:
         du, dv = np.meshgrid(np.arange(-2, 3), np.arange(-2, 3))
         shift_flat = (dv * stride + du).ravel()
         inv_j = np.linalg.inv(self._shift_jacobian)
-        best = (-1.0, candidates[0][1:])
+        out = []
         for _, dx, dy, dth in candidates:
+            best = (-1.0, (dx, dy, dth))
             for a in (dth - self.angle_step / 2, dth, dth + self.angle_step / 2):
                 k = self.template_of(a)
                 rows = self.level_index[MID_LEVEL][self.level_offsets[MID_LEVEL][k] : self.level_offsets[MID_LEVEL][k + 1]]
@@ -294,7 +317,8 @@ class MatchModel:
                 if score[j] > best[0]:
                     ddx, ddy = inv_j @ (np.array([du.ravel()[j], dv.ravel()[j]], dtype=np.float64) * scale)
                     best = (float(score[j]), (dx + ddx, dy + ddy, a))
-        return best[1], best[0]
+            out.append(best)
+        return sorted(out, key=lambda b: -b[0])
 
     def _valid_points(self, uv: np.ndarray, margin: float) -> np.ndarray:
         """Points at least ``margin`` px inside the window and away from the fingers."""
@@ -304,25 +328,40 @@ class MatchModel:
         iv = np.clip(np.round(uv[:, 1]).astype(int), 0, self.camera.height - 1)
         return ok & (self.finger_distance[iv, iu] > margin)
 
-    def _refine(self, level0: np.ndarray, pose, *, iterations: int = 6) -> tuple[tuple, float, int]:
-        """Gauss-Newton on point-to-edge distances along the projected normals (Tukey weights)."""
+    def _refine(self, level0: np.ndarray, pose) -> tuple[tuple, float, int]:
+        """Refine; then, if a pin's points disagree with the rest (a bent pin), refine again without it."""
+        refined, residual, n, per_label = self._gauss_newton(level0, pose, drop_labels=())
+        body = per_label.pop(0, None)
+        reference = max(body if body is not None else np.median(list(per_label.values()) or [0.0]), 0.05)
+        bent = tuple(k for k, m in per_label.items() if m > max(3 * reference, _BENT_PIN_PX))
+        if bent:
+            refined, residual, n, _ = self._gauss_newton(level0, pose, drop_labels=bent)
+        return refined, residual, n
+
+    def _gauss_newton(self, level0: np.ndarray, pose, *, drop_labels: tuple, iterations: int = 6):
+        """Gauss-Newton on point-to-edge distances along the projected normals (Tukey weights).
+
+        Returns (pose, weighted RMS residual px, points used, {label: median |residual| px}).
+        """
         pose = np.asarray(pose, dtype=np.float64)
         u0, v0 = self.window[:2]
-        residual, n_used = float("nan"), 0
+        residual, n_used, per_label = float("nan"), 0, {}
         steps = (1e-3, 1e-3, 1e-5)  # mm, mm, rad for numeric derivatives
         for it in range(iterations):
             k = self.template_of(pose[2])
             rows = self.refine_rows[k]
+            if drop_labels:
+                rows = rows[~np.isin(self.labels[rows], drop_labels)]
             uv, grad = self._projected(rows, pose)
             search = 4.0 if it < 2 else 2.0
             ok = self._valid_points(uv, search + 2)
             uv, grad, rows = uv[ok], grad[ok], rows[ok]
             if len(rows) < MIN_POINTS:
-                return tuple(pose), residual, 0
+                return tuple(pose), residual, 0, {}
             t, _ = edge_offsets(level0, uv - (u0, v0), grad, search_px=search, polarity=np.ones(len(uv)), min_strength=2.0)
             found = np.isfinite(t)
             if found.sum() < MIN_POINTS:
-                return tuple(pose), residual, 0
+                return tuple(pose), residual, 0, {}
             uv, grad, rows, t = uv[found], grad[found], rows[found], t[found]
             # residual r = n . (p(pose) - q) with q = p + t n: r = -t; derivatives of p along n
             jac = np.empty((len(rows), 3))
@@ -334,16 +373,18 @@ class MatchModel:
                 jac[:, j] = np.einsum("ij,ij->i", uv_d - uv, grad) / steps[j]
             r = -t
             scale = 1.4826 * np.median(np.abs(r - np.median(r)))
-            c = max(4.685 * scale, _TUKEY_MIN_PX)
+            c = max(4.685 * scale, _TUKEY_MIN_PX if it >= 2 else 2.0)  # wide while still converging
             w = np.where(np.abs(r) < c, (1 - (r / c) ** 2) ** 2, 0.0)
             jw = jac * w[:, None]
             delta = np.linalg.lstsq(jw.T @ jac + 1e-9 * np.eye(3), -(jw.T @ r), rcond=None)[0]
             pose = pose + delta
             residual = float(np.sqrt(np.sum(w * r**2) / max(np.sum(w), 1e-9)))
             n_used = int(np.count_nonzero(w))
+            labels = self.labels[rows]
+            per_label = {int(k): float(np.median(np.abs(r[labels == k]))) for k in np.unique(labels)}
             if abs(delta[0]) < 1e-5 and abs(delta[1]) < 1e-5 and abs(delta[2]) < 1e-7:
                 break
-        return tuple(pose), residual, n_used
+        return tuple(pose), residual, n_used, per_label
 
     def _score(self, gu: np.ndarray, gv: np.ndarray, pose) -> float:
         """Steger's polarity-invariant similarity of the level-0 model at ``pose`` (unseen points excluded)."""

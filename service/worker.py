@@ -33,6 +33,8 @@ class Worker:
                 outcome = (True, fn(*args))
             except BaseException as e:  # handed to the awaiting coroutine, which decides
                 outcome = (False, e)
+            if future is None:  # submitted: nobody waits for the outcome
+                continue
             try:
                 loop.call_soon_threadsafe(_settle, future, outcome)
             except RuntimeError:  # the loop has closed: nobody is waiting any more
@@ -43,6 +45,10 @@ class Worker:
         future = loop.create_future()
         self._jobs.put((loop, future, fn, args))
         return await future
+
+    def submit(self, fn: Callable, *args) -> None:
+        """Run ``fn(*args)`` after the queued calls, dropping its result and errors (work ahead of need)."""
+        self._jobs.put((None, None, fn, args))
 
     def close(self, timeout_s: float = 0.0) -> bool:
         """Stop after the queued calls; wait up to ``timeout_s``; True when the thread has ended."""

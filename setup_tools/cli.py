@@ -218,13 +218,13 @@ def _dataset(args) -> Report:
 
 def _train(args) -> Report:
     try:
-        from setup_tools.segmentation import train as training
+        from setup_tools.segmentation.train import TrainConfig, run_training
     except ImportError as exc:
-        raise UserError(f"training needs the 'train' extra (torch): {exc}") from None
-    argv = ["--steps", str(args.steps), "--split", args.split, "--cache-dir", args.cache_dir, "--out", args.out]
-    if training.main(argv) != 0:
-        raise UserError("training failed")
-    return Report({"onnx": args.out}, f"wrote {args.out}")
+        raise UserError(f"training needs the 'train' extra (torch, onnx): {exc}") from None
+    config = TrainConfig(steps=args.steps, max_minutes=args.max_minutes, validate_every=args.validate_every)
+    summary = run_training(config=config, split_path=Path(args.split), cache_dir=Path(args.cache_dir), out=Path(args.out))
+    return Report(summary, f"wrote {summary['onnx']} ({summary['steps']} steps, {summary['seconds']:.0f} s, "
+                           f"validation accuracy {summary['best_val_accuracy']:.4f})")
 
 
 def _segment(args) -> Report:
@@ -467,7 +467,9 @@ def _add_segmentation_commands(sub) -> None:
     p.set_defaults(func=_dataset)
 
     p = sub.add_parser("train", help="train the pin network and export it to ONNX (needs the train extra)")
-    p.add_argument("--steps", type=int, default=4000)
+    p.add_argument("--steps", type=int, default=3600, help="training steps (default 3600)")
+    p.add_argument("--max-minutes", type=float, default=70.0, help="wall-time limit; the schedule anneals by it")
+    p.add_argument("--validate-every", type=int, default=200, help="steps between checkpoint selections")
     p.add_argument("--split", default=str(SPLIT_FILE))
     p.add_argument("--cache-dir", default=str(CACHE_DIR))
     p.add_argument("--out", default=str(DEFAULT_MODEL), help="ONNX file to write")
@@ -480,7 +482,7 @@ def _add_segmentation_commands(sub) -> None:
     p.add_argument("--cell", help="cell description YAML, for the gripper of --grasp (default: the paper-like cell)")
     p.add_argument("--units", choices=["m", "mm", "in"], help="units of a mesh file that does not state them")
     p.add_argument("--model", default=str(DEFAULT_MODEL), help="ONNX pin network (default: the shipped one)")
-    p.add_argument("--runs", type=int, default=4, help="point clouds (turned about z) averaged (default 4)")
+    p.add_argument("--runs", type=int, help="point clouds (turned about z) averaged (default: 4..12 by surface area)")
     p.add_argument("--out", help="folder for the coloured PLY and the PNG (default .cache/segment/NAME)")
     add_json_flag(p)
     p.set_defaults(func=_segment)
@@ -489,7 +491,7 @@ def _add_segmentation_commands(sub) -> None:
     p.add_argument("--model", default=str(DEFAULT_MODEL))
     p.add_argument("--split", default=str(SPLIT_FILE))
     p.add_argument("--cache-dir", default=str(CACHE_DIR))
-    p.add_argument("--runs", type=int, default=4)
+    p.add_argument("--runs", type=int, help="point clouds per part (default: 4..12 by surface area)")
     p.add_argument("--output", help="also write the full result (per model) as JSON here")
     add_json_flag(p)
     p.set_defaults(func=_evaluate_segmentation)

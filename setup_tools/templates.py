@@ -4,9 +4,11 @@ For every template angle the part (without fingers) is rendered at the chosen
 inspection pose; edge pixels are located to sub-pixel precision with the
 device's own edge detector (``service.edges``), lifted to 3-D with the rendered
 depth (the surface on the near side of the edge), and stored in the object
-frame with their edge tangent and polarity.  Pins take part in the searches, the
-refinement and the score only with their first ``pin_pose_length_mm`` (a bent
-pin must not pull the pose); fingers are not rendered here: the device masks the projected finger region at run time, where
+frame with their edge tangent and polarity.  Pins take part in the coarse
+searches only with their first ``pin_search_length_mm`` and in the refinement and
+the score with their first ``pin_pose_length_mm`` (a bent pin must not pull the
+pose; the device also drops a pin whose points disagree); fingers are not
+rendered here: the device masks the projected finger region at run time, where
 the true relative position of part and fingers is known.
 """
 
@@ -73,8 +75,9 @@ class TemplateSet:
 
 
 def angle_step_deg(max_radius_px: float, *, level: int = COARSE_LEVEL) -> float:
-    """Angle step at which no model point moves more than 1 px at the coarse level between templates."""
-    return float(np.degrees(2**level / max(max_radius_px, 1.0)))
+    """Angle step at which no model point moves more than 1.5 px at the coarse level between templates
+    (the 3x3 spread of the response maps covers the rest)."""
+    return float(np.degrees(1.5 * 2**level / max(max_radius_px, 1.0)))
 
 
 class MeshEdges:
@@ -149,7 +152,7 @@ def edge_points(result, camera, cam_T_obj: np.ndarray, labels_img: np.ndarray, m
     iu, iv = np.round(uv[:, 0]).astype(int), np.round(uv[:, 1]).astype(int)
     inside = (iu >= 0) & (iv >= 0) & (iu < depth.shape[1]) & (iv < depth.shape[0])
     uv, g, iu, iv = uv[inside], g[inside], iu[inside], iv[inside]
-    z = near[iv, iu]
+    z = near_z = near[iv, iu]
     # exact depth: the front-most mesh edge sample within 1 px of the image edge
     from scipy.spatial import cKDTree
 
@@ -182,6 +185,10 @@ def edge_points(result, camera, cam_T_obj: np.ndarray, labels_img: np.ndarray, m
     deepest = np.max(np.where(np.isfinite(s_z), s_z, -np.inf), axis=1)
     ambiguous = ~outer & np.isfinite(z_inner) & (deepest - z_inner > 1.0)
     z = np.where(outer & np.isfinite(z_outline), z_outline, np.where(ambiguous, np.inf, z_inner))
+    # no mesh edge within a pixel: a shading edge on a curved surface (a round lead under coaxial
+    # light darkens well inside its outline); it lies on the surface under the pixel
+    shading = ~hit.any(axis=1)
+    z = np.where(shading, np.where(np.isfinite(depth[iv, iu]), depth[iv, iu], near_z), z)
     finite = np.isfinite(z)
     uv, g, iu, iv, z = uv[finite], g[finite], iu[finite], iv[finite], z[finite]
     z_far = np.where(flips, far_all, np.nan)[finite]
@@ -192,6 +199,10 @@ def edge_points(result, camera, cam_T_obj: np.ndarray, labels_img: np.ndarray, m
     b_u, b_v = np.clip(iu - 2 * side[:, 0], 0, depth.shape[1] - 1), np.clip(iv - 2 * side[:, 1], 0, depth.shape[0] - 1)
     use_a = depth[a_v, a_u] <= depth[b_v, b_u]
     lab = np.where(use_a, labels_img[a_v, a_u], labels_img[b_v, b_u])
+    # where a pin leaves the body the edge bends through both: such junction points fit neither
+    lo = cv2.erode(np.where(labels_img >= 0, labels_img, 1 << 20).astype(np.float32), np.ones((5, 5), np.uint8))
+    hi = cv2.dilate(labels_img.astype(np.float32), np.ones((5, 5), np.uint8))
+    lab = np.where(lo[iv, iu] != hi[iv, iu], -1, lab)
     ideal = camera.undistort_pixels(uv)
     rays = np.stack([(ideal[:, 0] - camera.K[0, 2]) / camera.K[0, 0], (ideal[:, 1] - camera.K[1, 2]) / camera.K[1, 1],
                      np.ones(len(ideal))], 1)
@@ -213,7 +224,8 @@ def build_templates(
     angles_deg: np.ndarray,
     *,
     lighting: Lighting,
-    pin_pose_length_mm: float = 2.5,
+    pin_pose_length_mm: float = 5.0,
+    pin_search_length_mm: float = 1.5,
     renderer: Renderer | None = None,
 ) -> TemplateSet:
     """Render and extract one template per angle (rotation about the closing axis, degrees)."""
@@ -240,9 +252,11 @@ def build_templates(
             order = np.flatnonzero(keep)[_thin(uv[keep], 2.0)]
             uv, g, x_obj, lab, far_obj, flip_obj = uv[order], g[order], x_obj[order], lab[order], far_obj[order], flip_obj[order]
             stable = np.ones(len(lab), dtype=bool)
+            searchable = np.ones(len(lab), dtype=bool)
             for k, pin in pins.items():
                 along = (x_obj - pin.base_mm) @ pin.axis
                 stable &= ~((lab == k) & (along > pin_pose_length_mm))
+                searchable &= ~((lab == k) & (along > pin_search_length_mm))
             tangent_cam = np.stack([-g[:, 1], g[:, 0], np.zeros(len(g))], 1)
             tans.append(T.rotate_vectors(obj_T_cam, tangent_cam))
             pts.append(x_obj)
@@ -251,9 +265,9 @@ def build_templates(
             labs.append(lab.astype(np.int16))
             refine.append(stable.astype(np.uint8))
             for lv in LEVELS:
-                # the searches use the stable points too: a bent lead must not steer the coarse pose
-                stable_rows = np.flatnonzero(stable)
-                sel = stable_rows[_thin(uv[stable], 2.0 * 2**lv)] if lv else np.arange(len(uv))
+                # the searches see pins only near their base: a bent lead must not steer the coarse pose
+                rows_lv = np.flatnonzero(searchable)
+                sel = rows_lv[_thin(uv[searchable], 2.0 * 2**lv)] if lv else np.arange(len(uv))
                 level_index[lv].append(sel + offsets[-1])
                 level_offsets[lv].append(level_offsets[lv][-1] + len(sel))
             offsets.append(offsets[-1] + len(x_obj))

@@ -48,6 +48,13 @@ class Camera(ABC):
     def close(self) -> None:
         """Release the device; safe to call when not open."""
 
+    def prefetch(self) -> None:
+        """Prepare the next frame while this one is inspected (file sources decode ahead); may do nothing.
+
+        Called on the camera's thread right after a grab; errors are ignored here
+        (the next grab meets them again and reports them).
+        """
+
 
 def as_gray(image: np.ndarray, source: str) -> np.ndarray:
     """Check and convert a decoded frame to grayscale (H, W) uint8/uint16; raises ``CameraError(lost=False)``."""

@@ -4,8 +4,10 @@
 frame-number order and ignores the ``.json`` truth files (the device never sees
 the truth).  ``FolderCamera`` serves one image file, or every image in a folder
 sorted by name.  Both loop when asked; past the end without looping a grab is a
-lost camera (CAMERA_FAULT), as a disconnected camera would be.  Frames are read
-at grab time, so their exposure is always "after the trigger".
+lost camera (CAMERA_FAULT), as a disconnected camera would be.  The next file
+is decoded ahead (``prefetch``) while the current frame is inspected, as a
+real camera delivers frames already decoded; files have no exposure time, so
+the next file in order is "the frame taken after the trigger".
 """
 
 from __future__ import annotations
@@ -28,6 +30,7 @@ class _FileListCamera(Camera):
         self.loop = loop
         self._files: list[Path] = []
         self._next = 0
+        self._ahead: tuple[int, np.ndarray] | None = None  # (file index, decoded frame) from prefetch
 
     def _list(self) -> list[Path]:
         raise NotImplementedError
@@ -36,24 +39,42 @@ class _FileListCamera(Camera):
         files = self._list()
         if not files:
             raise CameraError(f"{self.name}: no frames in {self.path}")
-        self._files, self._next = files, 0
+        self._files, self._next, self._ahead = files, 0, None
 
-    def grab(self, *, after_ns: int, timeout_s: float) -> np.ndarray:
-        # read at grab time: the frame is "exposed" after the trigger by construction
+    def _index(self) -> int:
+        """The file the next grab serves (wrapping when looping); CameraError past the end."""
         if not self._files:
             raise CameraError(f"{self.name}: not open")
-        if self._next >= len(self._files):
-            if not self.loop:
-                raise CameraError(f"{self.name}: all {len(self._files)} frames of {self.path} served (loop: false)")
-            self._next = 0
-        f = self._files[self._next]
-        self._next += 1
+        if self._next < len(self._files):
+            return self._next
+        if not self.loop:
+            raise CameraError(f"{self.name}: all {len(self._files)} frames of {self.path} served (loop: false)")
+        return 0
+
+    def _read(self, i: int) -> np.ndarray:
+        f = self._files[i]
         if not f.is_file():
             raise CameraError(f"{self.name}: {f} has gone")
         return as_gray(cv2.imread(str(f), cv2.IMREAD_UNCHANGED), str(f))
 
+    def grab(self, *, after_ns: int, timeout_s: float) -> np.ndarray:
+        # files have no exposure time: the next file in order stands for the frame taken after the trigger
+        i = self._index()
+        ahead, self._ahead = self._ahead, None
+        frame = ahead[1] if ahead is not None and ahead[0] == i else self._read(i)
+        self._next = i + 1
+        return frame
+
+    def prefetch(self) -> None:
+        """Decode the next file now (a PNG of 1920x1080 takes 10-30 ms), so the next grab is instant."""
+        try:
+            i = self._index()
+            self._ahead = (i, self._read(i))
+        except CameraError:
+            self._ahead = None
+
     def close(self) -> None:
-        self._files = []
+        self._files, self._ahead = [], None
 
 
 class ReplayCamera(_FileListCamera):

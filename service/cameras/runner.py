@@ -79,7 +79,9 @@ class CameraRunner:
             raise CameraError(self.fault)
         call = functools.partial(self.camera.grab, after_ns=after_ns, timeout_s=timeout_s)
         try:
-            return await asyncio.wait_for(self._worker.run(call), timeout_s + _GRAB_SLACK_S)
+            frame = await asyncio.wait_for(self._worker.run(call), timeout_s + _GRAB_SLACK_S)
+            self._worker.submit(self.camera.prefetch)
+            return frame
         except asyncio.TimeoutError:
             raise GrabTimeout(f"{self.camera.name}: grab did not return within {timeout_s} s") from None
         except CameraError as e:

@@ -2,8 +2,11 @@
 
 ``segment_part(part)`` is the whole path the set-up uses:
 
-1. ``points`` points per cloud, area-weighted with face normals, ``runs`` clouds
-   (fresh samples, each turned about z by another angle: test-time augmentation);
+1. ``points`` points per cloud (the count the net was trained with: denser
+   clouds are outside what it has seen), area-weighted with face normals;
+   ``runs`` clouds (fresh samples, each turned about z by another angle:
+   test-time augmentation), by default one per ``MM2_PER_RUN`` of surface,
+   4..12, so that large parts get as many points per pin as small ones;
 2. pin probability per point from the ONNX net (``infer``);
 3. every mesh vertex takes the mean probability of its ``vote_k`` (15) nearest
    points; a face is pin when at least two of its vertices are.  Faces with
@@ -43,6 +46,7 @@ log = logging.getLogger(__name__)
 
 # A THT part is millimetres across; anything whose largest extent is below this was drawn in metres.
 MIN_PART_EXTENT_MM = 1.0
+MM2_PER_RUN = 400.0
 
 
 @dataclass(frozen=True)
@@ -107,7 +111,7 @@ def segment_part(
     model: str | Path = DEFAULT_MODEL,
     insertion_direction: np.ndarray | None = None,
     points: int | None = None,
-    runs: int = 4,
+    runs: int | None = None,
     vote_k: int = 15,
     refine_mm: float = 0.3,
     min_points: int = 5,
@@ -119,7 +123,7 @@ def segment_part(
 
     ``insertion_direction``: (3,) object-frame direction the pins must point along (from a grasp:
     :func:`grasp_insertion_direction`), or None to keep every pin.  ``points``: per cloud (default: the
-    count the net was trained with).  UserError for a mesh that looks like metres or has no area.
+    count the net was trained with); ``runs``: clouds (default: by surface area, see above).  UserError for a mesh that looks like metres or has no area.
     """
     started = time.perf_counter()
     extent = float(np.max(part.bounds_mm()[1] - part.bounds_mm()[0]))
@@ -128,8 +132,14 @@ def segment_part(
             f"{part.name}: the part is only {extent:.4g} mm across - it looks like it is in metres; "
             "load it with units 'm' (--units m)"
         )
+    if (runs is not None and runs < 1) or (points is not None and points < vote_k):
+        raise UserError(f"{part.name}: runs must be >= 1 and points >= {vote_k}, got runs={runs}, points={points}")
     net = load_net(str(model))
     count = points or net.points
+    if runs is None:
+        tri = part.vertices_mm[part.faces]
+        area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1).sum()
+        runs = int(np.clip(np.ceil(area / MM2_PER_RUN), 4, 12))
     rng = np.random.default_rng(seed)
     try:
         clouds = [sample_surface(part.vertices_mm, part.faces, count, rng=rng) for _ in range(runs)]
@@ -148,8 +158,9 @@ def segment_part(
     if insertion_direction is not None and pins:
         d = np.asarray(insertion_direction, dtype=np.float64)
         d = d / np.linalg.norm(d)
-        keep = [p for p in pins if p.axis @ d >= np.cos(np.radians(max_angle_deg))]
-        dropped = tuple(p for p in pins if p not in keep)
+        along = [p.axis @ d >= np.cos(np.radians(max_angle_deg)) for p in pins]
+        keep = [p for p, ok in zip(pins, along) if ok]
+        dropped = tuple(p for p, ok in zip(pins, along) if not ok)
         labels, pins = _renumber(labels, keep)
     warnings = []
     if not pins:

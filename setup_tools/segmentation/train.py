@@ -11,7 +11,8 @@ still anneals.  Every
 10th KiCad training model, never the test split) picks the checkpoint that is
 exported.
 
-Run: ``python -m setup_tools.segmentation.train --steps 4000`` (or ``pinspect-setup train``).
+Run: ``pinspect-setup train`` (or ``python -m setup_tools.segmentation.train``), after
+``pinspect-setup dataset``.
 """
 
 from __future__ import annotations
@@ -40,7 +41,7 @@ OPSET = 17
 
 @dataclass(frozen=True)
 class TrainConfig:
-    steps: int = 4000
+    steps: int = 3600
     batch: int = 8
     points: int = 2048
     k: int = K
@@ -50,9 +51,9 @@ class TrainConfig:
     procedural_fraction: float = 0.3
     width: int = 64
     layers: int = 4
-    validate_every: int = 250
+    validate_every: int = 200
     seed: int = 0
-    max_minutes: float = 80.0
+    max_minutes: float = 70.0
 
 
 def augment(points_mm: np.ndarray, normals: np.ndarray, rng: np.random.Generator):
@@ -209,6 +210,16 @@ def load_training_models(split: dict, *, cache_dir: Path = CACHE_DIR) -> tuple[l
     return [m for i, m in enumerate(models) if i % 10], validation
 
 
+def run_training(*, config: TrainConfig, split_path: Path = SPLIT_FILE, cache_dir: Path = CACHE_DIR,
+                 out: Path = DEFAULT_MODEL) -> dict:
+    """Train on the split's cached models (``pinspect-setup dataset`` first) with 2 threads; the summary."""
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s")
+    torch.set_num_threads(2)
+    kicad, validation = load_training_models(load_split(split_path), cache_dir=cache_dir)
+    return train(config=config, kicad=kicad, validation=validation, out_onnx=Path(out),
+                 work_dir=Path(cache_dir) / "training")
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m setup_tools.segmentation.train", description=__doc__.split("\n")[0])
     defaults = TrainConfig()
@@ -218,13 +229,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--cache-dir", type=Path, default=CACHE_DIR)
     parser.add_argument("--out", type=Path, default=DEFAULT_MODEL)
     args = parser.parse_args(argv)
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s")
-    torch.set_num_threads(2)
     config = TrainConfig(**{name: getattr(args, name) for name in asdict(defaults)})
-    kicad, validation = load_training_models(load_split(args.split), cache_dir=args.cache_dir)
-    summary = train(config=config, kicad=kicad, validation=validation, out_onnx=args.out,
-                    work_dir=args.cache_dir / "training")
-    print(json.dumps(summary))
+    print(json.dumps(run_training(config=config, split_path=args.split, cache_dir=args.cache_dir, out=args.out)))
     return 0
 
 

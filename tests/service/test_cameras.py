@@ -41,6 +41,25 @@ def test_replay_serves_frames_in_number_order_and_ignores_truth(tmp_path):
     assert e.value.lost and "loop: false" in str(e.value)
 
 
+def test_prefetch_decodes_ahead_without_changing_the_order(tmp_path):
+    for n, v in enumerate((10, 20, 30)):
+        cv2.imwrite(str(tmp_path / f"frame_{n:04d}.png"), np.full((4, 5), v, np.uint8))
+    cam = ReplayCamera(tmp_path, loop=True)
+    cam.open()
+    seen = []
+    for _ in range(5):
+        cam.prefetch()
+        seen.append(int(_grab(cam)[0, 0]))
+    assert seen == [10, 20, 30, 10, 20]
+    once = ReplayCamera(tmp_path, loop=False)
+    once.open()
+    for _ in range(3):
+        _grab(once)
+        once.prefetch()  # past the end: nothing to decode, no error here
+    with pytest.raises(CameraError):
+        _grab(once)
+
+
 def test_replay_of_a_missing_or_empty_folder_is_a_camera_fault(tmp_path):
     for path in (tmp_path / "nope", tmp_path):
         with pytest.raises(CameraError) as e:

@@ -1,0 +1,121 @@
+"""Pose accuracy and speed of the device matcher on simulated sets (issue 5), next to the paper.
+
+Per part: (a) the paper's protocol (calibration pose + 12 known offsets), (b) random frames
+clean, (c) random frames with noise sigma 3, blur sigma 1 px, exposure +-30 %, (d) the same with
+a tilt of up to 1 deg out of the grasp plane (a violation of the model, reported, not hidden),
+and 'not found' checks: frames of an empty gripper and of a different part.
+Errors: truth minus estimate of the in-hand offset; pin-tip error from the two poses.
+
+Usage: python benchmarks/bench_matching.py [--frames 200] [--parts led5mm header_1x4 dsub9 to220 cap_radial]
+Writes .cache/bench_matching/results.json and prints a Markdown table.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+from service.bundle import read_bundle
+from service.pipeline import Inspector
+from service.result import ResultCode
+from setup_tools.build import build_bundle
+from setup_tools.cell import default_cell
+from setup_tools.evaluate import evaluate_set
+from setup_tools.grasp import default_grasp, finger_mesh
+from setup_tools.parts import make_part
+from setup_tools.render import RenderItem, Renderer
+from setup_tools.scene import CellScene, InHandState
+from setup_tools.sensor import Disturbance, DisturbanceRange, Sensor
+from setup_tools.simulate import SimulationSpec, simulate_set
+
+NOISY = DisturbanceRange(noise_sigma=3.0, blur_sigma_px=1.0, exposure=0.3)
+HOLES = {"led5mm": 0.9, "header_1x4": 1.2, "dsub9": 1.1}  # the paper's holes; others: pin + 0.4 mm
+
+
+def not_found_rate(bundle, part, other, cell, frames: int, seed: int) -> dict:
+    """Share of 'found' answers on frames of an empty gripper and of a different part (both should be 0)."""
+    inspector = Inspector(bundle)
+    pose = cell.pose(None)
+    grasp = default_grasp(part, cell.gripper)
+    other_grasp = default_grasp(other, cell.gripper)
+    sensor = Sensor(cell.camera.width, cell.camera.height)
+    rng = np.random.default_rng(seed)
+    found = {"empty": 0, "other": 0}
+    scores = {"empty": [], "other": []}
+    with Renderer(cell.camera) as r:
+        fingers = [RenderItem(finger_mesh(cell.gripper, grasp.gap_mm), pose.cam_T_g)]
+        scene = CellScene(cell, other, other_grasp, pose)
+        for i in range(frames):
+            d = NOISY.draw(rng)
+            for kind in found:
+                if kind == "empty":
+                    items = fingers
+                else:
+                    s = InHandState(rng.uniform(-2.5, 2.5), rng.uniform(-2.5, 2.5), rng.uniform(-10, 10))
+                    items = scene.items(other, s.g_T_obj(other_grasp))
+                image = sensor.expose(r.render(items, lighting=cell.lighting).gray, d, bit_depth=8, rng=rng)
+                res = inspector.inspect(image)
+                found[kind] += res.code not in (ResultCode.PART_NOT_FOUND, ResultCode.POSE_OUT_OF_RANGE)
+                scores[kind].append(res.match_score)
+    return {k: {"found": v, "frames": frames, "max_score": float(np.max(scores[k]))} for k, v in found.items()}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--frames", type=int, default=200)
+    ap.add_argument("--not-found-frames", type=int, default=200)
+    ap.add_argument("--parts", nargs="+", default=["led5mm", "header_1x4", "dsub9", "to220", "cap_radial"])
+    ap.add_argument("--out", type=Path, default=Path(".cache/bench_matching"))
+    args = ap.parse_args()
+    cell = default_cell()
+    results = {}
+    for name in args.parts:
+        part = make_part(name)
+        grasp = default_grasp(part, cell.gripper)
+        root = args.out / name
+        t = time.perf_counter()
+        report = build_bundle(part, cell, grasp, root / f"{name}.pinb", hole_diameter_mm=HOLES.get(name))
+        bundle = read_bundle(report.bundle)
+        row = {"build_s": time.perf_counter() - t, "bundle_mb": bundle.nbytes() / 1e6}
+        sets = {
+            "paper": SimulationSpec(protocol="paper"),
+            "clean": SimulationSpec(frames=args.frames, seed=1),
+            "noisy": SimulationSpec(frames=args.frames, seed=2, disturbances=NOISY),
+            "tilt1deg": SimulationSpec(frames=args.frames, seed=3, disturbances=NOISY, tilt_deg=1.0),
+        }
+        for kind, spec in sets.items():
+            simulate_set(part, cell, grasp, spec, root / kind, overwrite=True, show_progress=False)
+            row[kind] = evaluate_set(bundle, root / kind, show_progress=False)["summary"]
+            s = row[kind]
+            print(f"{name} {kind}: mean {s['pos_err_mean_mm']:.4f} max {s['pos_err_max_mm']:.4f} mm, "
+                  f"angle max {s['angle_err_max_deg']:.4f} deg, tip max {s['tip_err_max_mm']:.4f} mm, "
+                  f"found {100 * s['found_rate']:.1f} %, within 0.2 mm {100 * s['found_within_0.2mm_rate']:.1f} %, "
+                  f"match p50 {s['match_ms_p50']:.1f} p99 {s['match_ms_p99']:.1f} ms", flush=True)
+        other = make_part("dsub9" if name != "dsub9" else "led5mm")
+        row["not_found"] = not_found_rate(bundle, part, other, cell, args.not_found_frames, seed=4)
+        print(f"{name} not found: {row['not_found']}", flush=True)
+        results[name] = row
+    args.out.mkdir(parents=True, exist_ok=True)
+    (args.out / "results.json").write_text(json.dumps(results, indent=1))
+    print("\n| part | set | mean / max error (mm) | angle max (deg) | tip max (mm) | found & <= 0.2 mm | match p50 / p99 (ms) |")
+    print("|---|---|---|---|---|---|---|")
+    for name, row in results.items():
+        for kind in ("paper", "clean", "noisy", "tilt1deg"):
+            s = row[kind]
+            print(f"| {name} | {kind} | {s['pos_err_mean_mm']:.4f} / {s['pos_err_max_mm']:.4f} | {s['angle_err_max_deg']:.3f} | "
+                  f"{s['tip_err_max_mm']:.3f} | {100 * s['found_within_0.2mm_rate']:.1f} % | "
+                  f"{s['match_ms_p50']:.1f} / {s['match_ms_p99']:.1f} |")
+    print("\n| part | build (s) | bundle arrays (MB) | empty gripper found | other part found |")
+    print("|---|---|---|---|---|")
+    for name, row in results.items():
+        nf = row["not_found"]
+        print(f"| {name} | {row['build_s']:.1f} | {row['bundle_mb']:.1f} | {nf['empty']['found']}/{nf['empty']['frames']} | "
+              f"{nf['other']['found']}/{nf['other']['frames']} |")
+
+
+if __name__ == "__main__":
+    main()
