@@ -117,6 +117,35 @@ def _status(args) -> Report:
     return Report(s, "\n".join(lines))
 
 
+def _inspect(args) -> Report:
+    """Offline inspection of image files with a bundle: the device's own pipeline, no daemon."""
+    from pathlib import Path
+
+    from service.bundle import read_bundle
+    from service.pipeline import Inspector
+
+    inspector = Inspector(read_bundle(args.bundle))
+    path = Path(args.images)
+    if not path.exists():
+        raise UserError(f"{path}: no such image file or folder")
+    files = sorted(p for p in path.iterdir() if p.suffix.lower() in (".png", ".tif", ".tiff", ".bmp", ".jpg")) if path.is_dir() else [path]
+    if not files:
+        raise UserError(f"{path}: no images (.png .tif .bmp .jpg)")
+    rows, lines = [], []
+    for f in files:
+        image = cv2.imread(str(f), cv2.IMREAD_UNCHANGED)
+        if image is None or image.ndim != 2:
+            raise UserError(f"{f}: not a readable grey image")
+        r = inspector.inspect(image)
+        rows.append({"image": str(f), **r.to_dict()})
+        verdict = "ACCEPT" if r.accept else f"REJECT {r.code.name.lower()}"
+        lines.append(f"{f.name}: {verdict}  dx {r.dx_mm:+.3f} mm  dy {r.dy_mm:+.3f} mm  dtheta {r.dtheta_deg:+.3f} deg  "
+                     f"score {r.match_score:.2f}  {r.timings_ms.get('total', 0):.0f} ms" + (f"  ({r.message})" if r.message else ""))
+    accepted = sum(r["accept"] for r in rows)
+    lines.append(f"{accepted}/{len(rows)} accepted")
+    return Report({"results": rows, "accepted": accepted, "images": len(rows)}, "\n".join(lines))
+
+
 def _port(text: str) -> int:
     value = int(text)
     if not 1 <= value <= 65535:
@@ -148,6 +177,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--timeout", type=float, default=5.0, help="seconds to wait for each handshake step")
     add_json_flag(p)
     p.set_defaults(func=_plc_sim)
+
+    p = sub.add_parser("inspect", help="inspect image files offline with a bundle (the device pipeline, no daemon)")
+    p.add_argument("bundle", help="part bundle (.pinb)")
+    p.add_argument("images", help="an image file or a folder of them")
+    add_json_flag(p)
+    p.set_defaults(func=_inspect)
 
     p = sub.add_parser("status", help="what the daemon's state folder says: recipe, last result, last rejected image")
     where = p.add_mutually_exclusive_group()
