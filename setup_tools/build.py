@@ -28,7 +28,7 @@ from setup_tools.templates import COARSE_LEVEL, angle_step_deg, build_templates
 
 FINGER_MARGIN_PX = 3
 WINDOW_MARGIN_PX = 24
-MIN_SCORE = 0.6
+MIN_SCORE = 0.75  # Steger similarity of the visible model; other parts reached 0.62 on the LED model
 DEFAULT_CLEARANCE_MM = 0.4  # hole = pin + this when the integrator gives no hole diameter
 
 
