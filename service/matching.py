@@ -204,8 +204,8 @@ class MatchModel:
                 break
         best = None
         for start in tried[:2]:
-            pose, residual, n_points = self._refine(level0, start)
-            score = self._score(gu, gv, pose)
+            pose, residual, n_points, bent = self._refine(level0, start)
+            score = self._score(gu, gv, pose, drop_labels=bent)
             if best is None or score > best[0] + 0.01:
                 best = (score, pose, residual, n_points)
         score, pose, residual, n_points = best
@@ -328,15 +328,17 @@ class MatchModel:
         iv = np.clip(np.round(uv[:, 1]).astype(int), 0, self.camera.height - 1)
         return ok & (self.finger_distance[iv, iu] > margin)
 
-    def _refine(self, level0: np.ndarray, pose) -> tuple[tuple, float, int]:
-        """Refine; then, if a pin's points disagree with the rest (a bent pin), refine again without it."""
+    def _refine(self, level0: np.ndarray, pose) -> tuple[tuple, float, int, tuple]:
+        """Refine; then, if a pin's points disagree with the rest (a bent pin), refine again without it.
+
+        Returns (pose, residual px, points used, labels of the pins left out)."""
         refined, residual, n, per_label = self._gauss_newton(level0, pose, drop_labels=())
         body = per_label.pop(0, None)
         reference = max(body if body is not None else np.median(list(per_label.values()) or [0.0]), 0.05)
         bent = tuple(k for k, m in per_label.items() if m > max(3 * reference, _BENT_PIN_PX))
         if bent:
             refined, residual, n, _ = self._gauss_newton(level0, pose, drop_labels=bent)
-        return refined, residual, n
+        return refined, residual, n, bent
 
     def _gauss_newton(self, level0: np.ndarray, pose, *, drop_labels: tuple, iterations: int = 6):
         """Gauss-Newton on point-to-edge distances along the projected normals (Tukey weights).
@@ -386,10 +388,13 @@ class MatchModel:
                 break
         return tuple(pose), residual, n_used, per_label
 
-    def _score(self, gu: np.ndarray, gv: np.ndarray, pose) -> float:
+    def _score(self, gu: np.ndarray, gv: np.ndarray, pose, *, drop_labels: tuple = ()) -> float:
         """Steger's polarity-invariant similarity of the level-0 model at ``pose`` (unseen points excluded)."""
         k = self.template_of(pose[2])
-        uv, grad = self._projected(self.refine_rows[k], pose)
+        rows = self.refine_rows[k]
+        if drop_labels:  # a bent pin is the pin check's business, not evidence against the pose
+            rows = rows[~np.isin(self.labels[rows], drop_labels)]
+        uv, grad = self._projected(rows, pose)
         ok = self._valid_points(uv, 1)
         if ok.sum() < MIN_POINTS:
             return 0.0

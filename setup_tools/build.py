@@ -19,11 +19,13 @@ from service import __version__
 from service import transforms as T
 from service.bundle import SCHEMA_VERSION, write_bundle
 from service.errors import UserError
+from service.pin_check import PinModel, calibrate_pin_look
 from setup_tools.cell import Cell, InspectionPose
 from setup_tools.grasp import Grasp, finger_mesh
 from setup_tools.mesh import PartMesh
 from setup_tools.render import RenderItem, Renderer
 from setup_tools.scene import CellScene, range_corners
+from setup_tools.sensor import FULL_SCALE_GREY
 from setup_tools.templates import COARSE_LEVEL, angle_step_deg, build_templates
 
 FINGER_MARGIN_PX = 3
@@ -69,6 +71,18 @@ def _pins_with_limits(part: PartMesh, hole_diameter_mm) -> list[dict]:
         if hole <= p.diameter_mm:
             raise UserError(f"pin {p.index}: hole diameter {hole:.3f} mm is not larger than the pin ({p.diameter_mm:.3f} mm)")
         out.append({**p.to_dict(), "hole_diameter_mm": float(hole), "allowed_deviation_mm": float((hole - p.diameter_mm) / 2)})
+    return out
+
+
+def _pin_looks(part: PartMesh, cell: Cell, pose: InspectionPose, grasp: Grasp, pins: list[dict],
+               renderer: Renderer) -> list[dict]:
+    """Each pin's bar polarity and apparent width, measured on a clean render in the fingers."""
+    result = renderer.render(CellScene(cell, part, grasp, pose).items(part, grasp.g_T_obj), lighting=cell.lighting)
+    image = result.gray * np.float32(FULL_SCALE_GREY)
+    out = []
+    for p in pins:
+        polarity, width = calibrate_pin_look(image, cell.camera, pose.cam_T_g @ grasp.g_T_obj, PinModel.from_manifest(p))
+        out.append({**p, "bar_polarity": polarity, "bar_width_mm": width})
     return out
 
 
@@ -136,6 +150,9 @@ def build_bundle(
         t = time.perf_counter()
         mask = finger_mask(cell, pose, grasp, renderer)
         stages["finger_mask"] = time.perf_counter() - t
+        t = time.perf_counter()
+        pins = _pin_looks(part, cell, pose, grasp, pins, renderer)
+        stages["pin_models"] = time.perf_counter() - t
     window = search_window(part, cell, pose, grasp, dtheta_deg=cell.in_hand_range.dtheta_deg + step)
 
     t = time.perf_counter()

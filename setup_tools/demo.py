@@ -22,7 +22,7 @@ import shutil
 import statistics
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import cv2
@@ -43,6 +43,7 @@ from setup_tools.contact_sheet import GREEN, RED
 from setup_tools.grasp import default_grasp
 from setup_tools.parts import make_part
 from setup_tools.progress import progress
+from setup_tools.render import Lighting
 from setup_tools.sensor import DisturbanceRange
 from setup_tools.simulate import BendRange, SimulationSpec, simulate_set
 
@@ -78,6 +79,12 @@ class Component:
         return self.truth["any_bent"]
 
     @property
+    def bent_pin_flagged(self) -> bool:
+        """A bent component rejected as a pin defect with its bent pin(s) among the failed ones."""
+        bent = {p["index"] for p in self.truth["pins"] if p["bent"]}
+        return self.cycle["code_name"] == "pin_defect" and not bent & set(self.cycle["pins_ok"])
+
+    @property
     def correct(self) -> bool:
         """Straight: accepted and every pin in its hole; bent: rejected."""
         if self.bent:
@@ -103,7 +110,7 @@ def line_of_sight_obj(manifest: dict) -> np.ndarray:
 def render_run(part, cell, grasp, folder: Path, *, components: int, bent: int, angles, seed: int) -> list[tuple[Path, dict]]:
     """(frame, truth) in production order: straight and bent sub-sets (bends towards obj +x / -x), shuffled."""
     rng = np.random.default_rng(seed)
-    directions = rng.choice(BEND_DIRECTIONS_DEG, size=bent)
+    directions = np.resize(BEND_DIRECTIONS_DEG, bent)  # both directions in every run; the order is shuffled below
     subsets = [("straight", components - bent, BendRange(fraction=0.0))]
     subsets += [(f"bent_{d:03.0f}deg", int(np.sum(directions == d)), BendRange(fraction=1.0, pins=1, angle_deg=angles, direction_deg=d))
                 for d in BEND_DIRECTIONS_DEG]
@@ -212,14 +219,14 @@ def draw_overlay(c: Component, model: MatchModel, manifest: dict, c_g: np.ndarra
     pose = (off[0, 3], off[1, 3], math.atan2(off[1, 0], off[0, 0]))
     rows = model.refine_rows[model.template_of(pose[2])]
     for uv in model.project(pose, model.model_points(rows, pose)):
-        cv2.circle(img, px(uv), int(s * 16), (255, 200, 0), -1, cv2.LINE_AA, shift=4)
+        cv2.circle(img, px(uv), int(s * 8), (255, 200, 0), -1, cv2.LINE_AA, shift=4)
     cam = model.camera
     cam_T_obj = model.cam_T_g @ g_T_meas
     ok_pins = set(c.cycle["pins_ok"])
     fit = {p["index"]: p["fits"] for p in c.insertion["pins"]}
     for p in manifest["pins"]:
         base, tip = cam.project(T.apply(cam_T_obj, np.array([p["base_mm"], p["tip_mm"]])))
-        cv2.line(img, px(base), px(tip), GREEN if p["index"] in ok_pins else RED, max(1, int(s)), cv2.LINE_AA, shift=4)
+        cv2.line(img, px(base), px(tip), GREEN if p["index"] in ok_pins else RED, max(2, int(2 * s)), cv2.LINE_AA, shift=4)
         hole = T.apply(model.cam_T_g @ T.invert(c_g) @ g_T_ref, np.asarray(p["tip_mm"])[None])
         r_px = p["hole_diameter_mm"] / 2 * cam.K[0, 0] / hole[0, 2] * s
         cv2.circle(img, px(cam.project(hole)[0]), int(round(r_px * 16)), GREEN if fit[p["index"]] else RED, max(1, int(s)),
@@ -245,7 +252,9 @@ def draw_overlay(c: Component, model: MatchModel, manifest: dict, c_g: np.ndarra
 
 def summarise(part: str, comps: list[Component], pose_errors: list[float]) -> dict:
     """One row of the paper-style table."""
-    worst = lambda bent: [c.cycle["worst_pin_score"] for c in comps if c.bent == bent]  # noqa: E731
+    def worst(bent: bool) -> list[float]:
+        return [c.cycle["worst_pin_score"] for c in comps if c.bent == bent]
+
     cycle_ms = [c.cycle["trigger_to_valid_ms"] for c in comps]
     return {
         "part": part,
@@ -254,6 +263,8 @@ def summarise(part: str, comps: list[Component], pose_errors: list[float]) -> di
         "inserted": sum(c.cycle["accept"] for c in comps),
         "rejected": sum(not c.cycle["accept"] for c in comps),
         "correct": sum(c.correct for c in comps),
+        "bent_rejected": sum(not c.cycle["accept"] for c in comps if c.bent),
+        "bent_pin_flagged": sum(c.bent_pin_flagged for c in comps if c.bent),
         "straight_fit": sum(c.cycle["accept"] and c.insertion["fits"] for c in comps if not c.bent),
         "worst_pin_bent": [min(worst(True)), max(worst(True))] if worst(True) else None,
         "worst_pin_straight": [min(worst(False)), max(worst(False))] if worst(False) else None,
@@ -282,10 +293,10 @@ def write_index(out: Path, comps: list[Component], table: str) -> Path:
 
 
 def run_demo(out: Path, *, parts=DEMO_PARTS, components: int = 10, bent: int = 5, seed: int = 7,
-             show_progress: bool = True) -> dict:
-    """The whole flow; returns the report (rows, components, timings, conditions, picture paths)."""
+             lighting: str = "front", show_progress: bool = True) -> dict:
+    """The whole flow in the default cell (``lighting``: front or backlight); returns the report."""
     out = Path(out)
-    cell = default_cell()
+    cell = replace(default_cell(), lighting=Lighting(mode=lighting))
     timings, conditions = {}, {}
     t0 = time.perf_counter()
     bundles, held, comps, schedule = {}, {}, [], []
@@ -297,7 +308,8 @@ def run_demo(out: Path, *, parts=DEMO_PARTS, components: int = 10, bent: int = 5
     timings["build_s"] = time.perf_counter() - t0
 
     t = time.perf_counter()
-    manifests = {name: read_bundle(path).manifest for name, path in bundles.items()}
+    loaded = {name: read_bundle(path) for name, path in bundles.items()}
+    manifests = {name: b.manifest for name, b in loaded.items()}
     for k, (name, hole) in enumerate(parts):
         part, grasp = held[name]
         angles = bend_angles(manifests[name]["pins"])
@@ -325,7 +337,7 @@ def run_demo(out: Path, *, parts=DEMO_PARTS, components: int = 10, bent: int = 5
     timings["daemon_s"] = time.perf_counter() - t
 
     t = time.perf_counter()
-    models = {name: MatchModel(b.manifest, b.arrays) for name, b in ((n, read_bundle(p)) for n, p in bundles.items())}
+    models = {name: MatchModel(b.manifest, b.arrays) for name, b in loaded.items()}
     pose_errors = {name: [] for name, _ in parts}
     for c in progress(comps, desc="insert + overlays", enabled=show_progress):
         m = manifests[c.part]
@@ -340,9 +352,9 @@ def run_demo(out: Path, *, parts=DEMO_PARTS, components: int = 10, bent: int = 5
     report = {
         "ok": all(c.correct for c in comps),
         "rows": rows,
-        "conditions": {"offsets": {"dx_mm": cell.in_hand_range.dx_mm, "dy_mm": cell.in_hand_range.dy_mm,
+        "conditions": {"lighting": lighting, "offsets": {"dx_mm": cell.in_hand_range.dx_mm, "dy_mm": cell.in_hand_range.dy_mm,
                                    "dtheta_deg": cell.in_hand_range.dtheta_deg},
-                       "disturbances": LIGHT.__dict__, "bend_directions_deg": list(BEND_DIRECTIONS_DEG), "parts": conditions},
+                       "disturbances": asdict(LIGHT), "bend_directions_deg": list(BEND_DIRECTIONS_DEG), "parts": conditions},
         "components": [{"part": c.part, "number": c.number, "frame": str(c.frame), "truth_in_hand": c.truth["in_hand"],
                         "bent_pins": [p for p in c.truth["pins"] if p["bent"]], "cycle": c.cycle,
                         "insertion": c.insertion, "correct": c.correct, "overlay": c.overlay} for c in comps],
@@ -356,32 +368,45 @@ def run_demo(out: Path, *, parts=DEMO_PARTS, components: int = 10, bent: int = 5
 
 def format_table(report: dict) -> str:
     """The paper-style table, the conditions it ran under, and any wrong decision."""
-    rng = lambda v: "-" if v is None else f"{v[0]:.2f}..{v[1]:.2f}"  # noqa: E731
-    lines = [f"{'part':<11} {'comp':>4} {'bent':>4} {'inserted':>8} {'rejected':>8} {'correct':>7} "
-             f"{'WORST_PIN bent':>14} {'straight':>10} {'pose err mm':>12} {'cycle ms':>12}",
-             f"{'':<11} {'':>4} {'':>4} {'':>8} {'':>8} {'':>7} {'min..max':>14} {'min..max':>10} {'mean / max':>12} {'med / max':>12}"]
+    def rng(v) -> str:
+        return "-" if v is None else f"{v[0]:.2f}..{v[1]:.2f}"
+
+    lines = [f"{'part':<11} {'comp':>4} {'bent':>4} {'inserted':>8} {'rejected':>8} {'correct':>7} {'bent pin':>8} "
+             f"{'WORST_PIN bent':>14} {'straight':>10} {'pose err mm':>13} {'cycle ms':>11}",
+             f"{'':<11} {'':>4} {'':>4} {'':>8} {'':>8} {'':>7} {'flagged':>8} {'min..max':>14} {'min..max':>10} "
+             f"{'mean / max':>13} {'med / max':>11}"]
     for r in report["rows"]:
         lines.append(f"{r['part']:<11} {r['components']:>4} {r['bent']:>4} {r['inserted']:>8} {r['rejected']:>8} "
-                     f"{r['correct']:>4}/{r['components']:<2} {rng(r['worst_pin_bent']):>14} {rng(r['worst_pin_straight']):>10} "
-                     f"{r['pose_error_mm'][0]:>5.3f} / {r['pose_error_mm'][1]:<5.3f} {r['cycle_ms'][0]:>5.0f} / {r['cycle_ms'][1]:<5.0f}")
+                     f"{r['correct']:>4}/{r['components']:<2} {r['bent_pin_flagged']:>6}/{r['bent']:<1} "
+                     f"{rng(r['worst_pin_bent']):>14} {rng(r['worst_pin_straight']):>10} "
+                     f"{r['pose_error_mm'][0]:>6.3f} / {r['pose_error_mm'][1]:<5.3f} {r['cycle_ms'][0]:>4.0f} / {r['cycle_ms'][1]:<4.0f}")
     total = sum(r["components"] for r in report["rows"])
     lines.append(f"correct decisions: {sum(r['correct'] for r in report['rows'])}/{total}; straight inserted within tolerance: "
-                 f"{sum(r['straight_fit'] for r in report['rows'])}/{total - sum(r['bent'] for r in report['rows'])}")
+                 f"{sum(r['straight_fit'] for r in report['rows'])}/{total - sum(r['bent'] for r in report['rows'])}; "
+                 f"bent rejected: {sum(r['bent_rejected'] for r in report['rows'])}/"
+                 f"{sum(r['bent'] for r in report['rows'])}")
     cond = report["conditions"]
     o, d = cond["offsets"], cond["disturbances"]
-    lines.append(f"conditions: in-hand offsets uniform +-{o['dx_mm']} / +-{o['dy_mm']} mm, +-{o['dtheta_deg']} deg; "
+    lines.append(f"conditions: {cond['lighting']} lighting; in-hand offsets uniform +-{o['dx_mm']} / +-{o['dy_mm']} mm, +-{o['dtheta_deg']} deg; "
                  f"noise sigma {d['noise_sigma']}, blur sigma {d['blur_sigma_px']} px, exposure +-{d['exposure']:.0%}, "
                  f"vignetting <= {d['vignetting']}")
     for name, p in cond["parts"].items():
         los = ", ".join(f"{x:+.2f}" for x in p["line_of_sight_obj"])
         lines.append(f"  {name}: hole {p['hole_mm']} mm; one pin bent {p['bend_deg'][0]:.1f}..{p['bend_deg'][1]:.1f} deg towards "
                      f"obj +x or -x (bend dir 0/180 deg), across the line of sight (camera looks along obj ({los}))")
-    lines.append("WORST_PIN = worst measured tip deviation / hole clearance (> 1 rejects); pose error = mean distance of the "
-                 "pin tips between measured and true pose; cycle = PLC trigger -> RESULT_VALID")
+    lines.append("WORST_PIN = worst measured tip deviation / hole clearance (> 1 rejects; a pin whose tip leaves the check's "
+                 "search corridor fails as not observable and adds no value); bent pin flagged = rejected as pin_defect with "
+                 "the bent pin among the failed ones; pose error = mean distance of the pin tips between measured and true "
+                 "pose (found parts); cycle = PLC trigger -> RESULT_VALID")
     for c in report["components"]:
+        if c["correct"] and c["bent_pins"] and c["cycle"]["code_name"] != "pin_defect":
+            lines.append(f"note: {c['part']} #{c['number']} (bent) rejected as {c['cycle']['code_name']} "
+                         f"(match score {c['cycle']['match_score']:.2f}): {c['frame']}")
         if not c["correct"]:
+            bent = ", ".join(f"pin {p['index']} {p['bend_angle_deg']:.1f} deg dir {p['bend_direction_deg']:.0f} tip "
+                             f"{p['tip_deviation_mm']:.3f} mm" for p in c["bent_pins"]) or "none"
             lines.append(f"WRONG: {c['part']} #{c['number']} {c['frame']}: code {c['cycle']['code_name']}, WORST_PIN "
-                         f"{c['cycle']['worst_pin_score']:.2f}, pins ok {c['cycle']['pins_ok']}, bent {c['bent_pins']}, "
+                         f"{c['cycle']['worst_pin_score']:.2f}, pins ok {c['cycle']['pins_ok']}, truth bent: {bent}, "
                          f"insertion worst {c['insertion']['worst_mm']:.3f} mm")
     t = report["timings_s"]
     lines.append(f"time: {t['total_s']:.1f} s (build {t['build_s']:.1f}, render {t['render_s']:.1f}, daemon + PLC "
@@ -395,13 +420,15 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--components", type=int, default=10, help="per part")
     parser.add_argument("--bent", type=int, default=5, help="per part, one bent pin each")
     parser.add_argument("--seed", type=int, default=7)
+    parser.add_argument("--lighting", choices=("front", "backlight"), default="front", help="the cell's lighting")
     parser.add_argument("--json", action="store_true", help="print one JSON object instead of the table")
     args = parser.parse_args(argv)
     if not 0 <= args.bent <= args.components or args.components < 1:
         print(f"error: --bent must be in 0..--components (>= 1), got {args.bent} of {args.components}", file=sys.stderr)
         return 2
     try:
-        report = run_demo(args.out, components=args.components, bent=args.bent, seed=args.seed, show_progress=not args.json)
+        report = run_demo(args.out, components=args.components, bent=args.bent, seed=args.seed, lighting=args.lighting,
+                            show_progress=not args.json)
     except UserError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

@@ -88,12 +88,15 @@ def test_replayed_set_through_the_handshake_matches_the_truth(led, tmp_path):
         assert cycle["dx_mm"] == pytest.approx(result.dx_mm, abs=1e-5)  # float32 on the wire
         # the inspection's part: the verdict and the pose match the simulated truth
         truth = json.loads((led / "set" / f"frame_{i:04d}.json").read_text())
-        assert cycle["code_name"] in ("accept", "pin_defect"), (i, result.message)
+        # a part with a lead bent 8-15 deg and pushed deep into the fingers may not be localised at all:
+        # then it is rejected as not found, which is still a reject
+        allowed = ("accept", "pin_defect") + (("part_not_found",) if truth["any_bent"] else ())
+        assert cycle["code_name"] in allowed, (i, result.message)
         assert cycle["accept"] == (not truth["any_bent"]), i
-        measured = np.array(result.g_T_obj).reshape(4, 4)
         # with a lead bent 8-15 deg the pose rests on the body alone; where the part also sits deep in
         # the fingers that is too little for 0.1 mm (a known limit, see the matcher's notes), so the
         # pose is held to the truth on the straight parts and the bent ones must be rejected
         if not truth["any_bent"]:
+            measured = np.array(result.g_T_obj).reshape(4, 4)
             assert np.allclose(measured[:3, 3], np.array(truth["g_T_obj"])[:3, 3], atol=0.1), i
         assert cycle["trigger_to_valid_ms"] < 1000
