@@ -20,7 +20,7 @@ the search runs over (dx, dy, dtheta) only:
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import cv2
 import numpy as np
@@ -340,7 +340,29 @@ class MatchModel:
             refined, residual, n, _ = self._gauss_newton(level0, pose, drop_labels=bent)
         return refined, residual, n, bent
 
-    def _gauss_newton(self, level0: np.ndarray, pose, *, drop_labels: tuple, iterations: int = 6):
+    def polish(self, image: np.ndarray, result: MatchResult) -> MatchResult:
+        """Refit a found pose with the whole pins, once the pin check has found them all straight.
+
+        The searches and the first fit trust pins only near their base; on a part whose body hides in
+        the fingers (a radial LED) the long straight leads then fix the direction along them and the
+        angle far better.
+        """
+        if not result.found:
+            return result
+        u0, v0, u1, v1 = self.window
+        crop = image[v0:v1, u0:u1].astype(np.float32)
+        if image.dtype == np.uint16:
+            crop *= np.float32(1 / 257)
+        start = (result.dx_mm, result.dy_mm, np.radians(result.dtheta_deg))
+        pose, residual, n, _ = self._gauss_newton(smoothed(crop), start, drop_labels=(), whole_pins=True)
+        if n < MIN_POINTS or not np.isfinite(residual):
+            return result
+        dx, dy, dth = pose
+        return replace(result, dx_mm=float(dx), dy_mm=float(dy), dtheta_deg=float(np.degrees(dth)),
+                       g_T_obj=self.g_T_obj(dx, dy, dth), residual_px=float(residual), points=int(n))
+
+    def _gauss_newton(self, level0: np.ndarray, pose, *, drop_labels: tuple, iterations: int = 6,
+                      whole_pins: bool = False):
         """Gauss-Newton on point-to-edge distances along the projected normals (Tukey weights).
 
         Returns (pose, weighted RMS residual px, points used, {label: median |residual| px}).
@@ -351,7 +373,7 @@ class MatchModel:
         steps = (1e-3, 1e-3, 1e-5)  # mm, mm, rad for numeric derivatives
         for it in range(iterations):
             k = self.template_of(pose[2])
-            rows = self.refine_rows[k]
+            rows = np.arange(self.offsets[k], self.offsets[k + 1]) if whole_pins else self.refine_rows[k]
             if drop_labels:
                 rows = rows[~np.isin(self.labels[rows], drop_labels)]
             uv, grad = self._projected(rows, pose)

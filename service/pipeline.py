@@ -58,9 +58,12 @@ class Inspector:
         t = time.perf_counter()
         pins = check_pins(image, cam, self.model.cam_T_g @ m.g_T_obj, self.pins)
         timings["pins"] = _ms(t)
+        failed = [p for p in pins if not p.ok]
+        if not failed:  # straight pins: let their whole length fix the pose
+            m = self.model.polish(image, m)
+            timings["polish"] = _ms(t)
         ref = self.model.g_T_nominal if reference_g_T_obj is None else np.asarray(reference_g_T_obj, dtype=np.float64)
         dx, dy, dth = planar_correction(ref, m.g_T_obj, self.tcp_T_g)
-        failed = [p for p in pins if not p.ok]
         worst = max((p.tip_deviation_mm / p.limit_mm for p in pins if p.tip_deviation_mm is not None and p.limit_mm), default=0.0)
         code = ResultCode.PIN_DEFECT if failed else ResultCode.ACCEPT
         message = "; ".join(
