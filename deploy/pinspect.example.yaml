@@ -31,9 +31,14 @@ camera:
     iso: 400             # sensor gain with manual exposure, 100..1600
     search_timeout_ms: 2000
 
-recipes:                 # the PLC's RECIPE number -> part bundle
-  - {number: 1, bundle: /var/lib/pinspect/bundles/led5mm-1.pinb}
-  - {number: 2, bundle: /var/lib/pinspect/bundles/header_1x4-1.pinb}
+recipes:                 # the PLC's RECIPE number -> a part in the bundle store, or a bundle file
+  - {number: 1, part: led5mm}        # its active version (pinspect bundle install / activate / rollback);
+  - {number: 2, part: header_1x4}    # an activation is taken before the next trigger, no restart
+  # - {number: 3, bundle: /srv/pinspect/de9-2.pinb}   # a fixed file instead
+
+bundles:                 # the store under state.dir/bundles
+  trusted_keys: []       # ed25519 public keys, 64 hex digits each; when any is given every bundle must be signed by one
+  keep_versions: 3       # installed versions kept per part (the active one always stays)
 startup_recipe: 1        # loaded at start; 0 = none (the PLC loads one with RECIPE_LOAD)
 
 timeouts:

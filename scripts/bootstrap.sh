@@ -7,8 +7,8 @@ extras=${2:-setup,dev}
 
 # EGL rendering on the CPU (Mesa llvmpipe), venv support, what systemd-python builds against (and
 # a C compiler with the Python headers), the KiCad 3-D models (pin network tests) and mbpoll (an
-# independent Modbus master the tests check the register map with).
-debs=(python3-venv python3-dev gcc libegl1 libgl1 libegl-mesa0 libgl1-mesa-dri libsystemd-dev pkg-config kicad-packages3d mbpoll)
+# independent Modbus master the tests check the register map with), systemd (systemd-analyze checks the unit).
+debs=(python3-venv python3-dev gcc libegl1 libgl1 libegl-mesa0 libgl1-mesa-dri libsystemd-dev pkg-config kicad-packages3d mbpoll systemd)
 
 missing=()
 for p in "${debs[@]}"; do

@@ -16,7 +16,9 @@ Commands come from the register image (``service.modbus.handshake``) through
 one queue and run one at a time; blocking work runs on worker threads, never
 on the loop.  The inspection itself is ``inspector_factory(bundle).inspect(...)``
 and returns a frozen ``InspectionResult``; nothing here but ``service.modbus.server``
-touches pymodbus.
+touches pymodbus.  A recipe naming a ``part`` follows the bundle store's active version
+(``service.bundle_store``): the pointer's mtime is checked before each trigger and a new
+activation loaded then, so no restart is needed; if it fails to load the old one keeps serving.
 """
 
 from __future__ import annotations
@@ -34,7 +36,8 @@ from typing import Any, Callable
 
 import numpy as np
 
-from service.bundle import Bundle, BundleError, read_bundle
+from service.bundle import Bundle, BundleError
+from service.bundle_store import store_for
 from service.cameras import Camera, CameraError, GrabTimeout, make_camera
 from service.cameras.runner import CameraRunner
 from service.daemon_log import log_cycle
@@ -67,6 +70,8 @@ class ActiveRecipe:
     bundle: Bundle
     inspector: Any
     reference_g_T_obj: np.ndarray | None  # taught 4x4 in-hand pose (mm), None = the bundle's nominal grasp
+    part: str = ""  # from the bundle store: follows the part's active version
+    pointer_mtime_ns: int | None = None  # the store's active pointer when this bundle was resolved
 
 
 @dataclass
@@ -105,7 +110,8 @@ class Daemon:
             max_s=cam["reconnect_max_s"],
             on_change=self._camera_changed,
         )
-        self.recipes = {r["number"]: r["bundle"] for r in config["recipes"]}
+        self.recipes = {r["number"]: r for r in config["recipes"]}
+        self.store = store_for(config)
         self.recipe: ActiveRecipe | None = None
         self.endpoint = None
         self.started = asyncio.Event()  # port open, start-up recipe tried, ONLINE set
@@ -325,6 +331,7 @@ class Daemon:
         return _Outcome(result, frame, None, timings)
 
     async def _cycle(self, args: dict) -> None:
+        await self._follow_activation()
         r = self.recipe
         out = await self._grab_and_inspect(args["trigger_ns"], r.reference_g_T_obj if r else None)
         if out.error is not None:
@@ -368,21 +375,44 @@ class Daemon:
         error = out.error.name.lower() if out.error else ""
         log_cycle(out.result, result_id=result_id, tag=tag, recipe=recipe, cycle_ms=cycle_ms, error=error)
 
+    def _pointer_mtime_ns(self, part: str) -> int | None:
+        try:
+            return self.store.pointer(part).stat().st_mtime_ns
+        except OSError:
+            return None
+
+    async def _follow_activation(self) -> None:
+        """Before a trigger: if the recipe's part was activated anew, load that version (the old one serves on failure)."""
+        r = self.recipe
+        if r is None or not r.part:
+            return
+        mtime = self._pointer_mtime_ns(r.part)
+        if mtime == r.pointer_mtime_ns:
+            return
+        r.pointer_mtime_ns = mtime  # a bad activation is tried once, not before every trigger
+        if await self._load_recipe(r.number) is not None:
+            log.warning("recipe %d: keeps serving %s v%d", r.number, r.bundle.part_id, r.bundle.version)
+
     async def _load_recipe(self, number: int) -> ErrorCode | None:
         """Load ``number``'s bundle and inspector; on failure the active recipe keeps serving."""
-        path = self.recipes.get(number)
-        if path is None:
+        recipe = self.recipes.get(number)
+        if recipe is None:
             log.warning("recipe %d: not in the config (known: %s)", number, sorted(self.recipes) or "none")
             return ErrorCode.RECIPE_UNKNOWN
+        part = recipe["part"]
+        mtime = self._pointer_mtime_ns(part) if part else None  # before resolving: a later activation is seen
+        path = recipe["bundle"] or part
 
         def load():
-            bundle = read_bundle(path)
+            bundle = self.store.read(self.store.active_path(part) if part else path)
+            if part and bundle.part_id != part:
+                raise BundleError(f"{bundle.path}: holds part '{bundle.part_id}', not '{part}'")
             return bundle, self.inspector_factory(bundle)
 
         try:
             bundle, inspector = await asyncio.wait_for(self._inspect.run(load), self.cfg["timeouts"]["recipe_load_s"])
             reference = await self._io.run(functools.partial(self.state.teach_reference, number, part_id=bundle.part_id))
-        except BundleError as e:
+        except UserError as e:  # a bundle that does not verify, or a part with nothing active
             log.warning("recipe %d: %s", number, e)
             return ErrorCode.BUNDLE_INVALID
         except asyncio.TimeoutError:
@@ -391,9 +421,9 @@ class Daemon:
         except Exception as e:
             log.exception("recipe %d: the inspector could not be set up from %s", number, path)
             return ErrorCode.INSPECTION_ERROR if not isinstance(e, OSError) else ErrorCode.BUNDLE_INVALID
-        self.recipe = ActiveRecipe(number, bundle, inspector, reference)
+        self.recipe = ActiveRecipe(number, bundle, inspector, reference, part, mtime)
         self.image.set_active_recipe(number)
-        log.info("recipe %d: %s v%d from %s%s", number, bundle.part_id, bundle.version, path, ", taught reference" if reference is not None else "")
+        log.info("recipe %d: %s v%d from %s%s", number, bundle.part_id, bundle.version, bundle.path, ", taught reference" if reference is not None else "")
         if self.started.is_set():
             self.notifier.status(self._status_line())
             self._save_status()

@@ -11,7 +11,9 @@ from __future__ import annotations
 from pathlib import Path
 
 from service import config_schema as cs
+from service.bundle_store import check_part_id
 from service.config_schema import ConfigError, ListOf, Section, Value, non_negative, positive
+from service.errors import UserError
 from service.modbus.registers import WORD_ORDERS
 
 DEFAULT_PATH = Path("/etc/pinspect/pinspect.yaml")
@@ -32,6 +34,24 @@ def _rtu_unit(v) -> str | None:
 
 def _recipe_number(v) -> str | None:
     return None if 1 <= v <= 65535 else f"must be a recipe number 1..65535, got {v}"
+
+
+def _public_key(v) -> str | None:
+    try:
+        ok = len(bytes.fromhex(v)) == 32
+    except ValueError:
+        ok = False
+    return None if ok else "must be an ed25519 public key as 64 hex digits"
+
+
+def _part_id(v) -> str | None:
+    if not v:  # a recipe with a bundle file instead
+        return None
+    try:
+        check_part_id(v)
+    except UserError as e:
+        return str(e)
+    return None
 
 
 def _byte(v) -> str | None:
@@ -88,10 +108,20 @@ SCHEMA = Section(
             Section(
                 {
                     "number": Value("int", check=_recipe_number, doc="the PLC's RECIPE value"),
-                    "bundle": Value("str", doc="part bundle file (.pinb)"),
+                    "bundle": Value("str", "", doc="part bundle file (.pinb); or part:"),
+                    "part": Value("str", "", check=_part_id, doc="part id: its active version in the bundle store (pinspect bundle activate)"),
                 }
             ),
             default=list,
+        ),
+        "bundles": Section(
+            {
+                "trusted_keys": ListOf(Value("str", check=_public_key), default=list,
+                                       doc="ed25519 public keys (hex); when any is given every bundle must be signed by one"),
+                "keep_versions": Value("int", 3, check=positive, doc="installed versions kept per part (the active one always)"),
+            },
+            optional=True,
+            doc="the bundle store under state.dir/bundles (pinspect bundle ...)",
         ),
         "startup_recipe": Value("int", 0, doc="recipe loaded at start; 0 = none (the PLC loads one)"),
         "timeouts": Section(
@@ -134,6 +164,8 @@ def load_config(path: str | Path) -> dict:
         if r["number"] in seen:
             raise ConfigError(f"{path}: recipes[{i}].number: recipe {r['number']} is listed twice")
         seen.add(r["number"])
+        if bool(r["bundle"]) == bool(r["part"]):
+            raise ConfigError(f"{path}: recipes[{i}]: give exactly one of bundle (a file) or part (from the bundle store)")
         r["bundle"] = resolve(r["bundle"])
     if cfg["startup_recipe"] and cfg["startup_recipe"] not in seen:
         raise ConfigError(f"{path}: startup_recipe: {cfg['startup_recipe']} is not in recipes")

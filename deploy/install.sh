@@ -1,0 +1,109 @@
+#!/usr/bin/env bash
+# Install (or update, or remove) pinspect on a Debian/Ubuntu edge box. Idempotent: run it again to update.
+#
+#   sudo deploy/install.sh [--wheel FILE] [--prefix DIR] [--destdir DIR] [--no-pip] [--uninstall]
+#
+# Installs: a venv under PREFIX (/opt/pinspect) with the `device` extra, from --wheel or from this
+# source tree; /usr/local/bin/pinspect; the systemd unit; the OAK udev rule; the example config as
+# /etc/pinspect/pinspect.yaml (only if absent: an existing config is never touched); the `pinspect`
+# system user and group. --destdir (or DESTDIR) installs into a staging root instead and skips what
+# changes the running system (apt, useradd, chown, systemctl, udevadm); --no-pip skips the venv.
+# --uninstall removes the venv, the link, the unit and the rule; config and state are kept.
+# Network: only apt (Debian packages for the venv and systemd-python) and pip.
+set -euo pipefail
+
+here=$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)
+src=$(dirname "$here")
+prefix=/opt/pinspect
+destdir=${DESTDIR:-}
+wheel=""
+pip=1
+uninstall=0
+usage() { sed -n '4p' "$0" >&2; exit 2; }
+while (($#)); do
+  case "$1" in
+    --prefix) prefix=${2:?--prefix needs a folder}; shift 2 ;;
+    --destdir) destdir=${2:?--destdir needs a folder}; shift 2 ;;
+    --wheel) wheel=${2:?--wheel needs a file}; shift 2 ;;
+    --no-pip) pip=0; shift ;;
+    --uninstall) uninstall=1; shift ;;
+    -h|--help) sed -n '2,12p' "$0"; exit 0 ;;
+    *) echo "install.sh: unknown option $1" >&2; usage ;;
+  esac
+done
+case "$prefix" in /*) ;; *) echo "install.sh: --prefix must be absolute, got $prefix" >&2; exit 2 ;; esac
+if [ -n "$wheel" ] && [ ! -f "$wheel" ]; then echo "install.sh: $wheel: no such wheel" >&2; exit 2; fi
+live=1
+[ -n "$destdir" ] && live=0 && destdir=$(mkdir -p "$destdir" && cd "$destdir" && pwd)
+if ((live)) && [ "$(id -u)" != 0 ]; then echo "install.sh: run as root (or give --destdir for a staging root)" >&2; exit 2; fi
+
+root=$destdir
+unit=$root/etc/systemd/system/pinspect.service
+rule=$root/etc/udev/rules.d/60-pinspect-oak.rules
+link=$root/usr/local/bin/pinspect
+say() { echo "install.sh: $*"; }
+
+reload_system() {
+  if ((live)); then
+    systemctl daemon-reload || true
+    udevadm control --reload-rules && udevadm trigger --subsystem-match=usb --attr-match=idVendor=03e7 || true
+  fi
+}
+
+if ((uninstall)); then
+  if ((live)) && systemctl is-enabled --quiet pinspect.service 2>/dev/null; then systemctl disable --now pinspect.service; fi
+  rm -rf "$root$prefix/venv"
+  rm -f "$unit" "$rule"
+  [ -L "$link" ] && rm -f "$link"
+  reload_system
+  say "removed; kept the config $root/etc/pinspect and the state $root/var/lib/pinspect"
+  exit 0
+fi
+
+if ((live && pip)); then  # the venv module and what systemd-python (device extra) builds against
+  debs=(python3-venv python3-dev gcc pkg-config libsystemd-dev)
+  missing=()
+  for p in "${debs[@]}"; do
+    dpkg-query -W -f='${Status}' "$p" 2>/dev/null | grep -q "install ok installed" || missing+=("$p")
+  done
+  if ((${#missing[@]})); then
+    say "installing Debian packages: ${missing[*]}"
+    apt-get update -qq
+    DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends "${missing[@]}"
+  fi
+fi
+
+if ((live)) && ! getent passwd pinspect >/dev/null; then
+  say "creating the system user pinspect"
+  useradd --system --user-group --home-dir /var/lib/pinspect --no-create-home --shell /usr/sbin/nologin pinspect
+fi
+((live)) && getent group dialout >/dev/null && usermod -a -G dialout pinspect
+
+venv=$root$prefix/venv
+if ((pip)); then
+  [ -x "$venv/bin/python" ] || python3 -m venv "$venv"
+  "$venv/bin/python" -m pip install -q --upgrade pip
+  if [ -n "$wheel" ]; then
+    "$venv/bin/python" -m pip install -q --upgrade "$(cd "$(dirname "$wheel")" && pwd)/$(basename "$wheel")[device]"
+  else
+    "$venv/bin/python" -m pip install -q --upgrade "$src[device]"
+  fi
+  say "venv $venv: $("$venv/bin/pinspect" --version)"
+else
+  say "--no-pip: venv $venv not touched"
+fi
+
+install -d -m 0755 "$root/usr/local/bin" "$root/etc/systemd/system" "$root/etc/udev/rules.d" "$root/etc/pinspect"
+ln -sfn "$prefix/venv/bin/pinspect" "$link"
+sed "s|/opt/pinspect/venv/|$prefix/venv/|g" "$here/pinspect.service" > "$unit.tmp" && chmod 0644 "$unit.tmp" && mv "$unit.tmp" "$unit"
+install -m 0644 "$here/60-pinspect-oak.rules" "$rule"
+if [ -e "$root/etc/pinspect/pinspect.yaml" ]; then
+  say "kept the existing $root/etc/pinspect/pinspect.yaml"
+else
+  install -m 0644 "$here/pinspect.example.yaml" "$root/etc/pinspect/pinspect.yaml"
+  say "wrote $root/etc/pinspect/pinspect.yaml from the example: set camera, recipes and bundles.trusted_keys"
+fi
+install -d -m 0750 "$root/var/lib/pinspect" "$root/var/lib/pinspect/bundles"
+((live)) && chown pinspect:pinspect "$root/var/lib/pinspect" "$root/var/lib/pinspect/bundles"
+reload_system
+say "installed into ${root:-/}; start with: systemctl enable --now pinspect (bundles: sudo -u pinspect pinspect bundle install FILE)"
