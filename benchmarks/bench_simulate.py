@@ -40,9 +40,9 @@ def dense(part, min_faces: int = 20000):
                    face_groups=groups, vertex_normals=None)
 
 
-def render_ms(part, cell, grasp, n: int = 30) -> float:
+def render_ms(part, cell, grasp, *, jitter: int, n: int = 30) -> float:
     scene = CellScene(cell, part, grasp, cell.pose(None))
-    with Renderer(cell.camera) as r:
+    with Renderer(cell.camera, jitter=jitter) as r:
         times = []
         for i in range(n):
             items = scene.items(part, InHandState(dx_mm=0.05 * i).g_T_obj(grasp))
@@ -64,23 +64,26 @@ def main() -> None:
     for name in args.parts:
         part = dense(make_part(name[: -len("-dense")])) if name.endswith("-dense") else make_part(name)
         grasp = default_grasp(part, cell.gripper)
-        spec = SimulationSpec(
-            frames=args.frames,
-            bends=BendRange(fraction=0.5),
-            disturbances=DisturbanceRange(noise_sigma=3.0, blur_sigma_px=1.0, exposure=0.3, vignetting=0.2),
-        )
-        seconds = []
-        for run in range(args.runs):
-            with tempfile.TemporaryDirectory() as tmp:
-                s = simulate_set(part, cell, grasp, spec, Path(tmp) / "set", show_progress=False)
-            seconds.append(s["seconds"])
-            print(f"{name}: run {run + 1}: {args.frames} frames in {s['seconds']:.2f} s ({s['frames_per_s']:.1f} frames/s)")
-        med = statistics.median(seconds)
-        rows.append((name, len(part.faces), render_ms(part, cell, grasp), args.frames / med, med))
-    print("\n| part | triangles | render only, ms (median) | frames/s, whole set (median of runs) | 200-frame set, s |")
-    print("|---|---|---|---|---|")
-    for name, tris, rms, fps, med in rows:
-        print(f"| {name} | {tris} | {rms:.1f} | {fps:.1f} | {200 / fps:.1f} |")
+        for jitter in (4, 1):
+            spec = SimulationSpec(
+                frames=args.frames,
+                bends=BendRange(fraction=0.5),
+                disturbances=DisturbanceRange(noise_sigma=3.0, blur_sigma_px=1.0, exposure=0.3, vignetting=0.2),
+                jitter=jitter,
+            )
+            seconds = []
+            for run in range(args.runs):
+                with tempfile.TemporaryDirectory() as tmp:
+                    s = simulate_set(part, cell, grasp, spec, Path(tmp) / "set", show_progress=False)
+                seconds.append(s["seconds"])
+                print(f"{name} jitter {jitter}: run {run + 1}: {args.frames} frames in {s['seconds']:.2f} s "
+                      f"({s['frames_per_s']:.1f} frames/s)", flush=True)
+            med = statistics.median(seconds)
+            rows.append((name, len(part.faces), jitter, render_ms(part, cell, grasp, jitter=jitter), args.frames / med, med))
+    print("\n| part | triangles | anti-aliasing passes | render only, ms (median) | frames/s, whole set (median of runs) | 200-frame set, s |")
+    print("|---|---|---|---|---|---|")
+    for name, tris, jitter, rms, fps, med in rows:
+        print(f"| {name} | {tris} | {jitter} | {rms:.1f} | {fps:.1f} | {200 / fps:.1f} |")
 
 
 if __name__ == "__main__":

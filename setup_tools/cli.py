@@ -91,6 +91,7 @@ def _simulate(args) -> Report:
         bit_depth=args.bit_depth,
         protocol=args.protocol,
         pose=args.pose,
+        jitter=1 if args.fast else 4,
     )
     summary = simulate_set(part, cell, grasp, spec, args.out, overwrite=args.overwrite,
                            show_progress=not args.json, part_source=args.part)
@@ -315,6 +316,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--vignetting", type=float, default=0.0, help="max corner brightness loss, 0..1")
     p.add_argument("--bit-depth", type=int, choices=[8, 16], default=8)
     p.add_argument("--contact-sheet", action="store_true", help="also write contact_sheet.png into the set")
+    p.add_argument("--fast", action="store_true",
+                   help="one anti-aliasing pass instead of four (~3x faster; edges to 1/4 px: not for accuracy sets)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing output folder")
     add_json_flag(p)
     p.set_defaults(func=_simulate)

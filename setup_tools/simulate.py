@@ -86,6 +86,7 @@ class SimulationSpec:
     bit_depth: int = 8
     protocol: str | None = None  # 'paper': calibration pose + 12 known offsets, frames ignored
     pose: str | None = None  # inspection pose name; None: the cell's first
+    jitter: int = 4  # anti-aliasing passes: 4 puts edges to ~1/16 px (accuracy sets), 1 is ~3x faster
 
     def __post_init__(self):
         if self.frames < 1:
@@ -94,6 +95,8 @@ class SimulationSpec:
             raise UserError(f"--bit-depth must be 8 or 16, got {self.bit_depth}")
         if self.protocol not in (None, "paper"):
             raise UserError(f"--protocol must be 'paper', got {self.protocol!r}")
+        if self.jitter not in (1, 2, 4):
+            raise UserError(f"jitter passes must be 1, 2 or 4, got {self.jitter}")
         if self.tilt_deg < 0:
             raise UserError(f"--tilt-deg must be >= 0, got {self.tilt_deg}")
 
@@ -165,7 +168,7 @@ def simulate_set(
         shutil.rmtree(partial)
     partial.mkdir(parents=True)
     t0 = time.perf_counter()
-    with Renderer(cell.camera) as renderer, ThreadPoolExecutor(max_workers=2) as writer:
+    with Renderer(cell.camera, jitter=spec.jitter) as renderer, ThreadPoolExecutor(max_workers=2) as writer:
         sensor = Sensor(cell.camera.width, cell.camera.height)
         pending = []
         for i, plan in enumerate(progress(plans, desc=f"render {part.name}", enabled=show_progress)):
