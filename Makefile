@@ -1,7 +1,7 @@
 # Two commands for a fresh Debian 12 machine: `make demo` and `make test`.
 VENV   ?= .venv
 PY     := $(VENV)/bin/python
-EXTRAS ?= setup,dev,device
+EXTRAS ?= setup,dev,device,train
 comma  := ,
 STAMP  := $(VENV)/.bootstrap-$(subst $(comma),-,$(EXTRAS))
 DEMO_OUT ?= .cache/demo

@@ -6,7 +6,7 @@ neighbour graph), ``dataset`` (KiCad libraries, the committed split, cached
 labelled meshes and clouds), ``network`` (the PyTorch model; the only module
 importing torch besides ``train``), ``train`` (training and ONNX export),
 ``infer`` (onnxruntime), ``instances`` (voting, connected components, pins:
-:func:`segment_part`), ``evaluate`` (the metrics).
+:func:`segment_part`), ``evaluate`` (the metrics), ``views`` (coloured PLY and PNG for a person to check).
 """
 
 from pathlib import Path

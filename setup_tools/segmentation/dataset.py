@@ -17,7 +17,6 @@ labelled clouds for evaluation (points, normals, instance and face per point).
 from __future__ import annotations
 
 import json
-import logging
 import math
 import time
 from dataclasses import dataclass, replace
@@ -32,7 +31,6 @@ from setup_tools.segmentation import CACHE_DIR, SPLIT_FILE
 from setup_tools.segmentation.labels import cad_pin_labels, point_instances, procedural_pin_labels
 from setup_tools.segmentation.sampling import sample_surface
 
-log = logging.getLogger(__name__)
 
 KICAD_ROOT = Path("/usr/share/kicad/3dmodels")
 ALLOWED_LIBRARIES = (

@@ -14,8 +14,9 @@
    voted again (a CAD lead is often one long triangle from the body down to
    its tip, so the body/pin border may lie inside a face);
 4. connected components of the pin faces (faces touching by vertex position)
-   are the pin instances; a component with fewer than ``min_points`` pin points
-   on it, or less than ``min_area_mm2``, goes back to the body;
+   are the pin instances (pieces closer than 0.02 mm merged); a component with
+   fewer than ``min_points`` pin points on it, or less than ``min_area_mm2``,
+   goes back to the body;
 5. per instance: axis by PCA, oriented away from the body, base/tip at the
    ends, length, and diameter = the smallest caliper width across the axis
    (a square lead's side); pins numbered by base position (x, then y);
@@ -30,7 +31,7 @@ from __future__ import annotations
 
 import logging
 import time
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -57,7 +58,8 @@ class Segmentation:
     source_face : (F,) int64 index of the input face each face of ``part`` is (a piece of)
     points_mm, probability : (N, 3) the sampled points (all runs) and their pin probability
     dropped_pins : pins found but not pointing along the grasp's insertion direction
-    seconds : wall time of sampling + network + voting + instances
+    seconds : wall time of sampling + network + voting + instances (the ONNX session, opened once per
+        process and model file, not included)
     """
 
     part: PartMesh
@@ -125,7 +127,6 @@ def segment_part(
     :func:`grasp_insertion_direction`), or None to keep every pin.  ``points``: per cloud (default: the
     count the net was trained with); ``runs``: clouds (default: by surface area, see above).  UserError for a mesh that looks like metres or has no area.
     """
-    started = time.perf_counter()
     extent = float(np.max(part.bounds_mm()[1] - part.bounds_mm()[0]))
     if extent < MIN_PART_EXTENT_MM:
         raise UserError(
@@ -134,7 +135,8 @@ def segment_part(
         )
     if (runs is not None and runs < 1) or (points is not None and points < vote_k):
         raise UserError(f"{part.name}: runs must be >= 1 and points >= {vote_k}, got runs={runs}, points={points}")
-    net = load_net(str(model))
+    net = load_net(str(model))  # opened once per process (~0.3 s), not counted in ``seconds``
+    started = time.perf_counter()
     count = points or net.points
     if runs is None:
         tri = part.vertices_mm[part.faces]
@@ -224,7 +226,7 @@ def _instances(vertices, faces, face_pin, points_mm, probability, *, min_points:
     sel = np.flatnonzero(face_pin)
     if not len(sel):
         return labels, ()
-    comp = connected_pieces(vertices, faces[sel])
+    comp = _merge_touching(vertices, faces[sel], connected_pieces(vertices, faces[sel]))
     tri = vertices[faces[sel]]
     area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
     comp_area = np.bincount(comp, weights=area)
@@ -249,6 +251,22 @@ def _instances(vertices, faces, face_pin, points_mm, probability, *, min_points:
     return labels, tuple(out)
 
 
+def _merge_touching(vertices: np.ndarray, faces: np.ndarray, comp: np.ndarray, *, gap_mm: float = 0.02) -> np.ndarray:
+    """Components relabelled so that pieces whose vertices come within ``gap_mm`` are one (a lead drawn as
+    separate solids, e.g. a shoulder and its tail, is one pin)."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+    from scipy.spatial import cKDTree
+
+    corner_comp = np.repeat(comp, 3)
+    pairs = cKDTree(vertices[faces.reshape(-1)]).query_pairs(gap_mm, output_type="ndarray")
+    n = int(comp.max()) + 1
+    a, b = corner_comp[pairs[:, 0]], corner_comp[pairs[:, 1]] if len(pairs) else (np.zeros(0, int),) * 2
+    graph = coo_matrix((np.ones(len(a) + n), (np.concatenate([a, np.arange(n)]), np.concatenate([b, np.arange(n)]))),
+                       shape=(n, n))
+    return connected_components(graph, directed=False)[1][comp]
+
+
 def _pin_geometry(tri: np.ndarray, area: np.ndarray, body_centre: np.ndarray):
     """(base, tip, diameter) of one pin's triangles (M, 3, 3): PCA axis through the area centroid."""
     centres = tri.mean(axis=1)
@@ -262,10 +280,9 @@ def _pin_geometry(tri: np.ndarray, area: np.ndarray, body_centre: np.ndarray):
     if np.linalg.norm(base_end - body_centre) > np.linalg.norm(tip_end - body_centre):
         axis, t = -axis, -t
         base_end, tip_end = tip_end, base_end
-    # diameter: smallest caliper width of the cross-section, away from the ends (tip chamfers)
-    lo, hi = t.min(), t.max()
-    middle = corners[(t > lo + 0.1 * (hi - lo)) & (t < hi - 0.1 * (hi - lo))]
-    section = (middle if len(middle) >= 3 else corners) - centroid
+    # diameter: smallest caliper width of all corners projected across the axis (a chamfered tip
+    # narrows nothing: the full-width corners are in the set too)
+    section = corners - centroid
     e1 = np.cross(axis, [1.0, 0.0, 0.0] if abs(axis[0]) < 0.9 else [0.0, 1.0, 0.0])
     e1 /= np.linalg.norm(e1)
     e2 = np.cross(axis, e1)
