@@ -17,38 +17,18 @@ from __future__ import annotations
 
 import json
 import os
-import tempfile
 from datetime import datetime, timezone
 from pathlib import Path
 
 import cv2
 import numpy as np
 
+from service.atomic_file import atomic_write
+
 TEACH = "teach"
 REJECTED = "rejected"
 STATUS = "status.json"
 LAST_RESULT = "last_result.json"
-
-
-def atomic_write(path: Path, data: bytes, *, durable: bool = False) -> None:
-    """Replace ``path`` with ``data`` in one rename; ``durable`` also fsyncs file and folder."""
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            if durable:
-                f.flush()
-                os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    if durable:
-        dir_fd = os.open(path.parent, os.O_RDONLY)
-        try:
-            os.fsync(dir_fd)
-        finally:
-            os.close(dir_fd)
 
 
 def _jsonable(value):
@@ -118,10 +98,10 @@ class StateDir:
 
     # --- running state -------------------------------------------------------------------------
     def save_status(self, status: dict) -> None:
-        atomic_write(self.path / STATUS, _dumps({**status, "updated_at": _now_iso()}))
+        atomic_write(self.path / STATUS, _dumps({**status, "updated_at": _now_iso()}), durable=False)
 
     def save_last_result(self, result: dict) -> None:
-        atomic_write(self.path / LAST_RESULT, _dumps({**result, "at": _now_iso()}))
+        atomic_write(self.path / LAST_RESULT, _dumps({**result, "at": _now_iso()}), durable=False)
 
     # --- rejected frames -----------------------------------------------------------------------
     def keep_rejected(self, image: np.ndarray, *, result_id: int, code_name: str) -> Path | None:
@@ -133,7 +113,7 @@ class StateDir:
         ok, png = cv2.imencode(".png", image)
         if not ok:
             raise OSError(f"{path}: PNG encoding failed")
-        atomic_write(path, png.tobytes())
+        atomic_write(path, png.tobytes(), durable=False)
         self._prune()
         return path
 
