@@ -29,7 +29,7 @@ from setup_tools.grasp import default_grasp, finger_mesh
 from setup_tools.parts import make_part
 from setup_tools.render import RenderItem, Renderer
 from setup_tools.scene import CellScene, InHandState
-from setup_tools.sensor import Disturbance, DisturbanceRange, Sensor
+from setup_tools.sensor import DisturbanceRange, Sensor
 from setup_tools.simulate import SimulationSpec, simulate_set
 
 NOISY = DisturbanceRange(noise_sigma=3.0, blur_sigma_px=1.0, exposure=0.3)
