@@ -24,6 +24,7 @@ activation loaded then, so no restart is needed; if it fails to load the old one
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import functools
 import logging
 import math
@@ -489,3 +490,28 @@ async def serve(config: dict, **kwargs) -> None:
     finally:
         for sig in (signal.SIGTERM, signal.SIGINT):
             loop.remove_signal_handler(sig)
+
+
+@contextlib.asynccontextmanager
+async def running(config, *, start_timeout_s: float = 60.0, stop_timeout_s: float = 10.0, **kwargs):
+    """An in-process daemon, started (port open, ONLINE) and stopped on exit: for the demo and the tests.
+
+    ``kwargs`` go to ``Daemon`` (inspector_factory, camera, notifier; the notifier defaults to none).
+    """
+    kwargs.setdefault("notifier", Notifier(environ={}))
+    daemon = Daemon(config, **kwargs)
+    stop = asyncio.Event()
+    task = asyncio.create_task(daemon.run(stop))
+    started = asyncio.create_task(daemon.started.wait())
+    await asyncio.wait({task, started}, timeout=start_timeout_s, return_when=asyncio.FIRST_COMPLETED)
+    if task.done():
+        started.cancel()
+        task.result()  # raises the start-up error
+    try:
+        if not daemon.started.is_set():
+            started.cancel()
+            raise UserError(f"daemon did not come online within {start_timeout_s:g} s")
+        yield daemon
+    finally:
+        stop.set()
+        await asyncio.wait_for(task, stop_timeout_s)

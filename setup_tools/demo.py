@@ -30,13 +30,12 @@ import numpy as np
 import yaml
 
 from service import transforms as T
-from service.app import Daemon
+from service.app import running
 from service.bundle import read_bundle
 from service.daemon_config import load_config
 from service.errors import UserError
 from service.matching import MatchModel
 from service.plc_sim import run_plc_sim
-from service.systemd_notify import Notifier
 from setup_tools.build import build_bundle
 from setup_tools.cell import default_cell
 from setup_tools.contact_sheet import GREEN, RED
@@ -136,27 +135,14 @@ def replay_folder(components: list[Component], folder: Path) -> Path:
 
 async def drive_daemon(config: dict, schedule: list[tuple[int, int]]) -> list[dict]:
     """Start the daemon, run plc-sim per (recipe, cycles), stop it; one plc-sim report per recipe."""
-    daemon = Daemon(config, notifier=Notifier(environ={}))
-    stop = asyncio.Event()
-    task = asyncio.create_task(daemon.run(stop))
-    started = asyncio.create_task(daemon.started.wait())
-    await asyncio.wait({task, started}, timeout=60, return_when=asyncio.FIRST_COMPLETED)
-    if task.done():
-        started.cancel()
-        task.result()  # raises the start-up error
-    if not daemon.started.is_set():
-        raise UserError("daemon did not come online within 60 s")
-    host, port = daemon.endpoint.tcp_address[:2]
     runs = []
-    try:
+    async with running(config) as daemon:
+        host, port = daemon.endpoint.tcp_address[:2]
         for recipe, cycles in schedule:
             out = await run_plc_sim(host, port, cycles=cycles, recipe=recipe, timeout_s=CYCLE_TIMEOUT_S)
             if not out["ok"] or not out["recipe_load"]["loaded"]:
                 raise UserError(f"plc-sim, recipe {recipe}: {out.get('error') or out['recipe_load']['error_name']}")
             runs.append(out)
-    finally:
-        stop.set()
-        await asyncio.wait_for(task, 10)
     return runs
 
 

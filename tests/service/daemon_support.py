@@ -9,7 +9,6 @@ only the inspection is scripted (``ScriptedInspector``) until the lead's
 from __future__ import annotations
 
 import asyncio
-import contextlib
 import time
 from pathlib import Path
 
@@ -17,11 +16,10 @@ import cv2
 import numpy as np
 import yaml
 
-from service.app import Daemon
+from service.app import running as app_running
 from service.bundle import write_bundle
 from service.daemon_config import load_config
 from service.result import InspectionResult, PinVerdict, ResultCode
-from service.systemd_notify import Notifier
 
 
 def make_bundle(path: Path, part_id: str = "testpart", version: int = 1) -> Path:
@@ -105,24 +103,9 @@ def write_config(tmp_path: Path, extra: dict | None = None, *, frames=(10, 20, 3
     return load_config(path)
 
 
-@contextlib.asynccontextmanager
-async def running(cfg: dict, **kwargs):
+def running(cfg: dict, **kwargs):
     """A started daemon (port open, ONLINE); stopped and awaited on exit."""
-    kwargs.setdefault("notifier", Notifier(environ={}))
-    daemon = Daemon(cfg, **kwargs)
-    stop = asyncio.Event()
-    task = asyncio.create_task(daemon.run(stop))
-    started = asyncio.create_task(daemon.started.wait())
-    await asyncio.wait({task, started}, timeout=10, return_when=asyncio.FIRST_COMPLETED)
-    if task.done():
-        started.cancel()
-        task.result()  # raises the start-up error
-    assert daemon.started.is_set(), "daemon did not start within 10 s"
-    try:
-        yield daemon
-    finally:
-        stop.set()
-        await asyncio.wait_for(task, 5)
+    return app_running(cfg, start_timeout_s=10, stop_timeout_s=5, **kwargs)
 
 
 def port_of(daemon) -> int:
