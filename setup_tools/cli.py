@@ -222,7 +222,10 @@ def _train(args) -> Report:
         from setup_tools.segmentation.train import TrainConfig, run_training
     except ImportError as exc:
         raise UserError(f"training needs the 'train' extra (torch, onnx): {exc}") from None
-    config = TrainConfig(steps=args.steps, max_minutes=args.max_minutes, validate_every=args.validate_every)
+    if args.init and not Path(args.init).is_file():
+        raise UserError(f"--init {args.init}: no such checkpoint file")
+    config = TrainConfig(steps=args.steps, max_minutes=args.max_minutes, validate_every=args.validate_every,
+                         lr=args.lr, init=args.init or "", threads=args.threads)
     summary = run_training(config=config, split_path=Path(args.split), cache_dir=Path(args.cache_dir), out=Path(args.out))
     return Report(summary, f"wrote {summary['onnx']} ({summary['steps']} steps, {summary['seconds']:.0f} s, "
                            f"validation accuracy {summary['best_val_accuracy']:.4f})")
@@ -473,6 +476,9 @@ def _add_segmentation_commands(sub) -> None:
     p.add_argument("--steps", type=int, default=3600, help="training steps (default 3600)")
     p.add_argument("--max-minutes", type=float, default=70.0, help="wall-time limit; the schedule anneals by it")
     p.add_argument("--validate-every", type=int, default=200, help="steps between checkpoint selections")
+    p.add_argument("--lr", type=float, default=2e-3, help="peak learning rate (default 2e-3)")
+    p.add_argument("--init", help="checkpoint (.pt) to start from, e.g. the best.pt of a run cut by its time limit")
+    p.add_argument("--threads", type=int, default=2, help="torch threads (default 2)")
     p.add_argument("--split", default=str(SPLIT_FILE))
     p.add_argument("--cache-dir", default=str(CACHE_DIR))
     p.add_argument("--out", default=str(DEFAULT_MODEL), help="ONNX file to write")

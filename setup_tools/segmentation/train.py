@@ -54,6 +54,8 @@ class TrainConfig:
     validate_every: int = 200
     seed: int = 0
     max_minutes: float = 70.0
+    init: str = ""  # a state-dict checkpoint (.pt) to start from: continue a run cut short by its time limit
+    threads: int = 2
 
 
 def augment(points_mm: np.ndarray, normals: np.ndarray, rng: np.random.Generator):
@@ -99,6 +101,8 @@ def train(
     val_batches = [make_batch([m], config.points, np.random.default_rng(i), config) for i, m in enumerate(validation)]
 
     net = PinSegmenter(width=config.width, layers=config.layers)
+    if config.init:
+        net.load_state_dict(torch.load(config.init))
     opt = torch.optim.AdamW(net.parameters(), lr=learning_rate(0.0, config.lr), weight_decay=config.weight_decay)
     loss_fn = torch.nn.CrossEntropyLoss(weight=torch.tensor([1.0, config.pin_weight]))
     started = time.perf_counter()
@@ -212,9 +216,9 @@ def load_training_models(split: dict, *, cache_dir: Path = CACHE_DIR) -> tuple[l
 
 def run_training(*, config: TrainConfig, split_path: Path = SPLIT_FILE, cache_dir: Path = CACHE_DIR,
                  out: Path = DEFAULT_MODEL) -> dict:
-    """Train on the split's cached models (``pinspect-setup dataset`` first) with 2 threads; the summary."""
+    """Train on the split's cached models (``pinspect-setup dataset`` first); the summary."""
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s")
-    torch.set_num_threads(2)
+    torch.set_num_threads(config.threads)
     kicad, validation = load_training_models(load_split(split_path), cache_dir=cache_dir)
     return train(config=config, kicad=kicad, validation=validation, out_onnx=Path(out),
                  work_dir=Path(cache_dir) / "training")
