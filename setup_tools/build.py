@@ -19,19 +19,17 @@ from service import __version__
 from service import transforms as T
 from service.bundle import SCHEMA_VERSION, write_bundle
 from service.errors import UserError
-from service.pin_check import PinModel, calibrate_pin_look
 from setup_tools.cell import Cell, InspectionPose
 from setup_tools.grasp import Grasp, finger_mesh
 from setup_tools.mesh import PartMesh
 from setup_tools.render import RenderItem, Renderer
+from setup_tools.pin_models import build_pin_models, pins_with_limits
 from setup_tools.scene import CellScene, range_corners
-from setup_tools.sensor import FULL_SCALE_GREY
 from setup_tools.templates import COARSE_LEVEL, angle_step_deg, build_templates
 
 FINGER_MARGIN_PX = 3
 WINDOW_MARGIN_PX = 24
 MIN_SCORE = 0.75  # Steger similarity of the visible model; other parts reached 0.62 on the LED model
-DEFAULT_CLEARANCE_MM = 0.4  # hole = pin + this when the integrator gives no hole diameter
 
 
 @dataclass
@@ -58,32 +56,6 @@ class BuildReport:
             "angle_step_deg": round(self.angle_step_deg, 4),
             "warnings": self.warnings,
         }
-
-
-def _pins_with_limits(part: PartMesh, hole_diameter_mm) -> list[dict]:
-    """Pin truth plus hole diameter and allowed tip deviation (hole clearance); default hole: pin + 0.4 mm."""
-    out = []
-    for p in part.pins:
-        if isinstance(hole_diameter_mm, dict):
-            hole = hole_diameter_mm.get(p.index, p.diameter_mm + DEFAULT_CLEARANCE_MM)
-        else:
-            hole = p.diameter_mm + DEFAULT_CLEARANCE_MM if hole_diameter_mm is None else float(hole_diameter_mm)
-        if hole <= p.diameter_mm:
-            raise UserError(f"pin {p.index}: hole diameter {hole:.3f} mm is not larger than the pin ({p.diameter_mm:.3f} mm)")
-        out.append({**p.to_dict(), "hole_diameter_mm": float(hole), "allowed_deviation_mm": float((hole - p.diameter_mm) / 2)})
-    return out
-
-
-def _pin_looks(part: PartMesh, cell: Cell, pose: InspectionPose, grasp: Grasp, pins: list[dict],
-               renderer: Renderer) -> list[dict]:
-    """Each pin's bar polarity and apparent width, measured on a clean render in the fingers."""
-    result = renderer.render(CellScene(cell, part, grasp, pose).items(part, grasp.g_T_obj), lighting=cell.lighting)
-    image = result.gray * np.float32(FULL_SCALE_GREY)
-    out = []
-    for p in pins:
-        polarity, width = calibrate_pin_look(image, cell.camera, pose.cam_T_g @ grasp.g_T_obj, PinModel.from_manifest(p))
-        out.append({**p, "bar_polarity": polarity, "bar_width_mm": width})
-    return out
 
 
 def _projected_radius_px(part: PartMesh, cell: Cell, pose: InspectionPose, grasp: Grasp) -> float:
@@ -137,7 +109,7 @@ def build_bundle(
     )
     if not part.pins:
         raise UserError(f"{part.name}: no pins found; a bundle without pins would accept every part")
-    pins = _pins_with_limits(part, hole_diameter_mm)
+    pins = pins_with_limits(part, hole_diameter_mm)
     radius = _projected_radius_px(part, cell, pose, grasp)
     step = angle_step_deg(radius, level=COARSE_LEVEL)
     half = cell.in_hand_range.dtheta_deg + step
@@ -151,7 +123,7 @@ def build_bundle(
         mask = finger_mask(cell, pose, grasp, renderer)
         stages["finger_mask"] = time.perf_counter() - t
         t = time.perf_counter()
-        pins = _pin_looks(part, cell, pose, grasp, pins, renderer)
+        pins, inspection = build_pin_models(part, cell, pose, grasp, pins, renderer)
         stages["pin_models"] = time.perf_counter() - t
     window = search_window(part, cell, pose, grasp, dtheta_deg=cell.in_hand_range.dtheta_deg + step)
 
@@ -180,7 +152,7 @@ def build_bundle(
             "window": window,
         },
         "pins": pins,
-        "inspection": {"method": "metric", "rule": "reject when a pin tip deviates more than (hole - pin) / 2"},
+        "inspection": inspection,
     }
     arrays = templates.arrays()
     arrays["finger_mask_bits"] = np.packbits(mask.ravel())
