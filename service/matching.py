@@ -35,6 +35,7 @@ MAG_THRESHOLD = 10.0  # Sobel magnitude (8-bit grey scale) below which a pixel h
 _TUKEY_MIN_PX = 0.5  # Tukey cut-off: 4.685 robust sigmas, never below this
 MIN_POINTS = 12  # fewer visible model points than this: no pose
 HIDDEN_TIEBREAK = 0.1
+SECOND_OPINION_SCORE = 0.97  # right poses score >= 0.98 under noise and blur; below this, search with whole pins too
 _BENT_PIN_PX = 0.4  # a pin whose points sit this far (median) from their edges pulls the pose: drop it
 
 
@@ -86,8 +87,12 @@ class MatchModel:
             np.flatnonzero(arrays["tmpl_refine"][self.offsets[k] : self.offsets[k + 1]]) + self.offsets[k]
             for k in range(len(self.angles))
         ]
-        self.level_index = {lv: np.asarray(arrays[f"tmpl_level{lv}_index"]) for lv in (COARSE_LEVEL, MID_LEVEL)}
-        self.level_offsets = {lv: np.asarray(arrays[f"tmpl_level{lv}_offsets"]) for lv in (COARSE_LEVEL, MID_LEVEL)}
+        # per (level, whole pins?): the template rows of the searches, sliced per template
+        self.level_rows = {
+            (lv, whole): (np.asarray(arrays[f"tmpl_level{lv}{'_whole' if whole else ''}_index"]),
+                          np.asarray(arrays[f"tmpl_level{lv}{'_whole' if whole else ''}_offsets"]))
+            for lv in (COARSE_LEVEL, MID_LEVEL) for whole in (False, True)
+        }
         w, h = self.camera.size
         self.finger_mask = np.unpackbits(arrays["finger_mask_bits"], count=w * h).reshape(h, w).astype(bool)
         # distance (px) of every pixel from the fingers: an edge search must not reach a finger's edge
@@ -100,7 +105,11 @@ class MatchModel:
         self.window = (u0, v0, u1, v1)
         self.angle_step = float(np.median(np.diff(self.angles))) if len(self.angles) > 1 else np.radians(1.0)
         self._shift_jacobian = self._image_shift_per_mm()
-        self._coarse = self._coarse_templates()
+        shifts_px = np.array([[sx, sy] for sx in (-1, 1) for sy in (-1, 1)]) * self.range_mm @ self._shift_jacobian.T
+        # response maps are padded by the largest shift a level's search makes
+        self._pad = {COARSE_LEVEL: int(np.ceil(np.abs(shifts_px).max() / 2**COARSE_LEVEL)) + 1, MID_LEVEL: 4}
+        self._valid = {lv: self._validity(lv) for lv in self._pad}
+        self._coarse = {whole: self._coarse_plan(whole) for whole in (False, True)}
 
     # ---------------------------------------------------------------- geometry
     def g_T_obj(self, dx_mm: float, dy_mm: float, dtheta_rad: float) -> np.ndarray:
@@ -141,17 +150,35 @@ class MatchModel:
         jy = self.project((0.0, 0.1, 0.0), centre)[0] - base
         return np.column_stack([jx, jy]) / 0.1
 
-    def _coarse_templates(self) -> list:
-        """Per template: level-2 pixel coords (window-relative, ints) and orientation bins at zero shift."""
-        out = []
+    def _search_rows(self, level: int, k: int, whole_pins: bool) -> np.ndarray:
+        """Template k's model rows for a search at ``level`` (pins near their base, or whole)."""
+        index, offsets = self.level_rows[(level, whole_pins)]
+        return index[offsets[k] : offsets[k + 1]]
+
+    def _coarse_plan(self, whole_pins: bool) -> "_CoarsePlan":
+        """Everything of the coarse search that does not depend on the frame: per template and shift the
+        flat indices into the response maps, and how many of its points are seen (off the fingers)."""
         scale = 2**COARSE_LEVEL
         u0, v0 = self.window[:2]
-        for k, angle in enumerate(self.angles):
-            sel = self.level_index[COARSE_LEVEL][self.level_offsets[COARSE_LEVEL][k] : self.level_offsets[COARSE_LEVEL][k + 1]]
-            uv, grad = self._projected(sel, (0.0, 0.0, angle))
-            pix = np.round((uv - (u0, v0)) / scale).astype(np.int64)  # pyrDown: level-L pixel i sits at 2^L i
-            out.append((pix, _orientation_bin(grad)))
-        return out
+        reach = self._pad[COARSE_LEVEL]
+        valid, stride = self._valid[COARSE_LEVEL]
+        du, dv = np.meshgrid(np.arange(-reach, reach + 1), np.arange(-reach, reach + 1))
+        shift = (dv * stride + du).ravel()
+        ks = [k for k in range(len(self.angles)) if abs(self.angles[k]) <= self.range_rad + self.angle_step]
+        pix, bins = [], []
+        for k in ks:
+            uv, grad = self._projected(self._search_rows(COARSE_LEVEL, k, whole_pins), (0.0, 0.0, self.angles[k]))
+            pix.append(np.round((uv - (u0, v0)) / scale).astype(np.int64))  # pyrDown: level-L pixel i sits at 2^L i
+            bins.append(_orientation_bin(grad))
+        sizes = np.array([len(p) for p in pix])
+        starts = np.concatenate([[0], np.cumsum(sizes[:-1])])
+        pix = np.concatenate(pix)
+        base = (pix[:, 1] + reach) * stride + pix[:, 0] + reach
+        idx = np.clip(base[:, None] + shift[None, :], 0, len(valid) - 1)
+        seen = np.add.reduceat(valid[idx], starts, axis=0)  # (templates, shifts)
+        flat = np.concatenate(bins) * len(valid) + np.clip(base, reach * (stride + 1), len(valid) - 1 - reach * (stride + 1))
+        return _CoarsePlan(np.array(ks), flat.astype(np.int32), shift.astype(np.int32), starts, sizes, seen,
+                           du.ravel(), dv.ravel())
 
     def _projected(self, rows: np.ndarray, pose) -> tuple[np.ndarray, np.ndarray]:
         """Pixels and unit image gradient directions (dark -> bright) of model rows at ``pose``."""
@@ -164,53 +191,67 @@ class MatchModel:
         return uv, grad
 
     # ---------------------------------------------------------------- matching
-    def match(self, image: np.ndarray) -> MatchResult:
-        """Find the part in a (H, W) grey frame (uint8, or uint16 scaled to 8-bit levels)."""
+    def match(self, image: np.ndarray, *, whole_pins: bool = False) -> MatchResult:
+        """Find the part in a (H, W) grey frame (uint8, or uint16 scaled to 8-bit levels).
+
+        The first search sees the pins only near their base; when it finds nothing or scores below
+        ``SECOND_OPINION_SCORE``, a second one with the whole pins follows (on a part whose body hides in the fingers only the leads are
+        left to see).  ``whole_pins`` asks for that second search directly: the pipeline's second
+        opinion when the pin check finds a pin bent at the first pose (a wrong angle makes straight
+        leads look bent); a pin that disagrees with the rest is left out of the fit.
+        """
         t0 = time.perf_counter()
-        timings = {}
         if image.ndim != 2 or image.shape != (self.camera.height, self.camera.width):
             raise ValueError(f"image must be {self.camera.height}x{self.camera.width} grey, got shape {image.shape}")
+        frame = _Frame(self._crop(image))
+        timings = {"pyramid": _ms(t0)}
+        result = self._search(frame, whole_pins, timings)
+        if not whole_pins and result.points and (not result.found or result.score < SECOND_OPINION_SCORE):
+            second = self._search(frame, True, {})
+            timings["second_search"] = sum(second.timings_ms.values())
+            if second.found and (not result.found or second.score > result.score + 0.01):
+                result = second
+        return replace(result, timings_ms={**timings, "total": _ms(t0)})
+
+    def _crop(self, image: np.ndarray) -> np.ndarray:
+        """The search window as float32 in 8-bit grey levels, smoothed as every edge measurement expects."""
         u0, v0, u1, v1 = self.window
         crop = image[v0:v1, u0:u1].astype(np.float32)
         if image.dtype == np.uint16:
             crop *= np.float32(1 / 257)
-        level0 = smoothed(crop)
-        level1 = cv2.pyrDown(level0)
-        level2 = cv2.pyrDown(level1)
-        timings["pyramid"] = _ms(t0)
+        return smoothed(crop)
 
+    def _search(self, frame: "_Frame", whole_pins: bool, timings: dict) -> MatchResult:
+        """Coarse, mid and fine stages on one prepared frame; ``timings`` (ms) filled per stage."""
         t = time.perf_counter()
-        candidates = self._coarse_search(level2)
+        candidates = self._coarse_search(frame, whole_pins=whole_pins)
         timings["coarse"] = _ms(t)
         if not candidates:
-            return MatchResult(False, 0.0, timings_ms={**timings, "total": _ms(t0)}, reason="no edges in the window")
+            return MatchResult(False, 0.0, reason="no edges in the window")
 
         t = time.perf_counter()
-        hypotheses = self._mid_search(level1, candidates)
+        hypotheses = self._mid_search(frame, candidates, whole_pins=whole_pins)
         timings["mid"] = _ms(t)
 
         # refine the two best distinct hypotheses and keep the better fit: when little of the part
         # is visible (pushed into the fingers, a pin bent) the coarse ranking alone can be wrong
         t = time.perf_counter()
-        gu = cv2.Sobel(level0, cv2.CV_32F, 1, 0, ksize=3)
-        gv = cv2.Sobel(level0, cv2.CV_32F, 0, 1, ksize=3)
         tried = []
         for _, start in hypotheses:
-            if any(abs(start[2] - p[2]) < self.angle_step / 2 and np.hypot(start[0] - p[0], start[1] - p[1]) < 0.15
+            # neighbours (an angle step or a pixel apart) converge to the same pose: refine one of them
+            if any(abs(start[2] - p[2]) < 1.5 * self.angle_step and np.hypot(start[0] - p[0], start[1] - p[1]) < 0.5
                    for p in tried):
                 continue
             tried.append(start)
-            if len(tried) > 2:
-                break
         best = None
         for start in tried[:2]:
-            pose, residual, n_points, bent = self._refine(level0, start)
-            score = self._score(gu, gv, pose, drop_labels=bent)
+            pose, residual, n_points, bent = self._refine(frame.level0, start, whole_pins=whole_pins,
+                                                          first_search_px=8.0 if whole_pins else 4.0)
+            score = self._score(frame, pose, drop_labels=bent)
             if best is None or score > best[0] + 0.01:
                 best = (score, pose, residual, n_points)
         score, pose, residual, n_points = best
         timings["refine"] = _ms(t)
-        timings["total"] = _ms(t0)
         dx, dy, dth = pose
         in_range = abs(dx) <= self.range_mm[0] * 1.1 + 0.1 and abs(dy) <= self.range_mm[1] * 1.1 + 0.1 and abs(dth) <= self.range_rad * 1.1
         found = score >= self.min_score and n_points > 0
@@ -230,68 +271,67 @@ class MatchModel:
             reason=reason,
         )
 
-    def _response_maps(self, level_img: np.ndarray, scale: int, pad: int):
-        """Padded (N_BINS, P) orientation responses and (P,) validity (inside window, off the fingers)."""
-        gu = cv2.Sobel(level_img, cv2.CV_32F, 1, 0, ksize=3)
-        gv = cv2.Sobel(level_img, cv2.CV_32F, 0, 1, ksize=3)
+    def _response_maps(self, frame: "_Frame", level: int):
+        """(N_BINS, P) orientation responses of a level, padded and zero on the fingers; once per frame."""
+        if level not in frame.maps:
+            frame.maps[level] = self._compute_response_maps(frame.level(level), level)
+        return frame.maps[level]
+
+    def _compute_response_maps(self, level_img: np.ndarray, level: int) -> np.ndarray:
+        gu, gv = _sobel(level_img)
         mag = cv2.magnitude(gu, gv)
         strong = mag > MAG_THRESHOLD
         inv = np.where(strong, 1.0 / np.maximum(mag, 1e-6), 0.0).astype(np.float32)
         cu, cv_ = gu * inv, gv * inv
         h, w = level_img.shape
+        pad = self._pad[level]
         maps = np.zeros((N_BINS, h + 2 * pad, w + 2 * pad), np.float32)
         kernel = np.ones((3, 3), np.uint8)
         for b in range(N_BINS):
             a = np.pi * b / N_BINS
             maps[b, pad : pad + h, pad : pad + w] = cv2.dilate(np.abs(cu * np.cos(a) + cv_ * np.sin(a)), kernel)
+        maps = maps.reshape(N_BINS, -1)
+        maps[:, self._valid[level][0] == 0] = 0.0
+        return maps
+
+    def _validity(self, level: int) -> tuple[np.ndarray, int]:
+        """((P,) 1 inside the window and off the fingers, else 0, row stride) of a level's padded maps."""
         u0, v0, u1, v1 = self.window
+        w, h = (u1 - u0) // 2**level, (v1 - v0) // 2**level  # the window is cut to whole coarse pixels
         fingers = self.finger_mask[v0:v1, u0:u1]
-        if scale > 1:
+        if level:
             fingers = cv2.resize(fingers.astype(np.uint8), (w, h), interpolation=cv2.INTER_AREA) > 0
+        pad = self._pad[level]
         valid = np.zeros((h + 2 * pad, w + 2 * pad), np.float32)
         valid[pad : pad + h, pad : pad + w] = ~fingers
-        maps[:, valid == 0] = 0.0
-        return maps.reshape(N_BINS, -1), valid.ravel(), w + 2 * pad
+        return valid.ravel(), w + 2 * pad
 
-    def _coarse_search(self, level2: np.ndarray, *, keep: int = 3) -> list:
+    def _coarse_search(self, frame: "_Frame", *, whole_pins: bool, keep: int = 3) -> list:
         """Best (template, du, dv) at level 2 by Steger similarity: a list of (score, dx, dy, dtheta)."""
-        scale = 2**COARSE_LEVEL
-        corners = np.array([[sx, sy] for sx in (-1, 1) for sy in (-1, 1)]) * self.range_mm
-        shifts_px = corners @ self._shift_jacobian.T / scale
-        reach = int(np.ceil(np.abs(shifts_px).max())) + 1
-        maps, valid, stride = self._response_maps(level2, scale, reach)
-        du, dv = np.meshgrid(np.arange(-reach, reach + 1), np.arange(-reach, reach + 1))
-        shift_flat = (dv * stride + du).ravel()
-        ks = [k for k in range(len(self.angles)) if abs(self.angles[k]) <= self.range_rad + self.angle_step]
-        pix = np.concatenate([self._coarse[k][0] for k in ks])
-        bins = np.concatenate([self._coarse[k][1] for k in ks])
-        starts = np.cumsum([0] + [len(self._coarse[k][0]) for k in ks[:-1]])
-        sizes = np.array([len(self._coarse[k][0]) for k in ks])
-        base = (pix[:, 1] + reach) * stride + pix[:, 0] + reach
-        idx = base[:, None] + shift_flat[None, :]
-        np.clip(idx, 0, maps.shape[1] - 1, out=idx)
-        seen = np.add.reduceat(valid[idx], starts, axis=0)  # (templates, shifts)
-        total = np.add.reduceat(maps.ravel()[bins[:, None] * maps.shape[1] + idx], starts, axis=0)
-        score = np.where(seen >= MIN_POINTS, _ranking(total, seen, sizes[:, None]), 0.0)
+        plan = self._coarse[whole_pins]
+        maps = self._response_maps(frame, COARSE_LEVEL).ravel()
+        total = np.add.reduceat(maps[plan.flat[:, None] + plan.shift[None, :]], plan.starts, axis=0)
+        score = np.where(plan.seen >= MIN_POINTS, _ranking(total, plan.seen, plan.sizes[:, None]), 0.0)
         j = np.argmax(score, axis=1)
-        best = [(float(score[t, j[t]]), k, int(du.ravel()[j[t]]), int(dv.ravel()[j[t]])) for t, k in enumerate(ks)]
-        best.sort(reverse=True)
+        best = sorted(((float(score[t, j[t]]), k, int(plan.du[j[t]]), int(plan.dv[j[t]])) for t, k in enumerate(plan.ks)),
+                      reverse=True)
         out = []
         inv_j = np.linalg.inv(self._shift_jacobian)
         for s, k, a, b in best[:keep]:
             if s <= 0:
                 continue
-            dx, dy = inv_j @ (np.array([a, b], dtype=np.float64) * scale)
+            dx, dy = inv_j @ (np.array([a, b], dtype=np.float64) * 2**COARSE_LEVEL)
             out.append((s, float(dx), float(dy), float(self.angles[k])))
         return out
 
-    def _mid_search(self, level1: np.ndarray, candidates: list) -> list[tuple[float, tuple]]:
+    def _mid_search(self, frame: "_Frame", candidates: list, *, whole_pins: bool) -> list[tuple[float, tuple]]:
         """Re-score candidates at level 1 (angles +-half a step, shifts +-2 px): (score, pose) per
         candidate, best first."""
         scale = 2**MID_LEVEL
-        pad = 4
-        maps, valid, stride = self._response_maps(level1, scale, pad)
-        h, w = level1.shape
+        pad = self._pad[MID_LEVEL]
+        maps = self._response_maps(frame, MID_LEVEL)
+        valid, stride = self._valid[MID_LEVEL]
+        h, w = frame.level(MID_LEVEL).shape
         u0, v0 = self.window[:2]
         du, dv = np.meshgrid(np.arange(-2, 3), np.arange(-2, 3))
         shift_flat = (dv * stride + du).ravel()
@@ -301,7 +341,7 @@ class MatchModel:
             best = (-1.0, (dx, dy, dth))
             for a in (dth - self.angle_step / 2, dth, dth + self.angle_step / 2):
                 k = self.template_of(a)
-                rows = self.level_index[MID_LEVEL][self.level_offsets[MID_LEVEL][k] : self.level_offsets[MID_LEVEL][k + 1]]
+                rows = self._search_rows(MID_LEVEL, k, whole_pins)
                 uv, grad = self._projected(rows, (dx, dy, a))
                 pix = np.round((uv - (u0, v0)) / scale).astype(np.int64)  # pyrDown: level-L pixel i sits at 2^L i
                 inside = (pix[:, 0] >= 0) & (pix[:, 1] >= 0) & (pix[:, 0] < w) & (pix[:, 1] < h)
@@ -328,41 +368,47 @@ class MatchModel:
         iv = np.clip(np.round(uv[:, 1]).astype(int), 0, self.camera.height - 1)
         return ok & (self.finger_distance[iv, iu] > margin)
 
-    def _refine(self, level0: np.ndarray, pose) -> tuple[tuple, float, int, tuple]:
+    def _refine(self, level0: np.ndarray, pose, *, whole_pins: bool = False,
+                first_search_px: float = 4.0) -> tuple[tuple, float, int, tuple]:
         """Refine; then, if a pin's points disagree with the rest (a bent pin), refine again without it.
 
+        ``first_search_px``: the edge search of the first iteration (a whole-pin search starts farther
+        off: a small angle error moves the tips of long leads by several pixels).
         Returns (pose, residual px, points used, labels of the pins left out)."""
-        refined, residual, n, per_label = self._gauss_newton(level0, pose, drop_labels=())
-        body = per_label.pop(0, None)
-        reference = max(body if body is not None else np.median(list(per_label.values()) or [0.0]), 0.05)
+        refined, residual, n, per_label = self._gauss_newton(level0, pose, drop_labels=(), whole_pins=whole_pins,
+                                                             first_search_px=first_search_px)
+        # a pin is bent when it disagrees with the body and with the best-fitting pin: blur moves the
+        # edges of every thin pin alike, which is no reason to drop them all
+        body = per_label.pop(0, 0.0)
+        reference = max(body, min(per_label.values(), default=0.0), 0.05)
         bent = tuple(k for k, m in per_label.items() if m > max(3 * reference, _BENT_PIN_PX))
         if bent:
-            refined, residual, n, _ = self._gauss_newton(level0, pose, drop_labels=bent)
+            refined, residual, n, _ = self._gauss_newton(level0, pose, drop_labels=bent, whole_pins=whole_pins,
+                                                         first_search_px=first_search_px)
         return refined, residual, n, bent
 
     def polish(self, image: np.ndarray, result: MatchResult) -> MatchResult:
-        """Refit a found pose with the whole pins, once the pin check has found them all straight.
+        """Refit a found pose with the whole pins (a pin that disagrees with the rest left out).
 
         The searches and the first fit trust pins only near their base; on a part whose body hides in
-        the fingers (a radial LED) the long straight leads then fix the direction along them and the
-        angle far better.
+        the fingers (a radial LED) the long leads fix the direction along them and the angle far
+        better.  The pipeline calls this once the pin check finds the pins straight, and as a second
+        opinion when it does not (a wrong angle makes straight leads look bent).
         """
         if not result.found:
             return result
-        u0, v0, u1, v1 = self.window
-        crop = image[v0:v1, u0:u1].astype(np.float32)
-        if image.dtype == np.uint16:
-            crop *= np.float32(1 / 257)
+        frame = _Frame(self._crop(image))
         start = (result.dx_mm, result.dy_mm, np.radians(result.dtheta_deg))
-        pose, residual, n, _ = self._gauss_newton(smoothed(crop), start, drop_labels=(), whole_pins=True)
+        pose, residual, n, bent = self._refine(frame.level0, start, whole_pins=True)
         if n < MIN_POINTS or not np.isfinite(residual):
             return result
         dx, dy, dth = pose
-        return replace(result, dx_mm=float(dx), dy_mm=float(dy), dtheta_deg=float(np.degrees(dth)),
-                       g_T_obj=self.g_T_obj(dx, dy, dth), residual_px=float(residual), points=int(n))
+        return replace(result, score=self._score(frame, pose, drop_labels=bent), dx_mm=float(dx), dy_mm=float(dy),
+                       dtheta_deg=float(np.degrees(dth)), g_T_obj=self.g_T_obj(dx, dy, dth),
+                       residual_px=float(residual), points=int(n))
 
     def _gauss_newton(self, level0: np.ndarray, pose, *, drop_labels: tuple, iterations: int = 6,
-                      whole_pins: bool = False):
+                      first_search_px: float = 4.0, whole_pins: bool = False):
         """Gauss-Newton on point-to-edge distances along the projected normals (Tukey weights).
 
         Returns (pose, weighted RMS residual px, points used, {label: median |residual| px}).
@@ -377,7 +423,7 @@ class MatchModel:
             if drop_labels:
                 rows = rows[~np.isin(self.labels[rows], drop_labels)]
             uv, grad = self._projected(rows, pose)
-            search = 4.0 if it < 2 else 2.0
+            search = first_search_px if it == 0 else 4.0 if it == 1 else 2.0
             ok = self._valid_points(uv, search + 2)
             uv, grad, rows = uv[ok], grad[ok], rows[ok]
             if len(rows) < MIN_POINTS:
@@ -406,11 +452,11 @@ class MatchModel:
             n_used = int(np.count_nonzero(w))
             labels = self.labels[rows]
             per_label = {int(k): float(np.median(np.abs(r[labels == k]))) for k in np.unique(labels)}
-            if abs(delta[0]) < 1e-5 and abs(delta[1]) < 1e-5 and abs(delta[2]) < 1e-7:
+            if abs(delta[0]) < 1e-4 and abs(delta[1]) < 1e-4 and abs(delta[2]) < 1e-6:  # 0.1 um, 0.06 mdeg
                 break
         return tuple(pose), residual, n_used, per_label
 
-    def _score(self, gu: np.ndarray, gv: np.ndarray, pose, *, drop_labels: tuple = ()) -> float:
+    def _score(self, frame: "_Frame", pose, *, drop_labels: tuple = ()) -> float:
         """Steger's polarity-invariant similarity of the level-0 model at ``pose`` (unseen points excluded)."""
         k = self.template_of(pose[2])
         rows = self.refine_rows[k]
@@ -424,11 +470,52 @@ class MatchModel:
         u0, v0 = self.window[:2]
         mx = (uv[:, 0] - u0).astype(np.float32).reshape(1, -1)
         my = (uv[:, 1] - v0).astype(np.float32).reshape(1, -1)
+        gu, gv = frame.gradients
         iu = cv2.remap(gu, mx, my, cv2.INTER_LINEAR).ravel()
         iv = cv2.remap(gv, mx, my, cv2.INTER_LINEAR).ravel()
         mag = np.hypot(iu, iv)
         cos = np.abs(iu * grad[:, 0] + iv * grad[:, 1]) / np.maximum(mag, 1e-6)
         return float(np.mean(np.where(mag > MAG_THRESHOLD, cos, 0.0)))
+
+
+@dataclass(frozen=True)
+class _CoarsePlan:
+    """The frame-independent part of the coarse search (see ``MatchModel._coarse_plan``)."""
+
+    ks: np.ndarray  # template numbers searched
+    flat: np.ndarray  # (points,) bin * P + padded pixel index of every template point at zero shift
+    shift: np.ndarray  # (shifts,) flat index offset of every shift
+    starts: np.ndarray  # (templates,) first point of each template
+    sizes: np.ndarray  # (templates,) points per template
+    seen: np.ndarray  # (templates, shifts) points off the fingers and inside the window
+    du: np.ndarray  # (shifts,) level-2 px
+    dv: np.ndarray
+
+
+class _Frame:
+    """One frame's search window: the smoothed level 0, its pyramid, gradients and orientation
+    responses, each computed when first needed and shared by the searches."""
+
+    def __init__(self, level0: np.ndarray):
+        self.level0 = level0
+        self._levels = [level0]
+        self._gradients = None
+        self.maps: dict = {}
+
+    def level(self, n: int) -> np.ndarray:
+        while len(self._levels) <= n:
+            self._levels.append(cv2.pyrDown(self._levels[-1]))
+        return self._levels[n]
+
+    @property
+    def gradients(self) -> tuple[np.ndarray, np.ndarray]:
+        if self._gradients is None:
+            self._gradients = _sobel(self.level0)
+        return self._gradients
+
+
+def _sobel(image: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    return cv2.Sobel(image, cv2.CV_32F, 1, 0, ksize=3), cv2.Sobel(image, cv2.CV_32F, 0, 1, ksize=3)
 
 
 def _ranking(total: np.ndarray, seen: np.ndarray, n: int) -> np.ndarray:

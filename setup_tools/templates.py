@@ -42,8 +42,10 @@ class TemplateSet:
         also carries the edge polarity
     labels : (N,) int16, 0 body / k pin k
     refine : (N,) uint8, 1 for points the least-squares refinement and the score use
-    level_index : {level: (M,) int64 rows selected at that level (thinned to its pixel spacing)}
-    level_offsets : {level: (K + 1,) int64 per-template slices into level_index}
+    level_index : {name: (M,) int64 rows selected at a level (thinned to its pixel spacing)};
+        ``level{L}``: pins only near their base (the first search), ``level{L}_whole``: whole pins (the
+        second search, when the pin check doubts the first pose)
+    level_offsets : {name: (K + 1,) int64 per-template slices into level_index[name]}
     """
 
     angles_deg: np.ndarray
@@ -68,9 +70,9 @@ class TemplateSet:
             "tmpl_refine": self.refine,
             "tmpl_offsets": self.offsets,
         }
-        for lv in self.level_index:
-            out[f"tmpl_level{lv}_index"] = self.level_index[lv]
-            out[f"tmpl_level{lv}_offsets"] = self.level_offsets[lv]
+        for name in self.level_index:
+            out[f"tmpl_{name}_index"] = self.level_index[name]
+            out[f"tmpl_{name}_offsets"] = self.level_offsets[name]
         return out
 
 
@@ -232,8 +234,9 @@ def build_templates(
     own = renderer is None
     renderer = renderer or Renderer(camera)
     pts, tans, labs, refine, fars, flips, offsets = [], [], [], [], [], [], [0]
-    level_index = {lv: [] for lv in LEVELS}
-    level_offsets = {lv: [0] for lv in LEVELS}
+    names = [f"level{lv}" for lv in LEVELS] + [f"level{lv}_whole" for lv in LEVELS if lv]
+    level_index = {name: [] for name in names}
+    level_offsets = {name: [0] for name in names}
     pins = {p.index: p for p in part.pins}
     mesh_edges = MeshEdges(part)
     try:
@@ -265,11 +268,14 @@ def build_templates(
             labs.append(lab.astype(np.int16))
             refine.append(stable.astype(np.uint8))
             for lv in LEVELS:
-                # the searches see pins only near their base: a bent lead must not steer the coarse pose
+                # the first search sees pins only near their base: a bent lead must not steer the pose
                 rows_lv = np.flatnonzero(searchable)
-                sel = rows_lv[_thin(uv[searchable], 2.0 * 2**lv)] if lv else np.arange(len(uv))
-                level_index[lv].append(sel + offsets[-1])
-                level_offsets[lv].append(level_offsets[lv][-1] + len(sel))
+                selections = {f"level{lv}": rows_lv[_thin(uv[searchable], 2.0 * 2**lv)] if lv else np.arange(len(uv))}
+                if lv:
+                    selections[f"level{lv}_whole"] = _thin(uv, 2.0 * 2**lv)
+                for name, sel in selections.items():
+                    level_index[name].append(sel + offsets[-1])
+                    level_offsets[name].append(level_offsets[name][-1] + len(sel))
             offsets.append(offsets[-1] + len(x_obj))
     finally:
         if own:
@@ -283,6 +289,6 @@ def build_templates(
         labels=np.concatenate(labs),
         refine=np.concatenate(refine),
         offsets=np.asarray(offsets, dtype=np.int64),
-        level_index={lv: np.concatenate(level_index[lv]).astype(np.int64) for lv in LEVELS},
-        level_offsets={lv: np.asarray(level_offsets[lv], dtype=np.int64) for lv in LEVELS},
+        level_index={name: np.concatenate(rows).astype(np.int64) for name, rows in level_index.items()},
+        level_offsets={name: np.asarray(o, dtype=np.int64) for name, o in level_offsets.items()},
     )
