@@ -415,7 +415,7 @@ class MatchModel:
         """
         pose = np.asarray(pose, dtype=np.float64)
         u0, v0 = self.window[:2]
-        residual, n_used, per_label = float("nan"), 0, {}
+        residual, n_used, per_label, last = float("nan"), 0, {}, None
         steps = (1e-3, 1e-3, 1e-5)  # mm, mm, rad for numeric derivatives
         for it in range(iterations):
             k = self.template_of(pose[2])
@@ -450,10 +450,12 @@ class MatchModel:
             pose = pose + delta
             residual = float(np.sqrt(np.sum(w * r**2) / max(np.sum(w), 1e-9)))
             n_used = int(np.count_nonzero(w))
-            labels = self.labels[rows]
-            per_label = {int(k): float(np.median(np.abs(r[labels == k]))) for k in np.unique(labels)}
+            last = (rows, r)
             if abs(delta[0]) < 1e-4 and abs(delta[1]) < 1e-4 and abs(delta[2]) < 1e-6:  # 0.1 um, 0.06 mdeg
                 break
+        if last is not None:  # each label's median distance at the last step: who disagrees (a bent pin)?
+            labels, r = self.labels[last[0]], np.abs(last[1])
+            per_label = {int(k): float(np.median(r[labels == k])) for k in np.unique(labels)}
         return tuple(pose), residual, n_used, per_label
 
     def _score(self, frame: "_Frame", pose, *, drop_labels: tuple = ()) -> float:
