@@ -15,6 +15,7 @@ from __future__ import annotations
 import argparse
 import json
 import time
+import tracemalloc
 from pathlib import Path
 
 import numpy as np
@@ -36,10 +37,20 @@ NOISY = DisturbanceRange(noise_sigma=3.0, blur_sigma_px=1.0, exposure=0.3)
 HOLES = {"led5mm": 0.9, "header_1x4": 1.2, "dsub9": 1.1}  # the paper's holes; others: pin + 0.4 mm
 
 
+def loaded_megabytes(bundle) -> float:
+    """Memory the device holds for one loaded bundle: the Inspector's allocations (tracemalloc)."""
+    tracemalloc.start()
+    inspector = Inspector(bundle)
+    size = tracemalloc.get_traced_memory()[0]
+    tracemalloc.stop()
+    del inspector
+    return size / 1e6
+
+
 def not_found_rate(bundle, part, other, cell, frames: int, seed: int) -> dict:
     """Share of 'found' answers on frames of an empty gripper and of a different part (both should be 0)."""
     inspector = Inspector(bundle)
-    pose = cell.pose(None)
+    pose = cell.pose(bundle.manifest["inspection_pose"]["name"])
     grasp = default_grasp(part, cell.gripper)
     other_grasp = default_grasp(other, cell.gripper)
     sensor = Sensor(cell.camera.width, cell.camera.height)
@@ -80,12 +91,13 @@ def main() -> None:
         t = time.perf_counter()
         report = build_bundle(part, cell, grasp, root / f"{name}.pinb", hole_diameter_mm=HOLES.get(name))
         bundle = read_bundle(report.bundle)
-        row = {"build_s": time.perf_counter() - t, "bundle_mb": bundle.nbytes() / 1e6}
+        row = {"build_s": time.perf_counter() - t, "bundle_mb": bundle.nbytes() / 1e6,
+               "loaded_mb": loaded_megabytes(bundle), "pose": report.pose}
         sets = {
-            "paper": SimulationSpec(protocol="paper"),
-            "clean": SimulationSpec(frames=args.frames, seed=1),
-            "noisy": SimulationSpec(frames=args.frames, seed=2, disturbances=NOISY),
-            "tilt1deg": SimulationSpec(frames=args.frames, seed=3, disturbances=NOISY, tilt_deg=1.0),
+            "paper": SimulationSpec(protocol="paper", pose=report.pose),
+            "clean": SimulationSpec(frames=args.frames, seed=1, pose=report.pose),
+            "noisy": SimulationSpec(frames=args.frames, seed=2, disturbances=NOISY, pose=report.pose),
+            "tilt1deg": SimulationSpec(frames=args.frames, seed=3, disturbances=NOISY, tilt_deg=1.0, pose=report.pose),
         }
         for kind, spec in sets.items():
             simulate_set(part, cell, grasp, spec, root / kind, overwrite=True, show_progress=False)
@@ -109,11 +121,12 @@ def main() -> None:
             print(f"| {name} | {kind} | {s['pos_err_mean_mm']:.4f} / {s['pos_err_max_mm']:.4f} | {s['angle_err_max_deg']:.3f} | "
                   f"{s['tip_err_max_mm']:.3f} | {100 * s['found_within_0.2mm_rate']:.1f} % | "
                   f"{s['match_ms_p50']:.1f} / {s['match_ms_p99']:.1f} |")
-    print("\n| part | build (s) | bundle arrays (MB) | empty gripper found | other part found |")
-    print("|---|---|---|---|---|")
+    print("\n| part | pose | build (s) | bundle arrays (MB) | loaded inspector (MB) | empty gripper found | other part found |")
+    print("|---|---|---|---|---|---|---|")
     for name, row in results.items():
         nf = row["not_found"]
-        print(f"| {name} | {row['build_s']:.1f} | {row['bundle_mb']:.1f} | {nf['empty']['found']}/{nf['empty']['frames']} | "
+        print(f"| {name} | {row['pose']} | {row['build_s']:.1f} | {row['bundle_mb']:.1f} | {row['loaded_mb']:.1f} | "
+              f"{nf['empty']['found']}/{nf['empty']['frames']} | "
               f"{nf['other']['found']}/{nf['other']['frames']} |")
 
 

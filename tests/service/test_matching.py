@@ -115,3 +115,23 @@ def test_correction_follows_the_papers_equations():
     c = nominal @ T.invert(current)
     np.testing.assert_allclose(c @ current, nominal, atol=1e-12)
     assert dth == pytest.approx(-4.0) and np.hypot(dx, dy) == pytest.approx(np.hypot(1.0, 0.5), abs=1e-9)
+
+
+@pytest.mark.parametrize("name", ["led5mm", "cap_radial"])
+def test_part_pushed_deep_into_the_fingers_is_measured_by_its_leads(name, tmp_path):
+    """Round two-lead parts pushed >= 1.5 mm towards the palm: the body hides in the fingers, the
+    leads tell the angle; both the pipeline and the whole-pin search must get the pose right."""
+    part = make_part(name)
+    grasp = default_grasp(part, CELL.gripper)
+    build_bundle(part, CELL, grasp, tmp_path / "p.pinb", pose_name=CELL.pose(None).name)
+    inspector = Inspector(read_bundle(tmp_path / "p.pinb"))
+    scene = CellScene(CELL, part, grasp, CELL.pose(None))
+    for k, state in enumerate([(-0.41, 2.28, 5.41), (1.44, 2.49, -7.24), (2.44, 2.46, -4.56), (-1.96, 2.28, 4.39)]):
+        image = _render(scene.items(part, InHandState(*state).g_T_obj(grasp)), seed=k,
+                        disturbance=Disturbance(noise_sigma=3.0, blur_sigma_px=1.0))
+        whole = inspector.model.match(image, whole_pins=True)
+        assert whole.found and np.hypot(whole.dx_mm - state[0], whole.dy_mm - state[1]) < 0.1, (state, whole)
+        r = inspector.inspect(image)
+        off = np.asarray(r.g_T_obj).reshape(4, 4) @ T.invert(inspector.model.g_T_nominal)
+        assert r.accept, (state, r.message)
+        assert np.hypot(off[0, 3] - state[0], off[1, 3] - state[1]) < 0.1, (state, off[:2, 3])
