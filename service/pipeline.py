@@ -1,5 +1,10 @@
 """One inspection: frame -> match -> pin checks -> correction -> frozen InspectionResult.
 
+Pin checks (``service.pin_check``): the metric verdict and the paper's four scores at the found pose.
+When pins fail but all tilt alike (``pins_agree``: the pose's angle is the suspect, e.g. a part whose
+body hides in the fingers), the pose from the whole pins is the second opinion, kept only if every
+pin is straight there; a pin bent alone never agrees with the others, so it cannot be explained away.
+
 Correction for insertion (the paper's Eqs. 4-6).  The robot inserts a part held
 at the reference in-hand pose ``g_T_obj_ref`` (taught, or the bundle's nominal
 grasp) with the gripper at ``base_T_g_ins``.  With the part measured at
@@ -23,9 +28,9 @@ import numpy as np
 
 from service import transforms as T
 from service.bundle import Bundle
-from service.matching import MatchModel
-from service.pin_check import PinModel, check_pins
-from service.result import InspectionResult, ResultCode
+from service.matching import MatchModel, MatchResult
+from service.pin_check import PinModel, check_pins, pins_agree
+from service.result import InspectionResult, PinVerdict, ResultCode
 
 
 def planar_correction(g_T_obj_ref: np.ndarray, g_T_obj_cur: np.ndarray, tcp_T_g: np.ndarray) -> tuple[float, float, float]:
@@ -41,7 +46,23 @@ class Inspector:
         self.bundle = bundle
         self.model = MatchModel(bundle.manifest, bundle.arrays)
         self.pins = [PinModel.from_manifest(p) for p in bundle.manifest["pins"]]
+        self.guard_band_mm = float(bundle.manifest.get("inspection", {}).get("guard_band_mm", 0.0))
+        # per template: each pin's model edge rows (the paper's scores look at the whole pin)
+        labels, offsets = self.model.labels, self.model.offsets
+        self._pin_rows = []
+        for k in range(len(offsets) - 1):
+            rows = {p.index: np.flatnonzero(labels[offsets[k]:offsets[k + 1]] == p.index) + offsets[k] for p in self.pins}
+            self._pin_rows.append({i: r for i, r in rows.items() if len(r)})
         self.tcp_T_g = np.asarray(bundle.manifest["grasp"].get("tcp_T_g") or np.eye(4), dtype=np.float64)
+
+    def check_pins(self, image: np.ndarray, m: MatchResult) -> list[PinVerdict]:
+        """Every pin at the found pose: the metric verdict and the paper's four scores on the pin's model
+        edge points of the template nearest the found angle."""
+        pose = (m.dx_mm, m.dy_mm, np.radians(m.dtheta_deg))
+        edges = {i: (self.model.model_points(rows, pose), self.model.tangents[rows])
+                 for i, rows in self._pin_rows[self.model.template_of(pose[2])].items()}
+        return check_pins(image, self.model.camera, self.model.cam_T_g @ m.g_T_obj, self.pins, edges=edges,
+                          unseen=self.model.finger_mask, guard_band_mm=self.guard_band_mm)
 
     def inspect(self, image: np.ndarray, *, reference_g_T_obj: np.ndarray | None = None) -> InspectionResult:
         """Inspect one grey frame; every failure is a reject with its ResultCode (never an exception)."""
@@ -50,24 +71,37 @@ class Inspector:
         if image.ndim != 2 or image.shape != (cam.height, cam.width):
             return InspectionResult(ResultCode.CAMERA_FAULT, message=f"frame {image.shape}, bundle expects {cam.height}x{cam.width}")
         m = self.model.match(image)
-        timings = dict(m.timings_ms)
+        timings = {f"match_{k}" if k != "total" else "match": v for k, v in m.timings_ms.items()}
         if not m.found:
             code = ResultCode.POSE_OUT_OF_RANGE if m.reason == "pose outside the search range" else ResultCode.PART_NOT_FOUND
             return InspectionResult(code, match_score=m.score, timings_ms={**timings, "total": _ms(t0)}, message=m.reason,
                                     dx_mm=m.dx_mm if code == ResultCode.POSE_OUT_OF_RANGE else 0.0)
         t = time.perf_counter()
-        pins = check_pins(image, cam, self.model.cam_T_g @ m.g_T_obj, self.pins)
+        pins = self.check_pins(image, m)
+        if any(not p.ok for p in pins) and pins_agree(pins, self.pins, guard_band_mm=self.guard_band_mm):
+            # every pin tilts alike: the pose's angle is the suspect (a part whose body hides in the fingers);
+            # the second opinion is the pose from the whole pins, kept only if it finds every pin straight
+            t2 = time.perf_counter()
+            second = self.model.match(image, whole_pins=True)
+            timings["second_opinion"] = _ms(t2)
+            again = self.check_pins(image, second) if second.found else []
+            if again and all(p.ok for p in again):
+                m, pins = second, again
         timings["pins"] = _ms(t)
         failed = [p for p in pins if not p.ok]
         if not failed:  # straight pins: let their whole length fix the pose
+            t = time.perf_counter()
             m = self.model.polish(image, m)
             timings["polish"] = _ms(t)
         ref = self.model.g_T_nominal if reference_g_T_obj is None else np.asarray(reference_g_T_obj, dtype=np.float64)
         dx, dy, dth = planar_correction(ref, m.g_T_obj, self.tcp_T_g)
-        worst = max((p.tip_deviation_mm / p.limit_mm for p in pins if p.tip_deviation_mm is not None and p.limit_mm), default=0.0)
+        # WORST_PIN: the worst measured deviation over its accept limit (limit minus guard band): > 1 rejects
+        worst = max((p.tip_deviation_mm / max(p.limit_mm - self.guard_band_mm, 1e-9) for p in pins
+                     if p.tip_deviation_mm is not None and p.limit_mm), default=0.0)
         code = ResultCode.PIN_DEFECT if failed else ResultCode.ACCEPT
         message = "; ".join(
-            f"pin {p.index} tip deviation {p.tip_deviation_mm:.3f} mm, limit {p.limit_mm:.3f} mm" if p.observable
+            f"pin {p.index} tip deviation {p.tip_deviation_mm:.3f} mm, limit {p.limit_mm:.3f} mm "
+            f"(guard band {self.guard_band_mm:.3f} mm)" if p.observable
             else f"pin {p.index} not observable" for p in failed
         )
         timings["total"] = _ms(t0)

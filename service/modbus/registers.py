@@ -104,7 +104,7 @@ FIELDS: tuple[Field, ...] = (
     _F("DY_MM", 112, "f32", unit="mm"),
     _F("DTHETA_DEG", 114, "f32", unit="deg"),
     _F("MATCH_SCORE", 116, "f32", doc="0..1"),
-    _F("WORST_PIN", 118, "f32", doc="lowest pin score, 0..1"),
+    _F("WORST_PIN", 118, "f32", doc="worst pin: measured tip deviation / (allowed deviation - guard band); > 1 rejects"),
     _F("CYCLE_TAG_ECHO", 120, "u32"),
     _F("DX_I16", 122, "i16", scale=0.01, unit="mm", doc="for 16-bit-only masters, saturates"),
     _F("DY_I16", 123, "i16", scale=0.01, unit="mm"),

@@ -90,3 +90,42 @@ def test_user_mistakes_are_one_line_errors(tmp_path, args, fragments):
 def test_device_cli_version():
     p = run("version", "--json", module="service.cli")
     assert p.returncode == 0 and json.loads(p.stdout)["version"]
+
+
+def test_build_signed_then_inspect_bundle(tmp_path):
+    key = tmp_path / "key"
+    p = run("keygen", "-o", key, "--json")
+    assert p.returncode == 0, p.stderr
+    public = json.loads(p.stdout)["public_hex"]
+    assert (key.stat().st_mode & 0o077) == 0 and (tmp_path / "key.pub").read_text().strip() == public
+    out = tmp_path / "h.pinb"
+    p = run("build", "header_1x4", "-o", out, "--hole-diameter", 1.2, "--sign-key", key, "--json")
+    assert p.returncode == 0, p.stderr
+    r = json.loads(p.stdout)
+    assert r["ok"] and r["signed"] and r["version"] == 1 and r["inspection_pose"] == r["pose_selection"]["chosen"]
+    assert set(r["stages_s"]) == {"load", "segmentation", "pose_selection", "templates", "finger_mask", "pin_models",
+                                  "bundle_write", "total"}
+    assert len(r["pose_selection"]["candidates"]) == 6 and (tmp_path / "h.poses.png").is_file()
+    p = run("inspect-bundle", out, "--trusted-key", tmp_path / "key.pub", "--json")
+    assert p.returncode == 0, p.stderr
+    info = json.loads(p.stdout)
+    assert info["signed"] and info["signed_by"] == public and info["preview"]
+    assert all(pin["inspect"] for pin in info["pins"])
+
+
+@pytest.mark.parametrize(
+    "args, fragments",
+    [
+        (["build", "header_1x4", "-o", "{tmp}/x.pinb", "--grasp", "{tmp}/grasp.txt"], ["grasp.txt", "unknown grasp file format"]),
+        (["build", "{tmp}/block.stl", "-o", "{tmp}/x.pinb"], ["no pins found"]),
+        (["build", "header_1x4", "-o", "{tmp}/x.pinb", "--hole-diameter", "0.5"], ["pin 1", "hole diameter"]),
+        (["build", "header_1x4", "-o", "{tmp}/x.pinb", "--sign-key", "{tmp}/grasp.txt"], ["grasp.txt", "ed25519 private key"]),
+    ],
+)
+def test_build_mistakes_are_one_line_errors_and_write_no_bundle(tmp_path, args, fragments):
+    import trimesh
+
+    (tmp_path / "grasp.txt").write_text("1 0 0 0\n")
+    trimesh.creation.box(extents=(10.0, 6.0, 4.0)).export(tmp_path / "block.stl")
+    assert_user_error(run(*[a.format(tmp=tmp_path) for a in args]), *fragments)
+    assert not (tmp_path / "x.pinb").exists() and not list(tmp_path.glob(".*.tmp"))
