@@ -126,6 +126,9 @@ class MeshEdges:
         return camera.project(xyz), xyz, silhouette[seg], edge_on[seg]
 
 
+_CROP_MARGIN_PX = 16  # beyond the rendered rectangle: wider than the smoothing, Canny and erosion kernels
+
+
 def edge_points(result, camera, cam_T_obj: np.ndarray, labels_img: np.ndarray, mesh_edges: MeshEdges):
     """Sub-pixel edge points of one render, camera frame.
 
@@ -134,7 +137,14 @@ def edge_points(result, camera, cam_T_obj: np.ndarray, labels_img: np.ndarray, m
     Such a face turns visible or hidden with the slightest slip, and the outline jumps between its
     near and far edge; the device picks the right one for the pose it tests.
     """
-    radiance = result.gray * np.float32(FULL_SCALE_GREY)
+    # only the rendered rectangle (plus a margin for the filters) can hold edges: work on it alone
+    h_full, w_full = result.gray.shape
+    rows, cols = result.content
+    v0, v1 = max((rows.start or 0) - _CROP_MARGIN_PX, 0), min((rows.stop or h_full) + _CROP_MARGIN_PX, h_full)
+    u0, u1 = max((cols.start or 0) - _CROP_MARGIN_PX, 0), min((cols.stop or w_full) + _CROP_MARGIN_PX, w_full)
+    offset = np.array([u0, v0], dtype=np.float64)
+    labels_img = labels_img[v0:v1, u0:u1]
+    radiance = result.gray[v0:v1, u0:u1] * np.float32(FULL_SCALE_GREY)
     img = smoothed(radiance)
     edges = cv2.Canny(np.clip(img, 0, 255).astype(np.uint8), *_CANNY, L2gradient=True)
     gu = cv2.Sobel(img, cv2.CV_32F, 1, 0, ksize=3)
@@ -149,7 +159,8 @@ def edge_points(result, camera, cam_T_obj: np.ndarray, labels_img: np.ndarray, m
     ok = np.isfinite(t)
     uv, g = uv[ok] + t[ok, None] * g[ok], g[ok]
     # the surface on the near side of the edge: smallest positive depth around the point
-    depth = np.where(result.depth_mm > 0, result.depth_mm, np.inf).astype(np.float32)
+    crop_depth = result.depth_mm[v0:v1, u0:u1]
+    depth = np.where(crop_depth > 0, crop_depth, np.inf).astype(np.float32)
     near = cv2.erode(depth, np.ones((5, 5), np.uint8))
     iu, iv = np.round(uv[:, 0]).astype(int), np.round(uv[:, 1]).astype(int)
     inside = (iu >= 0) & (iv >= 0) & (iu < depth.shape[1]) & (iv < depth.shape[0])
@@ -159,7 +170,7 @@ def edge_points(result, camera, cam_T_obj: np.ndarray, labels_img: np.ndarray, m
     from scipy.spatial import cKDTree
 
     s_uv, s_xyz, s_sil, s_edge_on = mesh_edges.samples(camera, cam_T_obj)
-    dist, idx = cKDTree(s_uv).query(uv, k=16, distance_upper_bound=1.0)
+    dist, idx = cKDTree(s_uv - offset).query(uv, k=16, distance_upper_bound=1.0)
     hit = np.isfinite(dist)
     idx = np.minimum(idx, len(s_xyz) - 1)
     s_z = np.where(hit, s_xyz[idx, 2], np.inf)
@@ -205,6 +216,7 @@ def edge_points(result, camera, cam_T_obj: np.ndarray, labels_img: np.ndarray, m
     lo = cv2.erode(np.where(labels_img >= 0, labels_img, 1 << 20).astype(np.float32), np.ones((5, 5), np.uint8))
     hi = cv2.dilate(labels_img.astype(np.float32), np.ones((5, 5), np.uint8))
     lab = np.where(lo[iv, iu] != hi[iv, iu], -1, lab)
+    uv = uv + offset
     ideal = camera.undistort_pixels(uv)
     rays = np.stack([(ideal[:, 0] - camera.K[0, 2]) / camera.K[0, 0], (ideal[:, 1] - camera.K[1, 2]) / camera.K[1, 1],
                      np.ones(len(ideal))], 1)
