@@ -1,9 +1,11 @@
 """One inspection: frame -> match -> pin checks -> correction -> frozen InspectionResult.
 
 Pin checks (``service.pin_check``): the metric verdict and the paper's four scores at the found pose.
-When pins fail but all tilt alike (``pins_agree``: the pose's angle is the suspect, e.g. a part whose
-body hides in the fingers), the pose from the whole pins is the second opinion, kept only if every
-pin is straight there; a pin bent alone never agrees with the others, so it cannot be explained away.
+When pins fail, the pose is a suspect too (on a part whose body hides in the fingers a wrong angle
+makes straight leads look bent, or puts a lead outside its corridor): the pose from the whole-pin
+search is the second opinion, kept only if every pin is straight there.  A pin bent alone stays bent
+at any pose that fits the others, so it cannot be explained away; leads bent all alike, like a turned
+part, would be, and the correction then brings their tips to the holes.
 
 Correction for insertion (the paper's Eqs. 4-6).  The robot inserts a part held
 at the reference in-hand pose ``g_T_obj_ref`` (taught, or the bundle's nominal
@@ -29,7 +31,7 @@ import numpy as np
 from service import transforms as T
 from service.bundle import Bundle
 from service.matching import MatchModel, MatchResult
-from service.pin_check import PinModel, check_pins, pins_agree
+from service.pin_check import PinModel, check_pins
 from service.result import InspectionResult, PinVerdict, ResultCode
 
 
@@ -78,9 +80,7 @@ class Inspector:
                                     dx_mm=m.dx_mm if code == ResultCode.POSE_OUT_OF_RANGE else 0.0)
         t = time.perf_counter()
         pins = self.check_pins(image, m)
-        if any(not p.ok for p in pins) and pins_agree(pins, self.pins, guard_band_mm=self.guard_band_mm):
-            # every pin tilts alike: the pose's angle is the suspect (a part whose body hides in the fingers);
-            # the second opinion is the pose from the whole pins, kept only if it finds every pin straight
+        if any(not p.ok for p in pins):  # the second opinion: see the module docstring
             t2 = time.perf_counter()
             second = self.model.match(image, whole_pins=True)
             timings["second_opinion"] = _ms(t2)
