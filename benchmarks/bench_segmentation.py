@@ -44,14 +44,15 @@ def main() -> None:
     result = evaluate_split(load_split(SPLIT_FILE), cache_dir=CACHE_DIR, model=args.model, runs=args.runs)
     Path(args.output).write_text(json.dumps(result, indent=1) + "\n")
     print(table(result))
+    print("\nparts over 2 s: " + ", ".join(f"{title} {result[key]['parts_over_2s']}" for key, title in ROWS))
     print("\nper library (KiCad test split):")
     for lib, m in result["by_library"].items():
         print(f"  {lib:<28} models {m['models']:>2}  acc {m['point_accuracy']:.4f}  P {m['pin_precision']}  "
               f"R {m['pin_recall']}  exact {m['exact_count_rate']:.2f}")
-    misses = [r for r in result["models"] if r["predicted_pins"] != r["true_pins"]]
+    misses = [r for r in result["models"] if r["pins_found"] != r["pins_labelled"]]
     print(f"\nmodels with a wrong pin count ({len(misses)}):")
     for r in misses:
-        print(f"  {r['group']}/{r['name']}: {r['predicted_pins']} found, {r['true_pins']} true")
+        print(f"  {r['group']}/{r['name']}: {r['pins_found']} found, {r['pins_labelled']} labelled")
 
 
 if __name__ == "__main__":

@@ -182,13 +182,17 @@ class MatchModel:
 
     def _projected(self, rows: np.ndarray, pose) -> tuple[np.ndarray, np.ndarray]:
         """Pixels and unit image gradient directions (dark -> bright) of model rows at ``pose``."""
+        return self._projected_points(rows, pose)[:2]
+
+    def _projected_points(self, rows: np.ndarray, pose) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``_projected`` plus the object-frame model points it used."""
         p = self.model_points(rows, pose)
         uv = self.project(pose, p)
         tip = self.project(pose, p + 0.05 * self.tangents[rows])
         t = tip - uv
         grad = np.stack([t[:, 1], -t[:, 0]], 1)
         grad /= np.maximum(np.linalg.norm(grad, axis=1, keepdims=True), 1e-12)
-        return uv, grad
+        return uv, grad, p
 
     # ---------------------------------------------------------------- matching
     def match(self, image: np.ndarray, *, whole_pins: bool = False) -> MatchResult:
@@ -422,25 +426,23 @@ class MatchModel:
             rows = np.arange(self.offsets[k], self.offsets[k + 1]) if whole_pins else self.refine_rows[k]
             if drop_labels:
                 rows = rows[~np.isin(self.labels[rows], drop_labels)]
-            uv, grad = self._projected(rows, pose)
+            uv, grad, pts = self._projected_points(rows, pose)
             search = first_search_px if it == 0 else 4.0 if it == 1 else 2.0
             ok = self._valid_points(uv, search + 2)
-            uv, grad, rows = uv[ok], grad[ok], rows[ok]
+            uv, grad, rows, pts = uv[ok], grad[ok], rows[ok], pts[ok]
             if len(rows) < MIN_POINTS:
                 return tuple(pose), residual, 0, {}
             t, _ = edge_offsets(level0, uv - (u0, v0), grad, search_px=search, polarity=np.ones(len(uv)), min_strength=2.0)
             found = np.isfinite(t)
             if found.sum() < MIN_POINTS:
                 return tuple(pose), residual, 0, {}
-            uv, grad, rows, t = uv[found], grad[found], rows[found], t[found]
-            # residual r = n . (p(pose) - q) with q = p + t n: r = -t; derivatives of p along n
-            jac = np.empty((len(rows), 3))
-            pts = self.model_points(rows, pose)
-            for j in range(3):
-                d = np.zeros(3)
-                d[j] = steps[j]
-                uv_d = self.project(pose + d, pts)
-                jac[:, j] = np.einsum("ij,ij->i", uv_d - uv, grad) / steps[j]
+            uv, grad, rows, t, pts = uv[found], grad[found], rows[found], t[found], pts[found]
+            # residual r = n . (p(pose) - q) with q = p + t n: r = -t; derivatives of p along n,
+            # the three perturbed poses projected in one call
+            moved = np.concatenate([pts @ m[:3, :3].T + m[:3, 3] for m in
+                                    (self.cam_T_g @ self.g_T_obj(*(pose + d)) for d in np.diag(steps))])
+            uv_d = self.camera.project(moved).reshape(3, len(pts), 2)
+            jac = np.einsum("kij,ij->ik", uv_d - uv[None], grad) / np.asarray(steps)
             r = -t
             scale = 1.4826 * np.median(np.abs(r - np.median(r)))
             c = max(4.685 * scale, _TUKEY_MIN_PX if it >= 2 else 2.0)  # wide while still converging

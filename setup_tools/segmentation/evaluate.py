@@ -4,7 +4,8 @@ A predicted pin matches a true pin when their point sets (on the labelled cloud)
 overlap with IoU >= ``IOU_MATCH``; each is matched at most once, best IoU first.
 Precision = matched / predicted pins, recall = matched / true pins, pooled over
 models; per-pin IoU = the mean over true pins of the IoU with their match (0 when
-unmatched); exact count = the share of models with as many predicted as true pins.
+unmatched); exact count = the share of models for which segmentation returns as many pins as the
+labelled mesh has (counted on the mesh, not the cloud: a thin tail on a large model may get no cloud point).
 """
 
 from __future__ import annotations
@@ -28,10 +29,13 @@ class ModelScore:
     matched: int
     iou_sum: float
     seconds: float
+    pins_found: int  # pins segment_part returned
+    pins_labelled: int  # pin instances of the labelled mesh
 
     def to_dict(self) -> dict:
         return {"name": self.name, "group": self.group, "accuracy": round(self.correct / self.points, 5),
                 "true_pins": self.true_pins, "predicted_pins": self.predicted_pins, "matched": self.matched,
+                "pins_found": self.pins_found, "pins_labelled": self.pins_labelled,
                 "seconds": round(self.seconds, 3)}
 
 
@@ -73,10 +77,11 @@ def summarise(scores: list) -> dict:
         "pin_precision": round(matched / predicted, 5) if predicted else None,
         "pin_recall": round(matched / true_pins, 5) if true_pins else None,
         "pin_iou": round(sum(s.iou_sum for s in scores) / true_pins, 5) if true_pins else None,
-        "exact_count_rate": round(float(np.mean([s.predicted_pins == s.true_pins for s in scores])), 5),
+        "exact_count_rate": round(float(np.mean([s.pins_found == s.pins_labelled for s in scores])), 5),
         "true_pins": true_pins,
         "seconds_median": round(float(np.median(seconds)), 3),
         "seconds_max": round(float(seconds.max()), 3),
+        "parts_over_2s": int(np.count_nonzero(seconds > 2.0)),  # the issue's budget per part
     }
 
 
@@ -88,7 +93,7 @@ def evaluate_model(labelled, cloud: dict, *, group: str, **segment_options) -> M
     predicted = seg.point_labels(cloud["points_mm"], cloud["face_index"])
     correct, true_pins, predicted_pins, matched, iou_sum = score_points(cloud["instance"], predicted)
     return ModelScore(labelled.name, group, len(predicted), correct, true_pins, predicted_pins, matched, iou_sum,
-                      seg.seconds)
+                      seg.seconds, len(seg.pins), labelled.pin_count)
 
 
 def evaluate_split(split: dict, *, cache_dir: Path, show_progress: bool = True, **segment_options) -> dict:

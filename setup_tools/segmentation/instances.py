@@ -10,13 +10,17 @@
 2. pin probability per point from the ONNX net (``infer``);
 3. every mesh vertex takes the mean probability of its ``vote_k`` (15) nearest
    points; a face is pin when at least two of its vertices are.  Faces with
-   mixed votes and edges longer than ``refine_mm`` are split into four and
-   voted again (a CAD lead is often one long triangle from the body down to
-   its tip, so the body/pin border may lie inside a face);
+   edges longer than ``refine_mm`` that cross the pin/body border - mixed
+   votes, or pin corners with an edge midpoint voting body - are split into
+   four and voted again (a CAD lead is often one long triangle from the body
+   down to its tip, so the border may lie inside a face; and a body bottom is
+   often triangulated from lead hole to lead hole, every corner on a lead,
+   which left whole joins neighbouring leads into one pin);
 4. connected components of the pin faces (faces touching by vertex position)
    are the pin instances (pieces closer than 0.02 mm merged); a component with
-   fewer than ``min_points`` pin points on it, or less than ``min_area_mm2``,
-   goes back to the body;
+   fewer than ``min_points`` pin points on it, less than ``min_area_mm2``, or
+   shorter than ``min_length_mm`` (1 mm: fragments at a body's underside; THT
+   leads stick out further) goes back to the body;
 5. per instance: axis by PCA, oriented away from the body, base/tip at the
    ends, length, and diameter = the smallest caliper width across the axis
    (a square lead's side); pins numbered by base position (x, then y);
@@ -118,6 +122,7 @@ def segment_part(
     refine_mm: float = 0.3,
     min_points: int = 5,
     min_area_mm2: float = 0.05,
+    min_length_mm: float = 1.0,
     max_angle_deg: float = 45.0,
     seed: int = 0,
 ) -> Segmentation:
@@ -155,7 +160,7 @@ def segment_part(
 
     vertices, faces, source_face, face_pin = _vote(part, points_mm, probability, vote_k=vote_k, refine_mm=refine_mm)
     labels, pins = _instances(vertices, faces, face_pin, points_mm, probability,
-                              min_points=min_points, min_area_mm2=min_area_mm2)
+                              min_points=min_points, min_area_mm2=min_area_mm2, min_length_mm=min_length_mm)
     dropped = ()
     if insertion_direction is not None and pins:
         d = np.asarray(insertion_direction, dtype=np.float64)
@@ -184,34 +189,55 @@ def grasp_insertion_direction(g_T_obj: np.ndarray) -> np.ndarray:
 
 
 def _vote(part: PartMesh, points_mm, probability, *, vote_k: int, refine_mm: float, rounds: int = 8):
-    """(vertices, faces, source face (F,), face is pin (F,) bool): vertex votes, mixed long faces split
-    and voted again."""
+    """(vertices, faces, source face (F,), face is pin (F,) bool): vertex votes, long faces across the
+    pin/body border split and voted again.
+
+    A long face crosses the border when its corners disagree, or when they all vote pin but an edge
+    midpoint does not (a body face spanning from one lead's hole to the next has every corner on a lead:
+    left whole, it joins the two leads into one pin).
+    """
     from scipy.spatial import cKDTree
 
     tree = cKDTree(points_mm)
     k = min(vote_k, len(points_mm))
+
+    def pin_vote(p):
+        _, idx = tree.query(p, k=k)
+        return probability[idx.reshape(len(p), -1)].mean(axis=1) > 0.5
+
     vertices, faces = part.vertices_mm, part.faces
     source = np.arange(len(faces))
-    vertex_prob = np.empty(0)
-    for _ in range(rounds + 1):
-        new = slice(len(vertex_prob), None)
-        _, idx = tree.query(vertices[new], k=k)
-        vertex_prob = np.concatenate([vertex_prob, probability[idx.reshape(len(vertices[new]), -1)].mean(axis=1)])
-        vertex_pin = vertex_prob > 0.5
-        votes = vertex_pin[faces].sum(axis=1)
-        edges = np.linalg.norm(vertices[faces] - vertices[np.roll(faces, 1, axis=1)], axis=2).max(axis=1)
-        split = (votes > 0) & (votes < 3) & (edges > refine_mm)
+    vertex_pin = pin_vote(vertices)
+    edges = np.linalg.norm(vertices[faces] - vertices[np.roll(faces, 1, axis=1)], axis=2).max(axis=1)
+    unsettled = np.flatnonzero(edges > refine_mm)  # long faces not yet found to lie on one side
+    for _ in range(rounds):
+        votes = vertex_pin[faces[unsettled]].sum(axis=1)
+        cross = (votes > 0) & (votes < 3)
+        agree = np.flatnonzero(votes == 3)
+        if len(agree):
+            cross[agree[~pin_vote(_midpoints(vertices, faces[unsettled[agree]])).reshape(3, -1).all(axis=0)]] = True
+        split = np.zeros(len(faces), dtype=bool)
+        split[unsettled[cross]] = True
         if not split.any():
             break
+        keep = len(faces) - int(split.sum())
         vertices, faces = _split_faces(vertices, faces, split)
+        vertex_pin = np.concatenate([vertex_pin, pin_vote(vertices[len(vertex_pin):])])
         source = np.concatenate([source[~split], np.tile(source[split], 4)])
+        edges = np.concatenate([edges[~split], np.tile(edges[split] / 2, 4)])  # a quarter has half the edges
+        unsettled = keep + np.flatnonzero(edges[keep:] > refine_mm)
     return vertices, faces, source, vertex_pin[faces].sum(axis=1) >= 2
+
+
+def _midpoints(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """(3M, 3) the midpoints of the edges ab, bc, ca of every face, edge by edge."""
+    return np.concatenate([(vertices[faces[:, i]] + vertices[faces[:, (i + 1) % 3]]) / 2 for i in range(3)])
 
 
 def _split_faces(vertices: np.ndarray, faces: np.ndarray, split: np.ndarray):
     """Each selected face cut into four at its edge midpoints (new vertices appended at the end)."""
     f = faces[split]
-    mids = np.concatenate([(vertices[f[:, i]] + vertices[f[:, (i + 1) % 3]]) / 2 for i in range(3)])
+    mids = _midpoints(vertices, f)
     n = len(f)
     m = len(vertices) + np.arange(3 * n).reshape(3, n)
     a, b, c = f.T
@@ -220,7 +246,8 @@ def _split_faces(vertices: np.ndarray, faces: np.ndarray, split: np.ndarray):
     return np.concatenate([vertices, mids]), np.concatenate([faces[~split], quads])
 
 
-def _instances(vertices, faces, face_pin, points_mm, probability, *, min_points: int, min_area_mm2: float):
+def _instances(vertices, faces, face_pin, points_mm, probability, *, min_points: int, min_area_mm2: float,
+               min_length_mm: float):
     """(face_labels (F,) int32, pins) from the pin faces' connected components."""
     labels = np.zeros(len(faces), dtype=np.int32)
     sel = np.flatnonzero(face_pin)
@@ -238,11 +265,14 @@ def _instances(vertices, faces, face_pin, points_mm, probability, *, min_points:
     if len(pin_points):
         _, nearest = cKDTree(tri.mean(axis=1)).query(pin_points)
         support = np.bincount(comp[nearest], minlength=len(comp_area))
-    body_centre = vertices[np.unique(faces[~face_pin])].mean(axis=0) if (~face_pin).any() else vertices.mean(axis=0)
+    body = faces[~face_pin]
+    body_centre = vertices[_used(len(vertices), body)].mean(axis=0) if len(body) else vertices.mean(axis=0)
     pins = []
     for c in np.flatnonzero((support >= min_points) & (comp_area >= min_area_mm2)):
         mine = comp == c
-        pins.append((sel[mine], _pin_geometry(tri[mine], area[mine], body_centre)))
+        geometry = _pin_geometry(tri[mine], area[mine], body_centre)
+        if np.linalg.norm(geometry[1] - geometry[0]) >= min_length_mm:
+            pins.append((sel[mine], geometry))
     pins.sort(key=lambda fp: (round(fp[1][0][0], 2), round(fp[1][0][1], 2)))
     out = []
     for k, (face_idx, (base, tip, diameter)) in enumerate(pins, start=1):
@@ -258,13 +288,22 @@ def _merge_touching(vertices: np.ndarray, faces: np.ndarray, comp: np.ndarray, *
     from scipy.sparse.csgraph import connected_components
     from scipy.spatial import cKDTree
 
-    corner_comp = np.repeat(comp, 3)
-    pairs = cKDTree(vertices[faces.reshape(-1)]).query_pairs(gap_mm, output_type="ndarray")
+    used = np.flatnonzero(_used(len(vertices), faces))  # a vertex belongs to one component (pieces join there)
+    vertex_comp = np.zeros(len(vertices), dtype=np.int64)
+    vertex_comp[faces.reshape(-1)] = np.repeat(comp, 3)
+    pairs = cKDTree(vertices[used]).query_pairs(gap_mm, output_type="ndarray")
     n = int(comp.max()) + 1
-    a, b = corner_comp[pairs[:, 0]], corner_comp[pairs[:, 1]] if len(pairs) else (np.zeros(0, int),) * 2
-    graph = coo_matrix((np.ones(len(a) + n), (np.concatenate([a, np.arange(n)]), np.concatenate([b, np.arange(n)]))),
-                       shape=(n, n))
+    a = np.concatenate([vertex_comp[used[pairs[:, 0]]], np.arange(n)])
+    b = np.concatenate([vertex_comp[used[pairs[:, 1]]], np.arange(n)])
+    graph = coo_matrix((np.ones(len(a)), (a, b)), shape=(n, n))
     return connected_components(graph, directed=False)[1][comp]
+
+
+def _used(count: int, faces: np.ndarray) -> np.ndarray:
+    """(count,) bool: the vertices ``faces`` use (a mask: no sort, unlike np.unique)."""
+    mask = np.zeros(count, dtype=bool)
+    mask[faces.reshape(-1)] = True
+    return mask
 
 
 def _pin_geometry(tri: np.ndarray, area: np.ndarray, body_centre: np.ndarray):
@@ -287,6 +326,13 @@ def _pin_geometry(tri: np.ndarray, area: np.ndarray, body_centre: np.ndarray):
     e1 /= np.linalg.norm(e1)
     e2 = np.cross(axis, e1)
     uv = np.stack([section @ e1, section @ e2], axis=1)
+    if len(uv) > 64:  # the widths are those of the convex hull (much fewer points on a refined lead)
+        from scipy.spatial import ConvexHull, QhullError
+
+        try:
+            uv = uv[ConvexHull(uv).vertices]
+        except QhullError:  # all corners on a line across the axis: keep them all
+            pass
     angles = np.radians(np.arange(0.0, 180.0, 2.0))
     proj = uv @ np.stack([np.cos(angles), np.sin(angles)])
     diameter = float((proj.max(axis=0) - proj.min(axis=0)).min())

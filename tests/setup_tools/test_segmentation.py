@@ -80,9 +80,8 @@ def test_forty_pin_header():
 @pytest.mark.parametrize("library,model", [
     ("LED_THT", "LED_D5.0mm"),
     ("Connector_PinHeader_2.54mm", "PinHeader_2x05_P2.54mm_Vertical"),
-    # a known miss of the shipped network (D-Sub recall ~77 % on the test split): 7 of 9 pins today
-    pytest.param("Connector_Dsub", "DSUB-9_Male_Vertical_P2.77x2.84mm",
-                 marks=pytest.mark.xfail(strict=True, reason="shipped network finds 7 of the 9 KiCad DE-9 tails")),
+    # 7 of 9 tails before long faces with pin corners were checked at their edge midpoints
+    ("Connector_Dsub", "DSUB-9_Male_Vertical_P2.77x2.84mm"),
     ("Package_DIP", "DIP-8_W7.62mm"),
 ])
 def test_kicad_models_pin_counts(library, model, tmp_path):
@@ -215,3 +214,40 @@ def test_shipped_model_is_small_and_current_opset():
     assert DEFAULT_MODEL.stat().st_size <= 10 * 2**20
     model = onnx.load(str(DEFAULT_MODEL))
     assert max(o.version for o in model.opset_import if o.domain in ("", "ai.onnx")) >= 17
+
+
+class ColumnOracle:
+    """A stand-in for the network: pin exactly inside the given x-y squares below z = 0.01 mm."""
+
+    k, points = 16, 2048
+
+    def __init__(self, squares):
+        self.squares = squares  # [(x, y, half side)]
+
+    def pin_probability(self, points_mm, normals, *, turns_rad=(0.0,)):
+        inside = [(np.abs(points_mm[:, 0] - x) <= h) & (np.abs(points_mm[:, 1] - y) <= h) for x, y, h in self.squares]
+        return (np.any(inside, axis=0) & (points_mm[:, 2] <= 0.01)).astype(np.float64)
+
+
+def test_a_body_face_spanning_two_leads_does_not_join_them_and_stubs_are_no_pins(monkeypatch):
+    """Two 3 mm leads whose tops are joined by one body quad (every corner on a lead, as a KiCad body
+    bottom spanning from hole to hole), and a 0.5 mm stub: two pins, not one, and no stub."""
+    from setup_tools.segmentation import instances
+
+    leads = [make_box((0.5, 0.5, 3.0), (x, 0.0, -1.5)) for x in (0.0, 2.5)]
+    stub = make_box((0.4, 0.4, 0.5), (1.25, 2.0, -0.25))
+    body = make_box((5.0, 3.0, 2.0), (1.25, 0.0, 1.5))
+    bridge_v = np.array([[-0.25, -0.25, 0.0], [2.25, -0.25, 0.0], [2.25, 0.25, 0.0], [-0.25, 0.25, 0.0]])
+    vertices = [m.vertices_mm for m in (*leads, stub, body)] + [bridge_v]
+    faces, offset = [], 0
+    for v, f in zip(vertices, [m.faces for m in (*leads, stub, body)] + [np.array([[0, 1, 2], [0, 2, 3]])]):
+        faces.append(f + offset)
+        offset += len(v)
+    n = sum(len(f) for f in faces)
+    part = PartMesh("bridged", np.vstack(vertices), np.vstack(faces), np.full(n, UNLABELLED), np.full(n, PLASTIC))
+    oracle = ColumnOracle([(0.0, 0.0, 0.3), (2.5, 0.0, 0.3), (1.25, 2.0, 0.25)])
+    monkeypatch.setattr(instances, "load_net", lambda _path: oracle)
+    seg = segment_part(part)
+    assert len(seg.pins) == 2
+    assert sorted(round(float(p.tip_mm[0]), 1) for p in seg.pins) == [0.0, 2.5]
+    assert all(abs(p.length_mm - 3.0) < 0.3 for p in seg.pins)
