@@ -7,7 +7,8 @@ and 'not found' checks: frames of an empty gripper and of a different part.
 Errors: truth minus estimate of the in-hand offset; pin-tip error from the two poses.
 
 Usage: python benchmarks/bench_matching.py [--frames 200] [--parts led5mm header_1x4 dsub9 to220 cap_radial]
-Writes .cache/bench_matching/results.json and prints a Markdown table.
+Writes .cache/bench_matching/results.json and prints a Markdown table.  ``--speed RUNS`` afterwards
+re-times only the pose (search, second opinion, whole-pin refit) on the noisy sets, RUNS times.
 """
 
 from __future__ import annotations
@@ -75,13 +76,33 @@ def not_found_rate(bundle, part, other, cell, frames: int, seed: int) -> dict:
     return {k: {"found": v, "frames": frames, "max_score": float(np.max(scores[k]))} for k, v in found.items()}
 
 
+def speed(parts: list[str], out: Path, runs: int) -> None:
+    """Pose time per frame (search + second opinion + whole-pin refit) on the noisy sets a full run
+    left in ``out``: p50 / p99 per run, and the median over runs (time on a shared machine is noisy)."""
+    print("| part | pose ms p50 (median of runs) | p99 (median of runs) | runs p50 | runs p99 |")
+    print("|---|---|---|---|---|")
+    for name in parts:
+        bundle = read_bundle(out / name / f"{name}.pinb")
+        p50, p99 = [], []
+        for _ in range(runs):
+            s = evaluate_set(bundle, out / name / "noisy", show_progress=False)["summary"]
+            p50.append(s["match_ms_p50"])
+            p99.append(s["match_ms_p99"])
+        print(f"| {name} | {np.median(p50):.1f} | {np.median(p99):.1f} | {' '.join(f'{x:.1f}' for x in p50)} | "
+              f"{' '.join(f'{x:.1f}' for x in p99)} |", flush=True)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--frames", type=int, default=200)
     ap.add_argument("--not-found-frames", type=int, default=200)
     ap.add_argument("--parts", nargs="+", default=["led5mm", "header_1x4", "dsub9", "to220", "cap_radial"])
     ap.add_argument("--out", type=Path, default=Path(".cache/bench_matching"))
+    ap.add_argument("--speed", type=int, metavar="RUNS", help="only time the pose on the noisy sets of an earlier run")
     args = ap.parse_args()
+    if args.speed:
+        speed(args.parts, args.out, args.speed)
+        return
     cell = default_cell()
     results = {}
     for name in args.parts:
