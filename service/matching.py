@@ -254,6 +254,8 @@ class MatchModel:
             score = self._score(frame, pose, drop_labels=bent)
             if best is None or score > best[0] + 0.01:
                 best = (score, pose, residual, n_points)
+            if best[0] >= SECOND_OPINION_SCORE:
+                break  # a right pose's score: the other hypothesis cannot do better
         score, pose, residual, n_points = best
         timings["refine"] = _ms(t)
         dx, dy, dth = pose
@@ -401,6 +403,9 @@ class MatchModel:
         """
         if not result.found:
             return result
+        k = self.template_of(np.radians(result.dtheta_deg))
+        if len(self.refine_rows[k]) == self.offsets[k + 1] - self.offsets[k]:
+            return result  # short pins (a DE-9's tails, a header's): the first fit used them whole already
         frame = _Frame(self._crop(image))
         start = (result.dx_mm, result.dy_mm, np.radians(result.dtheta_deg))
         pose, residual, n, bent = self._refine(frame.level0, start, whole_pins=True)
@@ -453,7 +458,7 @@ class MatchModel:
             residual = float(np.sqrt(np.sum(w * r**2) / max(np.sum(w), 1e-9)))
             n_used = int(np.count_nonzero(w))
             last = (rows, r)
-            if abs(delta[0]) < 1e-4 and abs(delta[1]) < 1e-4 and abs(delta[2]) < 1e-6:  # 0.1 um, 0.06 mdeg
+            if abs(delta[0]) < 5e-4 and abs(delta[1]) < 5e-4 and abs(delta[2]) < 5e-6:  # 0.5 um, 0.3 mdeg
                 break
         if last is not None:  # each label's median distance at the last step: who disagrees (a bent pin)?
             labels, r = self.labels[last[0]], np.abs(last[1])
