@@ -331,3 +331,16 @@ def _relative_tilts(pins: list[PinModel], metric: list[dict]) -> dict:
         worse = int(abs(seen[1][1]["deviation_mm"]) > abs(seen[0][1]["deviation_mm"]))
         return {p.index: (r, k == worse) for k, ((p, _), r) in enumerate(zip(seen, rel))}
     return {p.index: (r, True) for (p, _), r in zip(seen, rel)}
+
+
+def pins_agree(verdicts: list[PinVerdict], pins: list[PinModel], *, guard_band_mm: float = 0.0) -> bool:
+    """True when at least two pins are checked, all observable, and each tilts as the others do (its
+    relative tilt within half its accept limit): the pipeline keeps a second pose only for such pins.
+
+    A bend over the limit shows a relative tilt near its deviation, far over half the limit, whatever
+    the pose: it never agrees, so a second pose cannot explain it away.
+    """
+    checked = [(v, p) for v, p in zip(verdicts, pins) if p.inspect]
+    if len(checked) < 2 or not all(v.observable for v, _ in checked):
+        return False
+    return all(v.scores["relative_mm"] <= 0.5 * (p.limit_mm - guard_band_mm) for v, p in checked)

@@ -1,11 +1,13 @@
 """One inspection: frame -> match -> pin checks -> correction -> frozen InspectionResult.
 
 Pin checks (``service.pin_check``): the metric verdict and the paper's four scores at the found pose.
-When pins fail, the pose is a suspect too (on a part whose body hides in the fingers a wrong angle
-makes straight leads look bent, or puts a lead outside its corridor): the pose from the whole-pin
-search is the second opinion, kept only if every pin is straight there.  A pin bent alone stays bent
-at any pose that fits the others, so it cannot be explained away; leads bent all alike, like a turned
-part, would be, and the correction then brings their tips to the holes.
+When pins fail, the pose is a suspect too: on a part whose body hides in the fingers a wrong angle
+makes straight leads look bent, or pushes a lead out of its corridor.  The pose from the whole-pin
+search is the second opinion, kept only if every pin is straight there *and* the pins agree with each
+other (``pins_agree``: each one's tilt against the others, which no pose changes, within half the
+limit).  A pin bent alone never agrees, so no second pose can explain it away, not even by splitting
+a bend just over the limit between two leads; leads bent all alike, like a turned part, would be, and
+the correction then brings their tips to the holes.
 
 Correction for insertion (the paper's Eqs. 4-6).  The robot inserts a part held
 at the reference in-hand pose ``g_T_obj_ref`` (taught, or the bundle's nominal
@@ -31,7 +33,7 @@ import numpy as np
 from service import transforms as T
 from service.bundle import Bundle
 from service.matching import MatchModel, MatchResult
-from service.pin_check import PinModel, check_pins
+from service.pin_check import PinModel, check_pins, pins_agree
 from service.result import InspectionResult, PinVerdict, ResultCode
 
 
@@ -85,7 +87,7 @@ class Inspector:
             second = self.model.match(image, whole_pins=True)
             timings["second_opinion"] = _ms(t2)
             again = self.check_pins(image, second) if second.found else []
-            if again and all(p.ok for p in again):
+            if again and all(p.ok for p in again) and pins_agree(again, self.pins, guard_band_mm=self.guard_band_mm):
                 m, pins = second, again
         timings["pins"] = _ms(t)
         failed = [p for p in pins if not p.ok]
