@@ -60,6 +60,8 @@ def _plc_sim(args) -> Report:
     except ImportError as e:
         raise UserError(f"plc-sim needs the device extra (pip install 'pinspect[device]'): {e}") from None
     logging.getLogger("pymodbus").setLevel(logging.ERROR)  # its connect warnings repeat our one-line errors
+    if args.poll_ms < 0:
+        raise UserError(f"--poll-ms {args.poll_ms}: must be >= 0")
     out = asyncio.run(
         run_plc_sim(
             args.host,
@@ -69,6 +71,7 @@ def _plc_sim(args) -> Report:
             unit_id=args.unit_id,
             word_order=args.word_order,
             timeout_s=args.timeout,
+            poll_s=args.poll_ms / 1000,
         )
     )
     lines = []
@@ -263,6 +266,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--unit-id", type=int, default=1, help="Modbus unit id (default 1)")
     p.add_argument("--word-order", choices=("big", "little"), default="big", help="32-bit word order of the device")
     p.add_argument("--timeout", type=float, default=5.0, help="seconds to wait for each handshake step")
+    p.add_argument("--poll-ms", type=float, default=2.0, help="ms between STATUS polls, like a PLC task's scan (default 2)")
     add_json_flag(p)
     p.set_defaults(func=_plc_sim)
 

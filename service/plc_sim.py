@@ -5,15 +5,16 @@ first CLEAR_ERROR (each run starts from a clean ERROR state), then an
 optional recipe load, then per cycle CYCLE_TAG -> TRIGGER -> wait RESULT_VALID
 -> read the result block -> drop TRIGGER -> RESULT_ACK.  Times each cycle from
 sending the trigger to seeing RESULT_VALID (host clock, ms; resolution one
-status poll, ~0.3 ms on loopback).
+status poll, 2 ms by default like a fast PLC task).
 """
 
 from __future__ import annotations
 
+import asyncio
 import statistics
 import time
 
-from service.modbus.client import LinkError, PlcClient
+from service.modbus.client import POLL_S, LinkError, PlcClient
 from service.modbus.registers import Control, ErrorCode, Status
 from service.result import ResultCode
 
@@ -38,6 +39,7 @@ async def _load_recipe(plc: PlcClient, recipe: int, timeout_s: float) -> dict:
     while not (s := await plc.status()) & (Status.RECIPE_DONE | Status.RECIPE_FAILED):
         if time.monotonic() > deadline:
             raise LinkError(f"recipe {recipe}: no RECIPE_DONE / RECIPE_FAILED within {timeout_s} s")
+        await asyncio.sleep(plc.poll_s)
     block = await plc.device_block()
     await plc.control(0)
     await plc.wait_for(off=Status.RECIPE_DONE | Status.RECIPE_FAILED, timeout_s=timeout_s)
@@ -95,10 +97,11 @@ async def run_plc_sim(
     word_order: str = "big",
     timeout_s: float = 5.0,
     clear_error: bool = True,
+    poll_s: float = POLL_S,
 ) -> dict:
     """Run the handshake ``cycles`` times; returns a JSON-ready dict (``ok`` False when a step failed)."""
     out: dict = {"host": host, "port": port, "recipe_load": None, "cycles": []}
-    async with PlcClient(host, port, unit_id=unit_id, word_order=word_order, timeout_s=timeout_s) as plc:
+    async with PlcClient(host, port, unit_id=unit_id, word_order=word_order, timeout_s=timeout_s, poll_s=poll_s) as plc:
         try:
             await plc.wait_for(on=Status.ONLINE, timeout_s=timeout_s)
             if clear_error:

@@ -21,11 +21,18 @@ class LinkError(Exception):
     """The device did not answer or answered with an exception."""
 
 
+# between STATUS polls: a fast PLC task's scan.  Polling as fast as loopback answers kept a device in
+# the same process (the demo, the benchmarks) so busy serving requests that inspection ran 3-4x slower.
+POLL_S = 0.002
+
+
 class PlcClient:
     """A Modbus TCP master for the device's map; ``word_order`` must match the device's config."""
 
-    def __init__(self, host: str, port: int, *, unit_id: int = 1, word_order: str = "big", timeout_s: float = 2.0):
+    def __init__(self, host: str, port: int, *, unit_id: int = 1, word_order: str = "big", timeout_s: float = 2.0,
+                 poll_s: float = POLL_S):
         self.host, self.port, self.unit_id, self.word_order = host, port, unit_id, word_order
+        self.poll_s = poll_s
         self._client = AsyncModbusTcpClient(host, port=port, timeout=timeout_s, retries=0)
 
     async def __aenter__(self) -> "PlcClient":
@@ -68,7 +75,7 @@ class PlcClient:
             await self.write(0, [bits])
 
     async def wait_for(self, *, on: Status = Status(0), off: Status = Status(0), timeout_s: float) -> Status:
-        """Poll STATUS (as fast as the link answers) until all ``on`` bits are set and ``off`` bits clear."""
+        """Poll STATUS every ``poll_s`` until all ``on`` bits are set and ``off`` bits clear."""
         deadline = time.monotonic() + timeout_s
         while True:
             s = await self.status()
@@ -76,7 +83,7 @@ class PlcClient:
                 return s
             if time.monotonic() > deadline:
                 raise LinkError(f"timeout after {timeout_s} s waiting for on={on!r} off={off!r}; STATUS={s!r}")
-            await asyncio.sleep(0)
+            await asyncio.sleep(self.poll_s)
 
     async def device_block(self) -> dict:
         """The whole device block (100-147), decoded by name."""
