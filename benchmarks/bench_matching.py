@@ -6,8 +6,9 @@ a tilt of up to 1 deg out of the grasp plane (a violation of the model, reported
 and 'not found' checks: frames of an empty gripper and of a different part.
 Errors: truth minus estimate of the in-hand offset; pin-tip error from the two poses.
 
-Usage: python benchmarks/bench_matching.py [--frames 200] [--parts led5mm header_1x4 dsub9 to220 cap_radial]
-Writes .cache/bench_matching/results.json and prints a Markdown table.  ``--speed RUNS`` afterwards
+Usage: python benchmarks/bench_matching.py [--frames 200] [--parts led5mm header_1x4 dsub9 to220 cap_radial to92] [--reuse]
+Writes .cache/bench_matching/results.json and prints a Markdown table.  ``--reuse`` keeps the bundles
+and sets an earlier run left (same part, same seeds) and re-measures only the code that reads them.  ``--speed RUNS`` afterwards
 re-times only the pose (search, second opinion, whole-pin refit) on the noisy sets, RUNS times.
 """
 
@@ -96,9 +97,10 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--frames", type=int, default=200)
     ap.add_argument("--not-found-frames", type=int, default=200)
-    ap.add_argument("--parts", nargs="+", default=["led5mm", "header_1x4", "dsub9", "to220", "cap_radial"])
+    ap.add_argument("--parts", nargs="+", default=["led5mm", "header_1x4", "dsub9", "to220", "cap_radial", "to92"])
     ap.add_argument("--out", type=Path, default=Path(".cache/bench_matching"))
     ap.add_argument("--speed", type=int, metavar="RUNS", help="only time the pose on the noisy sets of an earlier run")
+    ap.add_argument("--reuse", action="store_true", help="keep the bundles and sets of an earlier run")
     args = ap.parse_args()
     if args.speed:
         speed(args.parts, args.out, args.speed)
@@ -110,18 +112,23 @@ def main() -> None:
         grasp = default_grasp(part, cell.gripper)
         root = args.out / name
         t = time.perf_counter()
-        report = build_bundle(part, cell, grasp, root / f"{name}.pinb", hole_diameter_mm=HOLES.get(name))
-        bundle = read_bundle(report.bundle)
-        row = {"build_s": time.perf_counter() - t, "bundle_mb": bundle.nbytes() / 1e6,
-               "loaded_mb": loaded_megabytes(bundle), "pose": report.pose}
+        bundle_path = root / f"{name}.pinb"
+        reused = args.reuse and bundle_path.exists()
+        if not reused:
+            build_bundle(part, cell, grasp, bundle_path, hole_diameter_mm=HOLES.get(name))
+        bundle = read_bundle(bundle_path)
+        pose = bundle.manifest["inspection_pose"]["name"]
+        row = {"build_s": None if reused else time.perf_counter() - t, "bundle_mb": bundle.nbytes() / 1e6,
+               "loaded_mb": loaded_megabytes(bundle), "pose": pose}
         sets = {
-            "paper": SimulationSpec(protocol="paper", pose=report.pose),
-            "clean": SimulationSpec(frames=args.frames, seed=1, pose=report.pose),
-            "noisy": SimulationSpec(frames=args.frames, seed=2, disturbances=NOISY, pose=report.pose),
-            "tilt1deg": SimulationSpec(frames=args.frames, seed=3, disturbances=NOISY, tilt_deg=1.0, pose=report.pose),
+            "paper": SimulationSpec(protocol="paper", pose=pose),
+            "clean": SimulationSpec(frames=args.frames, seed=1, pose=pose),
+            "noisy": SimulationSpec(frames=args.frames, seed=2, disturbances=NOISY, pose=pose),
+            "tilt1deg": SimulationSpec(frames=args.frames, seed=3, disturbances=NOISY, tilt_deg=1.0, pose=pose),
         }
         for kind, spec in sets.items():
-            simulate_set(part, cell, grasp, spec, root / kind, overwrite=True, show_progress=False)
+            if not (args.reuse and (root / kind).is_dir()):
+                simulate_set(part, cell, grasp, spec, root / kind, overwrite=True, show_progress=False)
             row[kind] = evaluate_set(bundle, root / kind, show_progress=False)["summary"]
             s = row[kind]
             print(f"{name} {kind}: mean {s['pos_err_mean_mm']:.4f} max {s['pos_err_max_mm']:.4f} mm, "
@@ -146,7 +153,8 @@ def main() -> None:
     print("|---|---|---|---|---|---|---|")
     for name, row in results.items():
         nf = row["not_found"]
-        print(f"| {name} | {row['pose']} | {row['build_s']:.1f} | {row['bundle_mb']:.1f} | {row['loaded_mb']:.1f} | "
+        build = "reused" if row["build_s"] is None else f"{row['build_s']:.1f}"
+        print(f"| {name} | {row['pose']} | {build} | {row['bundle_mb']:.1f} | {row['loaded_mb']:.1f} | "
               f"{nf['empty']['found']}/{nf['empty']['frames']} | "
               f"{nf['other']['found']}/{nf['other']['frames']} |")
 

@@ -35,6 +35,7 @@ MAG_THRESHOLD = 10.0  # Sobel magnitude (8-bit grey scale) below which a pixel h
 _TUKEY_MIN_PX = 0.5  # Tukey cut-off: 4.685 robust sigmas, never below this
 MIN_POINTS = 12  # fewer visible model points than this: no pose
 HIDDEN_TIEBREAK = 0.1
+NO_EDGES = "no edges in the window"
 SECOND_OPINION_SCORE = 0.97  # right poses score >= 0.98 under noise and blur; below this, search with whole pins too
 _BENT_PIN_PX = 0.4  # a pin whose points sit this far (median) from their edges pulls the pose: drop it
 
@@ -195,8 +196,20 @@ class MatchModel:
         return uv, grad, p
 
     # ---------------------------------------------------------------- matching
-    def match(self, image: np.ndarray, *, whole_pins: bool = False) -> MatchResult:
-        """Find the part in a (H, W) grey frame (uint8, or uint16 scaled to 8-bit levels).
+    def prepare(self, image: np.ndarray) -> "SearchFrame":
+        """The search window of a (H, W) grey frame (uint8, or uint16 scaled to 8-bit levels), ready
+        for ``match`` and ``polish``: one frame's pyramid and responses serve every search on it."""
+        t0 = time.perf_counter()
+        if image.ndim != 2 or image.shape != (self.camera.height, self.camera.width):
+            raise ValueError(f"image must be {self.camera.height}x{self.camera.width} grey, got shape {image.shape}")
+        u0, v0, u1, v1 = self.window
+        crop = image[v0:v1, u0:u1].astype(np.float32)
+        if image.dtype == np.uint16:
+            crop *= np.float32(1 / 257)
+        return SearchFrame(smoothed(crop), prepare_ms=_ms(t0))  # smoothed as every edge measurement expects
+
+    def match(self, image: "np.ndarray | SearchFrame", *, whole_pins: bool = False) -> MatchResult:
+        """Find the part in a grey frame (or a frame ``prepare`` made of it).
 
         The first search sees the pins only near their base; when it finds nothing or scores below
         ``SECOND_OPINION_SCORE``, a second one with the whole pins follows (on a part whose body hides in the fingers only the leads are
@@ -205,33 +218,25 @@ class MatchModel:
         leads look bent); a pin that disagrees with the rest is left out of the fit.
         """
         t0 = time.perf_counter()
-        if image.ndim != 2 or image.shape != (self.camera.height, self.camera.width):
-            raise ValueError(f"image must be {self.camera.height}x{self.camera.width} grey, got shape {image.shape}")
-        frame = _Frame(self._crop(image))
-        timings = {"pyramid": _ms(t0)}
+        timings, frame = {}, image
+        if not isinstance(frame, SearchFrame):
+            frame = self.prepare(image)
+            timings["pyramid"] = frame.prepare_ms
         result = self._search(frame, whole_pins, timings)
-        if not whole_pins and result.points and (not result.found or result.score < SECOND_OPINION_SCORE):
+        if not whole_pins and result.reason != NO_EDGES and (not result.found or result.score < SECOND_OPINION_SCORE):
             second = self._search(frame, True, {})
             timings["second_search"] = sum(second.timings_ms.values())
             if second.found and (not result.found or second.score > result.score + 0.01):
                 result = second
         return replace(result, timings_ms={**timings, "total": _ms(t0)})
 
-    def _crop(self, image: np.ndarray) -> np.ndarray:
-        """The search window as float32 in 8-bit grey levels, smoothed as every edge measurement expects."""
-        u0, v0, u1, v1 = self.window
-        crop = image[v0:v1, u0:u1].astype(np.float32)
-        if image.dtype == np.uint16:
-            crop *= np.float32(1 / 257)
-        return smoothed(crop)
-
-    def _search(self, frame: "_Frame", whole_pins: bool, timings: dict) -> MatchResult:
+    def _search(self, frame: "SearchFrame", whole_pins: bool, timings: dict) -> MatchResult:
         """Coarse, mid and fine stages on one prepared frame; ``timings`` (ms) filled per stage."""
         t = time.perf_counter()
         candidates = self._coarse_search(frame, whole_pins=whole_pins)
         timings["coarse"] = _ms(t)
         if not candidates:
-            return MatchResult(False, 0.0, reason="no edges in the window")
+            return MatchResult(False, 0.0, reason=NO_EDGES)
 
         t = time.perf_counter()
         hypotheses = self._mid_search(frame, candidates, whole_pins=whole_pins)
@@ -277,7 +282,7 @@ class MatchModel:
             reason=reason,
         )
 
-    def _response_maps(self, frame: "_Frame", level: int):
+    def _response_maps(self, frame: "SearchFrame", level: int):
         """(N_BINS, P) orientation responses of a level, padded and zero on the fingers; once per frame."""
         if level not in frame.maps:
             frame.maps[level] = self._compute_response_maps(frame.level(level), level)
@@ -312,7 +317,7 @@ class MatchModel:
         valid[pad : pad + h, pad : pad + w] = ~fingers
         return valid.ravel(), w + 2 * pad
 
-    def _coarse_search(self, frame: "_Frame", *, whole_pins: bool, keep: int = 3) -> list:
+    def _coarse_search(self, frame: "SearchFrame", *, whole_pins: bool, keep: int = 3) -> list:
         """Best (template, du, dv) at level 2 by Steger similarity: a list of (score, dx, dy, dtheta)."""
         plan = self._coarse[whole_pins]
         maps = self._response_maps(frame, COARSE_LEVEL).ravel()
@@ -330,7 +335,7 @@ class MatchModel:
             out.append((s, float(dx), float(dy), float(self.angles[k])))
         return out
 
-    def _mid_search(self, frame: "_Frame", candidates: list, *, whole_pins: bool) -> list[tuple[float, tuple]]:
+    def _mid_search(self, frame: "SearchFrame", candidates: list, *, whole_pins: bool) -> list[tuple[float, tuple]]:
         """Re-score candidates at level 1 (angles +-half a step, shifts +-2 px): (score, pose) per
         candidate, best first."""
         scale = 2**MID_LEVEL
@@ -393,7 +398,7 @@ class MatchModel:
                                                          first_search_px=first_search_px)
         return refined, residual, n, bent
 
-    def polish(self, image: np.ndarray, result: MatchResult) -> MatchResult:
+    def polish(self, image: "np.ndarray | SearchFrame", result: MatchResult) -> MatchResult:
         """Refit a found pose with the whole pins (a pin that disagrees with the rest left out).
 
         The searches and the first fit trust pins only near their base; on a part whose body hides in
@@ -406,9 +411,9 @@ class MatchModel:
         k = self.template_of(np.radians(result.dtheta_deg))
         if len(self.refine_rows[k]) == self.offsets[k + 1] - self.offsets[k]:
             return result  # short pins (a DE-9's tails, a header's): the first fit used them whole already
-        frame = _Frame(self._crop(image))
+        frame = image if isinstance(image, SearchFrame) else self.prepare(image)
         start = (result.dx_mm, result.dy_mm, np.radians(result.dtheta_deg))
-        pose, residual, n, bent = self._refine(frame.level0, start, whole_pins=True)
+        pose, residual, n, bent = self._refine(frame.level0, start, whole_pins=True, first_search_px=8.0)
         if n < MIN_POINTS or not np.isfinite(residual):
             return result
         dx, dy, dth = pose
@@ -450,7 +455,7 @@ class MatchModel:
             jac = np.einsum("kij,ij->ik", uv_d - uv[None], grad) / np.asarray(steps)
             r = -t
             scale = 1.4826 * np.median(np.abs(r - np.median(r)))
-            c = max(4.685 * scale, _TUKEY_MIN_PX if it >= 2 else 2.0)  # wide while still converging
+            c = max(4.685 * scale, _TUKEY_MIN_PX if it >= 2 else search)  # wide while converging: the few points that fix a weak direction (lead tips) count
             w = np.where(np.abs(r) < c, (1 - (r / c) ** 2) ** 2, 0.0)
             jw = jac * w[:, None]
             delta = np.linalg.lstsq(jw.T @ jac + 1e-9 * np.eye(3), -(jw.T @ r), rcond=None)[0]
@@ -465,10 +470,12 @@ class MatchModel:
             per_label = {int(k): float(np.median(r[labels == k])) for k in np.unique(labels)}
         return tuple(pose), residual, n_used, per_label
 
-    def _score(self, frame: "_Frame", pose, *, drop_labels: tuple = ()) -> float:
-        """Steger's polarity-invariant similarity of the level-0 model at ``pose`` (unseen points excluded)."""
+    def _score(self, frame: "SearchFrame", pose, *, drop_labels: tuple = ()) -> float:
+        """Steger's polarity-invariant similarity of the whole level-0 model at ``pose`` (unseen points
+        excluded).  The pin tips count: with the body hidden in the fingers, leads shifted along
+        their length still match everywhere else."""
         k = self.template_of(pose[2])
-        rows = self.refine_rows[k]
+        rows = np.arange(self.offsets[k], self.offsets[k + 1])
         if drop_labels:  # a bent pin is the pin check's business, not evidence against the pose
             rows = rows[~np.isin(self.labels[rows], drop_labels)]
         uv, grad = self._projected(rows, pose)
@@ -501,12 +508,13 @@ class _CoarsePlan:
     dv: np.ndarray
 
 
-class _Frame:
+class SearchFrame:
     """One frame's search window: the smoothed level 0, its pyramid, gradients and orientation
     responses, each computed when first needed and shared by the searches."""
 
-    def __init__(self, level0: np.ndarray):
+    def __init__(self, level0: np.ndarray, prepare_ms: float = 0.0):
         self.level0 = level0
+        self.prepare_ms = prepare_ms
         self._levels = [level0]
         self._gradients = None
         self.maps: dict = {}

@@ -74,8 +74,10 @@ class Inspector:
         cam = self.model.camera
         if image.ndim != 2 or image.shape != (cam.height, cam.width):
             return InspectionResult(ResultCode.CAMERA_FAULT, message=f"frame {image.shape}, bundle expects {cam.height}x{cam.width}")
-        m = self.model.match(image)
-        timings = {f"match_{k}" if k != "total" else "match": v for k, v in m.timings_ms.items()}
+        frame = self.model.prepare(image)  # one pyramid for the search, the second opinion and the refit
+        m = self.model.match(frame)
+        timings = {"match_pyramid": frame.prepare_ms,
+                   **{f"match_{k}": v for k, v in m.timings_ms.items() if k != "total"}, "match": _ms(t0)}
         if not m.found:
             code = ResultCode.POSE_OUT_OF_RANGE if m.reason == "pose outside the search range" else ResultCode.PART_NOT_FOUND
             return InspectionResult(code, match_score=m.score, timings_ms={**timings, "total": _ms(t0)}, message=m.reason,
@@ -84,7 +86,7 @@ class Inspector:
         pins = self.check_pins(image, m)
         if any(not p.ok for p in pins):  # the second opinion: see the module docstring
             t2 = time.perf_counter()
-            second = self.model.match(image, whole_pins=True)
+            second = self.model.match(frame, whole_pins=True)
             timings["second_opinion"] = _ms(t2)
             again = self.check_pins(image, second) if second.found else []
             if again and all(p.ok for p in again) and pins_agree(again, self.pins, guard_band_mm=self.guard_band_mm):
@@ -93,7 +95,7 @@ class Inspector:
         failed = [p for p in pins if not p.ok]
         if not failed:  # straight pins: let their whole length fix the pose
             t = time.perf_counter()
-            m = self.model.polish(image, m)
+            m = self.model.polish(frame, m)
             timings["polish"] = _ms(t)
         ref = self.model.g_T_nominal if reference_g_T_obj is None else np.asarray(reference_g_T_obj, dtype=np.float64)
         dx, dy, dth = planar_correction(ref, m.g_T_obj, self.tcp_T_g)

@@ -68,6 +68,14 @@ def test_same_frame_same_answer(header):
     _, image = next(_frames(header["root"] / "noisy"))
     a, b = inspector.inspect(image), inspector.inspect(image.copy())
     assert (a.dx_mm, a.dy_mm, a.dtheta_deg, a.match_score, a.code) == (b.dx_mm, b.dy_mm, b.dtheta_deg, b.match_score, b.code)
+    # one prepared frame serves several searches: the pyramid and responses it caches change no answer
+    model = inspector.model
+    frame = model.prepare(image)
+    for whole in (False, True, False):
+        shared, fresh = model.match(frame, whole_pins=whole), model.match(image, whole_pins=whole)
+        assert (shared.dx_mm, shared.dy_mm, shared.dtheta_deg, shared.score) == (fresh.dx_mm, fresh.dy_mm, fresh.dtheta_deg, fresh.score)
+    with pytest.raises(ValueError, match="1080x1920 grey"):
+        model.prepare(image[:, :100])
 
 
 def _render(items, seed=0, disturbance=Disturbance(noise_sigma=3.0)):
@@ -117,16 +125,22 @@ def test_correction_follows_the_papers_equations():
     assert dth == pytest.approx(-4.0) and np.hypot(dx, dy) == pytest.approx(np.hypot(1.0, 0.5), abs=1e-9)
 
 
-@pytest.mark.parametrize("name", ["led5mm", "cap_radial"])
-def test_part_pushed_deep_into_the_fingers_is_measured_by_its_leads(name, tmp_path):
-    """Round two-lead parts pushed >= 1.5 mm towards the palm: the body hides in the fingers, the
-    leads tell the angle; both the pipeline and the whole-pin search must get the pose right."""
+DEEP = [(-0.41, 2.28, 5.41), (1.44, 2.49, -7.24), (2.44, 2.46, -4.56), (-1.96, 2.28, 4.39)]
+# TO-92 poses that once went wrong: not found, or found 0.7-2.5 mm off along the leads (only their tips
+# fix that direction once the small body sits in the fingers)
+TO92 = [(0.03, 2.32, -5.47), (-0.06, 0.60, 0.08), (-0.32, 0.87, -4.46), (0.30, 1.07, -6.15)]
+
+
+@pytest.mark.parametrize("name, states", [("led5mm", DEEP), ("cap_radial", DEEP), ("to92", TO92)])
+def test_part_pushed_deep_into_the_fingers_is_measured_by_its_leads(name, states, tmp_path):
+    """Parts whose body hides in the fingers (round two-lead parts pushed >= 1.5 mm towards the palm,
+    a TO-92): the leads tell the pose; both the pipeline and the whole-pin search must get it right."""
     part = make_part(name)
     grasp = default_grasp(part, CELL.gripper)
     build_bundle(part, CELL, grasp, tmp_path / "p.pinb", pose_name=CELL.pose(None).name)
     inspector = Inspector(read_bundle(tmp_path / "p.pinb"))
     scene = CellScene(CELL, part, grasp, CELL.pose(None))
-    for k, state in enumerate([(-0.41, 2.28, 5.41), (1.44, 2.49, -7.24), (2.44, 2.46, -4.56), (-1.96, 2.28, 4.39)]):
+    for k, state in enumerate(states):
         image = _render(scene.items(part, InHandState(*state).g_T_obj(grasp)), seed=k,
                         disturbance=Disturbance(noise_sigma=3.0, blur_sigma_px=1.0))
         whole = inspector.model.match(image, whole_pins=True)
