@@ -46,11 +46,14 @@ class MatchResult:
 
     dx_mm, dy_mm, dtheta_deg: the in-hand offset from the nominal grasp (grasp frame)
     g_T_obj: (4, 4) the measured in-hand pose
-    score: Steger similarity at the final pose, 0..1 (polarity-invariant)
+    score: Steger similarity of the whole model at the final pose, 0..1 (polarity-invariant)
+    fit_score: the same on the points every search fits (body, pins near their base): what
+        compares two searches' poses without a bent pin's length weighing in
     """
 
     found: bool
     score: float
+    fit_score: float = 0.0
     dx_mm: float = 0.0
     dy_mm: float = 0.0
     dtheta_deg: float = 0.0
@@ -226,7 +229,11 @@ class MatchModel:
         if not whole_pins and result.reason != NO_EDGES and (not result.found or result.score < SECOND_OPINION_SCORE):
             second = self._search(frame, True, {})
             timings["second_search"] = sum(second.timings_ms.values())
-            if second.found and (not result.found or second.score > result.score + 0.01):
+            # the whole model decides (tips included), but a point the two fits share lost costs five
+            # gained elsewhere: a whole-pin fit that leans towards a bent lead gains a little on that
+            # lead and loses on the body and the pin bases
+            lost = max(result.fit_score - second.fit_score, 0.0)
+            if second.found and (not result.found or second.score > result.score + 0.01 + 5 * lost):
                 result = second
         return replace(result, timings_ms={**timings, "total": _ms(t0)})
 
@@ -256,12 +263,13 @@ class MatchModel:
         for start in tried[:2]:
             pose, residual, n_points, bent = self._refine(frame.level0, start, whole_pins=whole_pins,
                                                           first_search_px=8.0 if whole_pins else 4.0)
-            score = self._score(frame, pose, drop_labels=bent)
-            if best is None or score > best[0] + 0.01:
-                best = (score, pose, residual, n_points)
+            fit = self._score(frame, pose, drop_labels=bent, whole=False)
+            if best is None or fit > best[0] + 0.01:
+                best = (fit, pose, residual, n_points, bent)
             if best[0] >= SECOND_OPINION_SCORE:
                 break  # a right pose's score: the other hypothesis cannot do better
-        score, pose, residual, n_points = best
+        fit, pose, residual, n_points, bent = best
+        score = self._score(frame, pose, drop_labels=bent)
         timings["refine"] = _ms(t)
         dx, dy, dth = pose
         in_range = abs(dx) <= self.range_mm[0] * 1.1 + 0.1 and abs(dy) <= self.range_mm[1] * 1.1 + 0.1 and abs(dth) <= self.range_rad * 1.1
@@ -272,6 +280,7 @@ class MatchModel:
         return MatchResult(
             found=found and in_range,
             score=float(score),
+            fit_score=float(fit),
             dx_mm=float(dx),
             dy_mm=float(dy),
             dtheta_deg=float(np.degrees(dth)),
@@ -417,7 +426,8 @@ class MatchModel:
         if n < MIN_POINTS or not np.isfinite(residual):
             return result
         dx, dy, dth = pose
-        return replace(result, score=self._score(frame, pose, drop_labels=bent), dx_mm=float(dx), dy_mm=float(dy),
+        return replace(result, score=self._score(frame, pose, drop_labels=bent),
+                       fit_score=self._score(frame, pose, drop_labels=bent, whole=False), dx_mm=float(dx), dy_mm=float(dy),
                        dtheta_deg=float(np.degrees(dth)), g_T_obj=self.g_T_obj(dx, dy, dth),
                        residual_px=float(residual), points=int(n))
 
@@ -470,12 +480,13 @@ class MatchModel:
             per_label = {int(k): float(np.median(r[labels == k])) for k in np.unique(labels)}
         return tuple(pose), residual, n_used, per_label
 
-    def _score(self, frame: "SearchFrame", pose, *, drop_labels: tuple = ()) -> float:
-        """Steger's polarity-invariant similarity of the whole level-0 model at ``pose`` (unseen points
-        excluded).  The pin tips count: with the body hidden in the fingers, leads shifted along
-        their length still match everywhere else."""
+    def _score(self, frame: "SearchFrame", pose, *, drop_labels: tuple = (), whole: bool = True) -> float:
+        """Steger's polarity-invariant similarity of the level-0 model at ``pose`` (unseen points
+        excluded): the whole model, or (``whole`` False) the points the first fit uses.  The whole
+        model's pin tips count: with the body hidden in the fingers, leads shifted along their
+        length still match everywhere else."""
         k = self.template_of(pose[2])
-        rows = np.arange(self.offsets[k], self.offsets[k + 1])
+        rows = np.arange(self.offsets[k], self.offsets[k + 1]) if whole else self.refine_rows[k]
         if drop_labels:  # a bent pin is the pin check's business, not evidence against the pose
             rows = rows[~np.isin(self.labels[rows], drop_labels)]
         uv, grad = self._projected(rows, pose)
