@@ -10,12 +10,13 @@ Errors: truth minus estimate of the in-hand offset; pin-tip error from the two p
 set-up's look, randomised looks and the held-out shading; every default candidate pose; random
 camera views within +-30 deg azimuth / +-20 deg elevation; lens distortion k1 = +-0.15 — each with
 its own bundle built with the default look and test frames with randomised appearance, noise, blur
-and exposure.  A pose the build would refuse (a pin a finger can cover, a pin it would measure
-poorly) is built anyway (``--allow-occluded --allow-poor-pins``) so that its pose is measured; the
+and exposure; last, the front view with random materials and background under the cell's own
+lights (a cell whose lights its cell file describes).  A pose the build would refuse (a pin a
+finger can cover, a pin it would measure poorly) is built anyway (``--allow-occluded --allow-poor-pins``) so that its pose is measured; the
 row names the pins the build would have refused.
 
 Usage: python benchmarks/bench_matching.py [--frames 200] [--parts led5mm header_1x4 dsub9 to220 cap_radial to92] [--reuse]
-       python benchmarks/bench_matching.py --sweep [--frames 40] [--views 4] [--parts ...]
+       python benchmarks/bench_matching.py --sweep [--frames 40] [--views 4] [--parts ...] [--only TEXT]
 Writes .cache/bench_matching/results.json and prints a Markdown table.  ``--reuse`` keeps the bundles
 and sets an earlier run left (same part, same seeds) and re-measures only the code that reads them.  ``--speed RUNS`` afterwards
 re-times only the pose (search, second opinion, whole-pin refit) on the noisy sets, RUNS times.
@@ -121,17 +122,23 @@ def sweep_conditions(views: int, seed: int) -> list[dict]:
     for k1 in (-0.15, 0.15):
         rows.append({"name": f"front, k1 {k1:+.2f}, random look", "cell": {"camera": {"dist": [k1, 0.0, 0.0, 0.0, 0.0]}},
                      "pose": "front", "look": AppearanceRange(), "shading": "phong"})
+    # a commissioned cell whose lights the cell file describes: only materials, background and powers unknown
+    rows.append({"name": "front, random materials, the cell's lights", "cell": {}, "pose": "front",
+                 "look": AppearanceRange(light_cone_deg=None), "shading": "phong"})
     return rows
 
 
-def sweep(parts: list[str], out: Path, frames: int, views: int) -> None:
-    """The real-cell grid per part (see the module docstring); prints one table row per condition."""
+def sweep(parts: list[str], out: Path, frames: int, views: int, only: str | None = None) -> None:
+    """The real-cell grid per part (see the module docstring); prints one table row per condition
+    (``only``: the conditions whose name contains it; each keeps its own seed)."""
     results = []
     print("| part | condition | guard band (mm) | found | mean / max error (mm) | angle max (deg) | second search | false rejects |")
     print("|---|---|---|---|---|---|---|---|")
     for name in parts:
         part = make_part(name)
         for k, c in enumerate(sweep_conditions(views, seed=11)):
+            if only and only not in c["name"]:
+                continue
             cell = cell_from_dict(validate(CELL_SCHEMA, c["cell"], source="sweep"), source="sweep")
             grasp = default_grasp(part, cell.gripper)
             root = out / "sweep" / name / f"{k:02d}"
@@ -171,9 +178,10 @@ def main() -> None:
     ap.add_argument("--reuse", action="store_true", help="keep the bundles and sets of an earlier run")
     ap.add_argument("--sweep", action="store_true", help="the real-cell grid: poses, views, distortion, looks")
     ap.add_argument("--views", type=int, default=4, help="random camera views in the sweep (default 4)")
+    ap.add_argument("--only", metavar="TEXT", help="sweep only the conditions whose name contains TEXT")
     args = ap.parse_args()
     if args.sweep:
-        sweep(args.parts, args.out, args.frames, args.views)
+        sweep(args.parts, args.out, args.frames, args.views, args.only)
         return
     if args.speed:
         speed(args.parts, args.out, args.speed)

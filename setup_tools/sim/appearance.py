@@ -23,7 +23,8 @@ class AppearanceRange:
 
     ``background`` None: 0.05..0.6 in front lighting, 0.6..1.0 in backlight (a backlight stays bright).
     Light directions are uniform over the solid angle of a cone of ``light_cone_deg`` about the
-    optical axis; powers are the cell's own times a factor from ``light_power``.  ``min_contrast``
+    optical axis (None: the cell's own directions, as in a cell whose lights the cell file
+    describes); powers are the cell's own times a factor from ``light_power``.  ``min_contrast``
     (radiance; 0.08 is 16 grey levels at exposure 1): a look whose leads or body stand out less from
     the background is drawn again, as a cell engineer would light a cell so that they do.
     """
@@ -38,7 +39,7 @@ class AppearanceRange:
     fingers_specular: tuple[float, float] = (0.0, 0.5)
     fingers_shininess: tuple[float, float] = (4.0, 60.0)
     background: tuple[float, float] | None = None
-    light_cone_deg: float = 40.0
+    light_cone_deg: float | None = 40.0
     light_power: tuple[float, float] = (0.5, 1.5)
     min_contrast: float = 0.08
 
@@ -59,15 +60,16 @@ class AppearanceRange:
                 shininess=float(np.exp(rng.uniform(np.log(lo), np.log(hi)))),
             )
 
+        def light(cell_light: Light) -> Light:
+            if self.light_cone_deg is None:
+                return replace(cell_light, power=float(cell_light.power * rng.uniform(*self.light_power)))
+            cos_min = np.cos(np.radians(self.light_cone_deg))
+            off_axis, around = float(np.degrees(np.arccos(rng.uniform(cos_min, 1.0)))), float(rng.uniform(0.0, 360.0))
+            return Light(off_axis_deg=off_axis, around_deg=around,
+                         power=float(cell_light.power * rng.uniform(*self.light_power)))
+
         mats = Materials(plastic=material("plastic"), metal=material("metal"), fingers=material("fingers"))
-        cos_min = np.cos(np.radians(self.light_cone_deg))
-        lights = tuple(
-            Light(
-                off_axis_deg=float(np.degrees(np.arccos(rng.uniform(cos_min, 1.0)))),
-                around_deg=float(rng.uniform(0.0, 360.0)),
-                power=float(light.power * rng.uniform(*self.light_power)),
-            )
-            for light in base.active_lights
-        )
+
+        lights = tuple(light(cell_light) for cell_light in base.active_lights)
         background = float(rng.uniform(*self.background_range(base.mode)))
         return replace(base, materials=mats, lights=lights, background=background)

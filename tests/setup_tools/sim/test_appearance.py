@@ -128,3 +128,16 @@ def test_random_looks_stay_in_their_ranges_and_repeat_with_the_seed():
     assert len({d.materials.plastic.albedo for d in draws}) == len(draws) // 2  # one draw per seed
     front = [d for d in draws if d.mode == "front"]
     assert max(d.background for d in front) <= 0.6 < min(d.background for d in draws if d.mode == "backlight")
+
+
+def test_a_cell_whose_lights_are_described_keeps_their_directions_and_draws_the_rest():
+    """``light_cone_deg=None``: a commissioned cell's lights stay where the cell file puts them; their
+    power, the materials and the background are still unknown."""
+    cell_lights = (Light(12.0, 200.0, 0.5), Light(35.0, 10.0, 0.3))
+    base = Lighting(lights=cell_lights)
+    ranges = AppearanceRange(light_cone_deg=None)
+    for seed in range(10):
+        look = ranges.draw(np.random.default_rng(seed), base)
+        assert [(x.off_axis_deg, x.around_deg) for x in look.lights] == [(12.0, 200.0), (35.0, 10.0)]
+        assert all(0.5 * c.power <= x.power <= 1.5 * c.power for x, c in zip(look.lights, cell_lights))
+        assert look.materials != base.materials and 0.05 <= look.background <= 0.6
