@@ -8,7 +8,9 @@ search is the second opinion, kept only if every pin is straight there *and* the
 other (``pins_agree``: each one's tilt against the others, which no pose changes, within half the
 limit).  A pin bent alone never agrees, so no second pose can explain it away, not even by splitting
 a bend just over the limit between two leads; leads bent all alike, like a turned part, would be, and
-the correction then brings their tips to the holes.
+the correction then brings their tips to the holes.  A part whose body hides in the fingers is
+searched with its whole pins from the start (``MatchModel.whole_pins_first``): its first pose is
+already that opinion.
 
 Correction for insertion (the paper's Eqs. 4-6).  The robot inserts a part held
 at the reference in-hand pose ``g_T_obj_ref`` (taught, or the bundle's nominal
@@ -91,7 +93,8 @@ class Inspector:
         timings["polish"] = _ms(t)
         t = time.perf_counter()
         pins = self.check_pins(image, m)
-        if any(not p.ok for p in pins):  # the second opinion: see the module docstring
+        # the second opinion (see the module docstring); a part searched with its whole pins already has it
+        if any(not p.ok for p in pins) and not self.model.whole_pins_first:
             t2 = time.perf_counter()
             second = self.model.polish(frame, self.model.match(frame, whole_pins=True))
             timings["second_opinion"] = _ms(t2)

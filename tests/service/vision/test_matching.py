@@ -64,6 +64,11 @@ def test_noisy_blurred_frames_stay_within_the_noise_goal(header):
     assert pos.mean() <= 0.05 and pos.max() <= 0.15, pos
 
 
+def test_a_part_with_its_body_in_view_searches_pin_bases_first(header):
+    """A bent lead must not steer the first search where the body can fix the pose (header, DE-9)."""
+    assert not Inspector(header["bundle"]).model.whole_pins_first
+
+
 def test_same_frame_same_answer(header):
     inspector = Inspector(header["bundle"])
     _, image = next(_frames(header["root"] / "noisy"))
@@ -140,6 +145,8 @@ def test_part_pushed_deep_into_the_fingers_is_measured_by_its_leads(name, states
     grasp = default_grasp(part, CELL.gripper)
     build_bundle(part, CELL, grasp, tmp_path / "p.pinb", pose_name=CELL.pose(None).name)
     inspector = Inspector(read_bundle(tmp_path / "p.pinb"))
+    # the LED's dome and the TO-92 sit in the fingers: searched with whole pins from the start, once
+    assert inspector.model.whole_pins_first == (name != "cap_radial")
     scene = CellScene(CELL, part, grasp, CELL.pose(None))
     for k, state in enumerate(states):
         image = _render(scene.items(part, InHandState(*state).g_T_obj(grasp)), seed=k,
@@ -149,6 +156,8 @@ def test_part_pushed_deep_into_the_fingers_is_measured_by_its_leads(name, states
         r = inspector.inspect(image)
         off = np.asarray(r.g_T_obj).reshape(4, 4) @ T.invert(inspector.model.g_T_nominal)
         assert r.accept, (state, r.message)
+        if inspector.model.whole_pins_first:
+            assert "match_second_search" not in r.timings_ms and "second_opinion" not in r.timings_ms
         assert np.hypot(off[0, 3] - state[0], off[1, 3] - state[1]) < 0.1, (state, off[:2, 3])
 
 
