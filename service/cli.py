@@ -20,7 +20,8 @@ from service.errors import UserError
 # The device extras of pyproject.toml: extra -> {distribution: top-level module}. `pinspect version`
 # reports them; a command that imports a missing one is refused naming its extra.
 EXTRAS = {
-    "device": {"pymodbus": "pymodbus", "pyserial": "serial", "cryptography": "cryptography"},
+    "device": {"pymodbus": "pymodbus", "pyserial": "serial", "cryptography": "cryptography", "aiohttp": "aiohttp",
+               "prometheus-client": "prometheus_client"},
     "oak": {"depthai": "depthai"},
     "journald": {"systemd-python": "systemd"},
 }
@@ -134,7 +135,9 @@ def _inspect(args) -> Report:
     """Offline inspection of image files with a bundle: the device's own pipeline, no daemon."""
     from pathlib import Path
 
+    from service.atomic_file import atomic_write
     from service.bundle.archive import read_bundle
+    from service.vision.overlay import draw_overlay, encode
     from service.vision.pipeline import Inspector
 
     inspector = Inspector(read_bundle(args.bundle))
@@ -144,6 +147,12 @@ def _inspect(args) -> Report:
     files = sorted(p for p in path.iterdir() if p.suffix.lower() in (".png", ".tif", ".tiff", ".bmp", ".jpg")) if path.is_dir() else [path]
     if not files:
         raise UserError(f"{path}: no images (.png .tif .bmp .jpg)")
+    overlays = Path(args.overlay) if args.overlay else None
+    if overlays is not None:
+        try:
+            overlays.mkdir(parents=True, exist_ok=True)
+        except OSError as e:
+            raise UserError(f"--overlay {overlays}: cannot create the folder ({e.strerror or e})") from None
     rows, lines = [], []
     for f in files:
         image = cv2.imread(str(f), cv2.IMREAD_UNCHANGED)
@@ -151,12 +160,72 @@ def _inspect(args) -> Report:
             raise UserError(f"{f}: not a readable grey image")
         r = inspector.inspect(image)
         rows.append({"image": str(f), **r.to_dict()})
+        if overlays is not None:
+            picture = overlays / f"{f.stem}.overlay.png"
+            atomic_write(picture, encode(draw_overlay(image, r, inspector)), durable=False)
+            rows[-1]["overlay"] = str(picture)
         verdict = "ACCEPT" if r.accept else f"REJECT {r.code.name.lower()}"
         lines.append(f"{f.name}: {verdict}  dx {r.dx_mm:+.3f} mm  dy {r.dy_mm:+.3f} mm  dtheta {r.dtheta_deg:+.3f} deg  "
                      f"score {r.match_score:.2f}  {r.timings_ms.get('total', 0):.0f} ms" + (f"  ({r.message})" if r.message else ""))
     accepted = sum(r["accept"] for r in rows)
     lines.append(f"{accepted}/{len(rows)} accepted")
     return Report({"results": rows, "accepted": accepted, "images": len(rows)}, "\n".join(lines))
+
+
+def _registers(args) -> Report:
+    from service.modbus import register_table as table
+
+    rows = table.rows()
+    text = table.csv_text() if args.csv else table.markdown() if args.markdown else table.text()
+    return Report({"registers": rows}, text)
+
+
+def _teach(args) -> Report:
+    """TEACH_REFERENCE from the command line: on the running daemon over its Modbus port (the part in the
+    gripper now), or offline on a frame file into the state folder (taken at the daemon's next recipe load)."""
+    cfg = load_config(args.config)
+    number = args.recipe or cfg["startup_recipe"] or (cfg["recipes"][0]["number"] if len(cfg["recipes"]) == 1 else 0)
+    if args.frame:
+        return _teach_offline(cfg, number, args.frame)
+    from service.modbus.plc_sim import teach_reference
+
+    m = cfg["modbus"]
+    host = "127.0.0.1" if m["host"] in ("0.0.0.0", "::") else m["host"]
+    out = asyncio.run(teach_reference(host, m["port"], recipe=args.recipe, unit_id=m["unit_id"], word_order=m["word_order"],
+                                      timeout_s=args.timeout))
+    out.update(mode="daemon", host=host, port=m["port"])
+    text = (f"recipe {out['active_recipe']}: reference taught by the running daemon (pinspect status shows it)" if out["ok"]
+            else f"teach failed: ERROR_CODE {out['error_code']} {out['error_name']} (the old reference stays)")
+    return Report(out, text, ok=out["ok"])
+
+
+def _teach_offline(cfg: dict, number: int, frame_file: str) -> Report:
+    from service.bundle.store import store_for
+    from service.daemon.app import teach_refusal, with_min_score
+    from service.daemon.state import StateDir
+    from service.vision.pipeline import Inspector
+
+    recipe = next((r for r in cfg["recipes"] if r["number"] == number), None)
+    if recipe is None:
+        raise UserError(f"--recipe {number or '(none)'}: not in {cfg['source']} (recipes: "
+                        f"{', '.join(str(r['number']) for r in cfg['recipes']) or 'none'})")
+    store = store_for(cfg)
+    bundle = store.read(recipe["bundle"] or store.active_path(recipe["part"]))
+    image = cv2.imread(frame_file, cv2.IMREAD_UNCHANGED)
+    if image is None or image.ndim != 2:
+        raise UserError(f"--frame {frame_file}: not a readable grey image")
+    result = Inspector(with_min_score(bundle, recipe["min_score"])).inspect(image)
+    refused = teach_refusal(bundle, result, cfg["teach"])
+    data = {"mode": "offline", "recipe": number, "frame": frame_file, "result": result.to_dict()}
+    if refused is not None:
+        data.update(ok=False, error_code=int(refused[0]), error_name=refused[0].name.lower(), reason=refused[1])
+        return Report(data, f"teach refused ({refused[1]}); the old reference stays", ok=False)
+    state = StateDir(cfg["state"]["dir"])
+    state.prepare()
+    path = state.save_teach_reference(number, result.g_T_obj, part_id=bundle.part_id, part_version=bundle.version)
+    data.update(ok=True, path=str(path))
+    return Report(data, f"recipe {number}: reference taught from {frame_file} into {path} "
+                        "(a running daemon takes it at its next recipe load or restart)")
 
 
 def _store(args):
@@ -285,8 +354,24 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("inspect", help="inspect image files offline with a bundle (the device pipeline, no daemon)")
     p.add_argument("bundle", help="part bundle (.pinb)")
     p.add_argument("images", help="an image file or a folder of them")
+    p.add_argument("--overlay", metavar="DIR", help="write what the device saw on each image to DIR/NAME.overlay.png")
     add_json_flag(p)
     p.set_defaults(func=_inspect)
+
+    p = sub.add_parser("registers", help="the Modbus register map (from service/modbus/registers.py)")
+    form = p.add_mutually_exclusive_group()
+    form.add_argument("--csv", action="store_true", help="as CSV (address, count, name, access, type, scale, unit, content)")
+    form.add_argument("--markdown", action="store_true", help="as the README's table")
+    add_json_flag(p)
+    p.set_defaults(func=_registers)
+
+    p = sub.add_parser("teach", help="TEACH_REFERENCE: on the running daemon (the part in the gripper now) or --frame offline")
+    p.add_argument("--config", default=str(DEFAULT_PATH), help=f"device config YAML (default {DEFAULT_PATH})")
+    p.add_argument("--recipe", type=int, help="recipe to teach (loaded first if another is active); default the active one")
+    p.add_argument("--frame", help="teach offline from this image file into the state folder, without the daemon")
+    p.add_argument("--timeout", type=float, default=10.0, help="seconds to wait for the daemon's answer")
+    add_json_flag(p)
+    p.set_defaults(func=_teach)
 
     p = sub.add_parser("status", help="what the daemon's state folder says: recipe, last result, last rejected image")
     where = p.add_mutually_exclusive_group()

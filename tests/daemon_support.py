@@ -95,6 +95,7 @@ def write_config(tmp_path: Path, extra: dict | None = None, *, frames=(10, 20, 3
         "timeouts": {"grab_s": 0.5, "inspect_s": 0.5, "recipe_load_s": 5},
         "state": {"dir": "state"},
         "bundles": {"allow_unsigned": True},  # the tests' bundles are unsigned; signing is tested on its own
+        "web": {"port": free_port()},  # the page and /metrics, on loopback
     }
     for key, value in (extra or {}).items():
         if isinstance(value, dict) and isinstance(doc.get(key), dict):

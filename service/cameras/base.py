@@ -6,6 +6,7 @@ block.  Frames are grayscale numpy arrays (H, W), uint8 or uint16.
 
 from __future__ import annotations
 
+import time
 from abc import ABC, abstractmethod
 
 import numpy as np
@@ -50,6 +51,11 @@ class Camera(ABC):
     @abstractmethod
     def close(self) -> None:
         """Release the device; safe to call when not open."""
+
+    def preview(self, *, timeout_s: float) -> np.ndarray:
+        """A frame for the page's live view (asked only while no command runs): the camera's current
+        picture.  File sources override it to show the frame the next trigger gets without using it up."""
+        return self.grab(after_ns=time.monotonic_ns(), timeout_s=timeout_s)
 
     def prefetch(self) -> None:
         """Prepare the next frame while this one is inspected (file sources decode ahead); may do nothing.

@@ -83,6 +83,12 @@ class _FileListCamera(Camera):
         self._next = i + 1
         return frame
 
+    def preview(self, *, timeout_s: float) -> np.ndarray:
+        i = self._index()
+        if self._ahead is None or self._ahead[0] != i:
+            self._ahead = (i, self._read(i))  # the next grab takes it: a preview costs no second decode
+        return self._ahead[1]
+
     def prefetch(self) -> None:
         """Decode the next file now (a PNG of 1920x1080 takes 10-30 ms), so the next grab is instant."""
         try:

@@ -95,6 +95,14 @@ class CameraRunner:
             self._lost.set()
             raise CameraError(message) from None
 
+    async def preview(self, *, timeout_s: float) -> np.ndarray:
+        """A live-view frame (``Camera.preview``) on the camera's thread; raises ``CameraError`` /
+        ``asyncio.TimeoutError``.  A failure here is not a camera fault: the next grab decides that."""
+        if not self.ok:
+            raise CameraError(self.fault)
+        call = functools.partial(self.camera.preview, timeout_s=timeout_s)
+        return await asyncio.wait_for(self._worker.run(call), timeout_s + _GRAB_SLACK_S)
+
     async def stop(self, timeout_s: float = 1.0) -> None:
         """End reconnection and close the camera, waiting at most ``timeout_s`` for a hung driver."""
         if self._task is not None:

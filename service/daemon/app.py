@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import dataclasses
 import functools
 import logging
 import math
@@ -33,6 +34,7 @@ import signal
 import sys
 import time
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any, Callable
 
 import numpy as np
@@ -45,11 +47,12 @@ from service.cameras.runner import CameraRunner
 from service.daemon.log import log_cycle
 from service.errors import UserError
 from service.modbus.handshake import Command, RegisterImage
-from service.modbus.registers import ErrorCode
+from service.modbus.registers import ErrorCode, Status
 from service.vision.result import InspectionResult, PinVerdict, ResultCode
-from service.daemon.state import StateDir
+from service.daemon.state import StateDir, now_iso
 from service.daemon.systemd_notify import Notifier
 from service.daemon.worker import Worker
+from service.vision.overlay import draw_overlay, encode
 
 log = logging.getLogger("pinspect")
 
@@ -129,6 +132,13 @@ class Daemon:
         self._result_pending = asyncio.Event()
         self._switch_interval = sys.getswitchinterval()
         self._behind_reported = False  # INSPECTOR_BEHIND latched for the current overrun
+        from service.web.board import Board  # the web modules need the `device` extra (aiohttp, prometheus_client)
+        from service.web.metrics import Metrics
+
+        self.board = Board(config["web"]["history"])
+        self.metrics = Metrics(camera_ok=lambda: self.camera.ok, heartbeat=lambda: self.image.get("HEARTBEAT"),
+                               ready=lambda: Status.READY in self.image.status, error_code=lambda: self.image.get("ERROR_CODE"))
+        self.web = None  # service.web.server.PageServer once started (web.enabled)
 
     # --- start and stop ------------------------------------------------------------------------
     async def run(self, stop: asyncio.Event) -> None:
@@ -150,6 +160,7 @@ class Daemon:
         self.endpoint = ModbusEndpoint(self.image, TcpSettings.from_config(m), rtu=rtu)
         try:
             await self.endpoint.start()
+            await self._start_web()
             if self.store.allow_unsigned:  # said once the port is open: a start that fails says only why
                 log.warning("bundles.allow_unsigned: true: bundles without a signature are accepted (a lab setting)")
             elif not self.store.trusted_keys:
@@ -178,6 +189,21 @@ class Daemon:
         finally:
             await self._shutdown()
 
+    async def _start_web(self) -> None:
+        """The commissioning page and /metrics (``service.web.server``), when ``web.enabled``."""
+        w = self.cfg["web"]
+        if not w["enabled"]:
+            return
+        from service.web.server import PageServer
+
+        self.web = PageServer(self, w)
+        try:
+            await self.web.start()
+        except OSError as e:
+            raise UserError(f"web {w['host']}:{w['port']}: cannot listen ({e.strerror or e})") from None
+        log.info("web: the page and /metrics on http://%s:%d/%s", *self.web.address,
+                 " (actions on, token required)" if w["actions"] else "")
+
     async def _shutdown(self) -> None:
         t0 = time.monotonic()
         self.notifier.stopping("stopping")
@@ -185,6 +211,8 @@ class Daemon:
         for task in self._tasks:
             task.cancel()
         await asyncio.gather(*self._tasks, return_exceptions=True)
+        if self.web is not None:
+            await self.web.stop()
         if self.endpoint is not None:
             await self.endpoint.stop()
         await self.camera.stop(timeout_s=1.0)
@@ -223,6 +251,24 @@ class Daemon:
             "camera_ok": self.camera.ok,
             "camera_fault": None if self.camera.ok else self.camera.fault,
         }
+
+    def idle(self) -> bool:
+        """Online with no command queued or running: the only time the page may take a live frame."""
+        status = self.image.status
+        return (Status.ONLINE in status and Status.BUSY not in status and self._queue.empty()
+                and not self._inspect.busy)
+
+    def device_doc(self) -> dict:
+        """For the page: the status document, the config's recipes and the store's versions (file reads: off the loop)."""
+        try:
+            store = self.store.listing()
+        except OSError as e:
+            store = [{"error": str(e)}]
+        recipes = [{"number": r["number"], "bundle": r["bundle"] or None, "part": r["part"] or None,
+                    "min_score": r["min_score"]} for r in self.cfg["recipes"]]
+        return {**self._status_doc(), "status_line": self._status_line(), "recipes": recipes, "store": store,
+                "camera": {k: v for k, v in self.cfg["camera"].items() if k != "path"},
+                "actions": self.cfg["web"]["actions"], "cycles": self.cycles}
 
     def _spawn(self, coro) -> None:
         task = asyncio.get_running_loop().create_task(coro)
@@ -269,9 +315,12 @@ class Daemon:
     def _abort(self, command: Command, args: dict, message: str) -> None:
         if command is Command.TRIGGER:
             self.image.set_error(ErrorCode.INSPECTION_ERROR)
-            result = InspectionResult(ResultCode.PART_NOT_FOUND, message=f"internal error: {message}")
+            result = InspectionResult(ResultCode.INTERNAL_ERROR, message=f"internal error: {message}")
             cycle_ms = (time.monotonic_ns() - args["trigger_ns"]) / 1e6
-            self.image.publish_result(result, tag=args["tag"], cycle_ms=cycle_ms)
+            result_id = self.image.publish_result(result, tag=args["tag"], cycle_ms=cycle_ms)
+            self.metrics.observe(result.code, cycle_ms)
+            self.board.post({**result.to_dict(), "result_id": result_id, "tag": args["tag"], "cycle_ms": cycle_ms,
+                             "error_code": "inspection_error", "at": now_iso()}, None)
         elif command is Command.RECIPE_LOAD:
             self.image.recipe_failed(ErrorCode.INSPECTION_ERROR)
         else:
@@ -351,15 +400,15 @@ class Daemon:
         except asyncio.TimeoutError:
             message = f"inspection took longer than {t['inspect_s']} s"
             return _Outcome(InspectionResult(ResultCode.TIMEOUT, message=message), frame, ErrorCode.INSPECT_TIMEOUT, timings)
-        except Exception as e:  # a bug or an unusable bundle: reported, the daemon goes on
+        except Exception as e:  # a bug or an unusable bundle: INTERNAL_ERROR (not a missing part), the daemon goes on
             log.exception("inspection raised")
             message = f"inspection error: {type(e).__name__}: {e}"
-            return _Outcome(InspectionResult(ResultCode.PART_NOT_FOUND, message=message), frame, ErrorCode.INSPECTION_ERROR, timings)
+            return _Outcome(InspectionResult(ResultCode.INTERNAL_ERROR, message=message), frame, ErrorCode.INSPECTION_ERROR, timings)
         timings["inspect"] = 1000 * (time.perf_counter() - t1)
         problem = _implausible(result)
         if problem:
             log.error("inspector: %s", problem)
-            return _Outcome(InspectionResult(ResultCode.PART_NOT_FOUND, message=problem), frame, ErrorCode.INSPECTION_ERROR, timings)
+            return _Outcome(InspectionResult(ResultCode.INTERNAL_ERROR, message=problem), frame, ErrorCode.INSPECTION_ERROR, timings)
         return _Outcome(result, frame, None, timings)
 
     async def _cycle(self, args: dict) -> None:
@@ -371,6 +420,7 @@ class Daemon:
         cycle_ms = (time.monotonic_ns() - args["trigger_ns"]) / 1e6
         result_id = self.image.publish_result(out.result, tag=args["tag"], cycle_ms=cycle_ms)
         self.cycles += 1
+        self.metrics.observe(out.result.code, cycle_ms)
         self._log_cycle(out, result_id=result_id, tag=args["tag"], cycle_ms=cycle_ms)
         doc = {
             **out.result.to_dict(),
@@ -384,13 +434,32 @@ class Daemon:
         self._spawn(self._after_cycle(doc, out))
 
     async def _after_cycle(self, doc: dict, out: _Outcome) -> None:
-        """State files for a published result, on the I/O thread (off the PLC's critical path)."""
-        if not out.result.accept and out.frame is not None:
-            keep = functools.partial(self.state.keep_rejected, out.frame, result_id=doc["result_id"], code_name=doc["code_name"])
-            path = await self._background(keep)
+        """After a result is published, on the I/O thread (off the PLC's critical path): its overlay, drawn
+        and encoded once for the page, and for a reject the kept frame, overlay and result."""
+        doc["at"] = now_iso()
+        inspector = self.recipe.inspector if self.recipe else None
+        kept = await self._background(self._picture_and_reject, out, doc, inspector)
+        overlay, path = kept if kept else (None, None)
+        if not out.result.accept:
             doc["rejected_image"] = str(path) if path else None
+        self.board.post(doc, overlay)
         self._latest_result = doc
         self._result_pending.set()
+
+    def _picture_and_reject(self, out: _Outcome, doc: dict, inspector) -> tuple[bytes | None, Path | None]:
+        """(overlay JPEG or None, the kept reject's frame or None); runs on the I/O thread."""
+        if out.frame is None:
+            return None, None
+        try:
+            overlay = encode(draw_overlay(out.frame, out.result, inspector), ".jpg", 85)
+        except Exception:  # a drawing bug must not lose the kept frame
+            log.exception("overlay of result %d failed", doc["result_id"])
+            overlay = None
+        path = None
+        if not out.result.accept:
+            path = self.state.keep_rejected(out.frame, result_id=doc["result_id"], code_name=doc["code_name"],
+                                            overlay=overlay, result=doc)
+        return overlay, path
 
     async def _result_writer(self) -> None:
         """Writes the newest result to last_result.json, at most once per _LAST_RESULT_PERIOD_S."""
@@ -441,7 +510,7 @@ class Daemon:
             bundle = self.store.read(file)
             if part and bundle.part_id != part:
                 raise BundleError(f"{bundle.path}: holds part '{bundle.part_id}', not '{part}'")
-            return bundle, self.inspector_factory(bundle)
+            return bundle, self.inspector_factory(with_min_score(bundle, recipe["min_score"]))
 
         def load():
             if not part:
@@ -475,6 +544,7 @@ class Daemon:
             return ErrorCode.INSPECTION_ERROR if not isinstance(e, OSError) else ErrorCode.BUNDLE_INVALID
         self.recipe = ActiveRecipe(number, bundle, inspector, reference, part, mtime)
         self.image.set_active_recipe(number)
+        self.metrics.recipe_loaded(number, bundle.part_id, bundle.version)
         if fallback:
             log.warning("recipe %d: %s; serving v%d, the last version that loaded", number, fallback[0], bundle.version)
             self.image.set_error(ErrorCode.BUNDLE_INVALID)
@@ -504,20 +574,15 @@ class Daemon:
         log.info("teach: requested by %s", args["source"])
         out = await self._grab_and_inspect(args["trigger_ns"], None)
         r = self.recipe
-        if out.error is not None or not out.result.accept or out.result.g_T_obj is None or r is None:
-            why = out.result.message or out.result.code.name.lower()
-            log.warning("teach: no reference taught (%s)", why)
-            self.image.teach_failed(out.error or ErrorCode.TEACH_FAILED)
+        if out.error is not None or r is None:
+            code, why = out.error or ErrorCode.TEACH_FAILED, out.result.message or out.result.code.name.lower()
+        else:
+            code, why = teach_refusal(r.bundle, out.result, self.cfg["teach"]) or (None, "")
+        if code is not None:
+            log.warning("teach: no reference taught (%s)%s", why, f"; recipe {r.number} keeps its reference" if r else "")
+            self.image.teach_failed(code)
             return
         m = np.asarray(out.result.g_T_obj, dtype=np.float64).reshape(4, 4)
-        shift_mm, turn_deg = _offset_from_nominal(r.bundle, m)
-        limit = self.cfg["teach"]
-        if shift_mm > limit["max_offset_mm"] or abs(turn_deg) > limit["max_offset_deg"]:
-            log.warning("teach: refused, the part lies %.3f mm and %.2f deg from the nominal grasp (teach.max_offset_mm "
-                        "%g, teach.max_offset_deg %g); recipe %d keeps its reference",
-                        shift_mm, turn_deg, limit["max_offset_mm"], limit["max_offset_deg"], r.number)
-            self.image.teach_failed(ErrorCode.TEACH_OUT_OF_RANGE)
-            return
         save = functools.partial(self.state.save_teach_reference, r.number, m, part_id=r.bundle.part_id, part_version=r.bundle.version)
         try:
             path = await self._io.run(save)
@@ -529,6 +594,27 @@ class Daemon:
         log.info("teach: recipe %d reference stored in %s", r.number, path)
         self.image.teach_done()
         self._save_status()
+
+
+def with_min_score(bundle: Bundle, min_score: float | None) -> Bundle:
+    """The bundle as the recipe uses it: its search's minimum match score replaced by the recipe's, if given."""
+    if min_score is None:
+        return bundle
+    m = bundle.manifest
+    return dataclasses.replace(bundle, manifest={**m, "search": {**m["search"], "min_score": float(min_score)}})
+
+
+def teach_refusal(bundle: Bundle, result: InspectionResult, limits: dict) -> tuple[ErrorCode, str] | None:
+    """Why ``result`` must not become the reference (ERROR_CODE, reason), or None: only an accepted part
+    teaches, and only at most ``limits`` (the config's ``teach:``) from the bundle's nominal grasp."""
+    if not result.accept or result.g_T_obj is None:
+        return ErrorCode.TEACH_FAILED, result.message or result.code.name.lower()
+    shift_mm, turn_deg = _offset_from_nominal(bundle, np.asarray(result.g_T_obj, dtype=np.float64).reshape(4, 4))
+    if shift_mm > limits["max_offset_mm"] or abs(turn_deg) > limits["max_offset_deg"]:
+        return ErrorCode.TEACH_OUT_OF_RANGE, (
+            f"the part lies {shift_mm:.3f} mm and {turn_deg:.2f} deg from the nominal grasp (teach.max_offset_mm "
+            f"{limits['max_offset_mm']:g}, teach.max_offset_deg {limits['max_offset_deg']:g})")
+    return None
 
 
 def _offset_from_nominal(bundle: Bundle, g_T_obj: np.ndarray) -> tuple[float, float]:

@@ -19,6 +19,7 @@ from service.modbus.registers import WORD_ORDERS
 
 DEFAULT_PATH = Path("/etc/pinspect/pinspect.yaml")
 CAMERA_SOURCES = ("replay", "folder", "depthai")
+MIN_TOKEN_CHARS = 16
 
 
 def _port(v) -> str | None:  # 0 would be a random port no PLC can find
@@ -65,6 +66,26 @@ def _part_id(v) -> str | None:
     except UserError as e:
         return str(e)
     return None
+
+
+def _score(v) -> str | None:
+    return None if v is None or 0.0 < v <= 1.0 else f"must be a match score in (0, 1], got {v}"
+
+
+def _address(v) -> str | None:
+    try:
+        ipaddress.ip_address(v)
+    except ValueError:
+        return f"must be an IP address such as 127.0.0.1 or 0.0.0.0, got {v!r}"
+    return None
+
+
+def _history(v) -> str | None:
+    return None if 1 <= v <= 500 else f"must be 1..500 results, got {v}"
+
+
+def _live_rate(v) -> str | None:
+    return None if 0 < v <= 10 else f"must be 0 < live_hz <= 10, got {v}"
 
 
 def _byte(v) -> str | None:
@@ -129,6 +150,8 @@ SCHEMA = Section(
                     "number": Value("int", check=_recipe_number, doc="the PLC's RECIPE value"),
                     "bundle": Value("str", "", doc="part bundle file (.pinb); or part:"),
                     "part": Value("str", "", check=_part_id, doc="part id: its active version in the bundle store (pinspect bundle activate)"),
+                    "min_score": Value("number", None, check=_score,
+                                       doc="minimum match score 0..1 for this recipe; null = the bundle's own (search.min_score)"),
                 }
             ),
             default=list,
@@ -163,10 +186,23 @@ SCHEMA = Section(
             doc="TEACH_REFERENCE beyond these is refused: ERROR_CODE 12, the previous reference stays",
         ),
         "heartbeat_ms": Value("int", 250, check=positive, doc="HEARTBEAT +1 period"),
+        "web": Section(
+            {
+                "enabled": Value("bool", True, doc="serve the commissioning page and /metrics"),
+                "host": Value("str", "127.0.0.1", check=_address, doc="bind address; 127.0.0.1 = this box only (an SSH tunnel)"),
+                "port": Value("int", 8080, check=_port, doc="HTTP port"),
+                "history": Value("int", 50, check=_history, doc="results listed on the page (the last N)"),
+                "live_hz": Value("number", 2.0, check=_live_rate, doc="live-view frames per second at most, all viewers together"),
+                "actions": Value("bool", False, doc="show trigger, teach and recipe-load buttons (each request needs the token)"),
+                "token": Value("str", "", doc="the actions' bearer token, at least 16 characters; keep the file mode 0600"),
+            },
+            optional=True,
+            doc="the page is read-only unless actions: true and a token is set",
+        ),
         "state": Section(
             {
                 "dir": Value("str", "/var/lib/pinspect", doc="teach references, last result, rejected frames"),
-                "keep_rejected": Value("bool", False, doc="save frames of rejected parts"),
+                "keep_rejected": Value("bool", True, doc="keep each reject: frame, overlay and result (state.dir/rejected)"),
                 "rejected_max_files": Value("int", 200, check=positive, doc="keep the newest N"),
                 "rejected_max_mb": Value("number", 500.0, check=non_negative, doc="and at most this many MB"),
             },
@@ -201,6 +237,11 @@ def load_config(path: str | Path) -> dict:
         raise ConfigError(f"{path}: startup_recipe: {cfg['startup_recipe']} is not in recipes")
     if cam["reconnect_max_s"] < cam["reconnect_initial_s"]:
         raise ConfigError(f"{path}: camera.reconnect_max_s: must be >= reconnect_initial_s")
+    web = cfg["web"]
+    if web["actions"] and len(web["token"]) < MIN_TOKEN_CHARS:
+        raise ConfigError(f"{path}: web.token: actions: true needs a token of at least {MIN_TOKEN_CHARS} characters")
+    if web["enabled"] and web["port"] == cfg["modbus"]["port"] and web["host"] in (cfg["modbus"]["host"], "0.0.0.0"):
+        raise ConfigError(f"{path}: web.port: {web['port']} is the Modbus port")
     cfg["state"]["dir"] = resolve(cfg["state"]["dir"])
     cfg["source"] = str(path)
     return cfg

@@ -5,7 +5,10 @@ Layout (``state.dir`` in the config, default ``/var/lib/pinspect``)::
     teach/recipe-<N>.json   taught in-hand pose g_T_obj (4x4, mm) per recipe; survives restarts
     status.json             the running daemon: pid, start time, active recipe and bundle, camera state
     last_result.json        the last cycle's result (code, dx/dy/dθ, pins, timings)
-    rejected/<time>-r<RESULT_ID>-<code>.png   frames of rejected parts (optional, capped)
+    rejected/<time>-r<RESULT_ID>-<code>.png           the frame of a rejected part (lossless, 8/16-bit)
+    rejected/<time>-r<RESULT_ID>-<code>.overlay.jpg   what the device saw on it (service.vision.overlay)
+    rejected/<time>-r<RESULT_ID>-<code>.json          the result (code, correction, pins, timings)
+                                                      kept by default, newest first, capped in count and MB
 
 Every file is written atomically (temp file in the same folder, then rename),
 so a reader or a power cut sees the old or the new file, never half of one.
@@ -29,9 +32,10 @@ TEACH = "teach"
 REJECTED = "rejected"
 STATUS = "status.json"
 LAST_RESULT = "last_result.json"
+OVERLAY_SUFFIX = ".overlay.jpg"
 
 
-def _jsonable(value):
+def jsonable(value):
     """numpy scalars and arrays (from an inspector's scores and timings) as plain JSON values."""
     if isinstance(value, np.generic):
         return value.item()
@@ -41,10 +45,10 @@ def _jsonable(value):
 
 
 def _dumps(doc: dict) -> bytes:
-    return json.dumps(doc, default=_jsonable).encode()
+    return json.dumps(doc, default=jsonable).encode()
 
 
-def _now_iso() -> str:
+def now_iso() -> str:
     return datetime.now(timezone.utc).isoformat(timespec="milliseconds")
 
 
@@ -58,7 +62,7 @@ def _read_json(path: Path) -> dict | None:
 class StateDir:
     """The state folder; ``max_files`` / ``max_mb`` cap the rejected frames (newest kept)."""
 
-    def __init__(self, path: str | Path, *, keep_rejected: bool = False, max_files: int = 200, max_mb: float = 500.0):
+    def __init__(self, path: str | Path, *, keep_rejected: bool = True, max_files: int = 200, max_mb: float = 500.0):
         self.path = Path(path)
         self.keep_rejected_frames = keep_rejected
         self.max_files, self.max_bytes = max_files, int(max_mb * 2**20)
@@ -81,7 +85,7 @@ class StateDir:
             "recipe": recipe,
             "part_id": part_id,
             "part_version": part_version,
-            "taught_at": _now_iso(),
+            "taught_at": now_iso(),
             "g_T_obj": m.tolist(),
         }
         path = self._teach_file(recipe)
@@ -98,14 +102,16 @@ class StateDir:
 
     # --- running state -------------------------------------------------------------------------
     def save_status(self, status: dict) -> None:
-        atomic_write(self.path / STATUS, _dumps({**status, "updated_at": _now_iso()}), durable=False)
+        atomic_write(self.path / STATUS, _dumps({**status, "updated_at": now_iso()}), durable=False)
 
     def save_last_result(self, result: dict) -> None:
-        atomic_write(self.path / LAST_RESULT, _dumps({**result, "at": _now_iso()}), durable=False)
+        atomic_write(self.path / LAST_RESULT, _dumps({**result, "at": now_iso()}), durable=False)
 
-    # --- rejected frames -----------------------------------------------------------------------
-    def keep_rejected(self, image: np.ndarray, *, result_id: int, code_name: str) -> Path | None:
-        """Save a rejected frame as PNG (lossless, 8/16-bit) and prune to the cap; None when disabled."""
+    # --- rejected parts --------------------------------------------------------------------------
+    def keep_rejected(self, image: np.ndarray, *, result_id: int, code_name: str, overlay: bytes | None = None,
+                      result: dict | None = None) -> Path | None:
+        """Keep a reject: its frame as PNG, the overlay (JPEG bytes) and the result as JSON, sharing one
+        name; prune the oldest to the cap.  Returns the frame's path; None when disabled."""
         if not self.keep_rejected_frames:
             return None
         stamp = datetime.now(timezone.utc).strftime("%Y%m%dT%H%M%S.%f")
@@ -113,27 +119,52 @@ class StateDir:
         ok, png = cv2.imencode(".png", image)
         if not ok:
             raise OSError(f"{path}: PNG encoding failed")
-        atomic_write(path, png.tobytes(), durable=False)
+        if overlay is not None:
+            atomic_write(path.with_suffix(OVERLAY_SUFFIX), overlay, durable=False)
+        if result is not None:
+            atomic_write(path.with_suffix(".json"), _dumps({**result, "image": path.name}), durable=False)
+        atomic_write(path, png.tobytes(), durable=False)  # last: a frame listed has its companions
         self._prune()
         return path
 
     def _rejected_files(self) -> list[Path]:
         return sorted(p for p in (self.path / REJECTED).glob("*.png"))
 
+    @staticmethod
+    def _companions(frame: Path) -> list[Path]:
+        return [frame, frame.with_suffix(OVERLAY_SUFFIX), frame.with_suffix(".json")]
+
     def _prune(self) -> None:
         files = self._rejected_files()
-        sizes = [p.stat().st_size for p in files]
+        sizes = [sum(c.stat().st_size for c in self._companions(p) if c.exists()) for p in files]
         total = sum(sizes)
         for p, size in zip(files, sizes):
             if len(files) <= self.max_files and total <= self.max_bytes:
                 break
-            p.unlink(missing_ok=True)
+            for c in self._companions(p):
+                c.unlink(missing_ok=True)
             files = files[1:]
             total -= size
 
     def last_rejected(self) -> Path | None:
         files = self._rejected_files()
         return files[-1] if files else None
+
+    def rejected(self, limit: int) -> list[dict]:
+        """The newest ``limit`` kept rejects, newest first: names of the frame and overlay, and the result."""
+        out = []
+        for p in reversed(self._rejected_files()[-limit:]):
+            overlay = p.with_suffix(OVERLAY_SUFFIX)
+            out.append({"image": p.name, "overlay": overlay.name if overlay.exists() else None,
+                        "result": _read_json(p.with_suffix(".json"))})
+        return out
+
+    def rejected_file(self, name: str) -> Path | None:
+        """A kept reject's file by its bare name (frame, overlay or JSON), None for any other name."""
+        if "/" in name or name.startswith(".") or not name.endswith((".png", OVERLAY_SUFFIX, ".json")):
+            return None
+        path = self.path / REJECTED / name
+        return path if path.is_file() else None
 
     # --- for `pinspect status` -----------------------------------------------------------------
     def summary(self) -> dict:

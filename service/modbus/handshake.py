@@ -14,6 +14,11 @@ Handshake (every command acts on the rising edge of its CONTROL bit):
   ends the whole result block is written, then RESULT_VALID and ACCEPT are set,
   DONE_TOGGLE flips, BUSY clears, READY sets.  TRIGGER falling clears
   TRIGGER_ACK; RESULT_ACK rising clears RESULT_VALID.
+- ACQUIRED is raised when the cycle's frame has been exposed (the camera delivered a
+  frame taken after the trigger), before the inspection runs and so always before
+  RESULT_VALID: the robot may leave the camera then.  It clears like TRIGGER_ACK, when
+  TRIGGER (or TEACH_REFERENCE for a teach) falls, and at the next accepted command; a
+  cycle that got no frame (grab timeout, camera fault, no recipe) never raises it.
 - TRIGGER or TEACH_REFERENCE while BUSY (or offline): MISSED_TRIGGER, nothing queued.
 - RECIPE_LOAD: loads recipe RECIPE; ends with RECIPE_DONE (ACTIVE_RECIPE set)
   or RECIPE_FAILED + ERROR; both clear when RECIPE_LOAD falls.  While BUSY it
@@ -105,13 +110,13 @@ class RegisterImage:
     def _control_changed(self, old: Control, new: Control, source: str) -> None:
         rise, fall = new & ~old, old & ~new
         if Control.TRIGGER in fall:
-            self._flags(off=Status.TRIGGER_ACK)
+            self._flags(off=Status.TRIGGER_ACK | Status.ACQUIRED)
         if Control.RESULT_ACK in rise:
             self._flags(off=Status.RESULT_VALID)
         if Control.RECIPE_LOAD in fall:
             self._flags(off=Status.RECIPE_DONE | Status.RECIPE_FAILED)
         if Control.TEACH_REFERENCE in fall:
-            self._flags(off=Status.TEACH_DONE)
+            self._flags(off=Status.TEACH_DONE | Status.ACQUIRED)
         if Control.CLEAR_ERROR in rise:
             self._put("ERROR_CODE", ErrorCode.NONE)
             self._flags(off=Status.ERROR | Status.MISSED_TRIGGER)
@@ -122,20 +127,26 @@ class RegisterImage:
         if Control.TRIGGER in rise:
             self._request(Command.TRIGGER, source)
 
-    def _request(self, command: Command, source: str) -> None:
+    def request(self, command: Command, *, source: str, recipe: int | None = None) -> bool:
+        """A command from the device's own page (no CONTROL edge): the same checks and flags as the PLC's
+        edge; ``recipe`` for a load (default: the RECIPE register).  False when refused (BUSY or offline)."""
+        return self._request(command, source, recipe)
+
+    def _request(self, command: Command, source: str, recipe: int | None = None) -> bool:
         if Status.BUSY in self.status or Status.ONLINE not in self.status:
             if command is Command.RECIPE_LOAD:
                 self._flags(on=Status.RECIPE_FAILED)
                 self.set_error(ErrorCode.DEVICE_BUSY)
             else:
                 self._flags(on=Status.MISSED_TRIGGER)
-            return
+            return False
         now = time.monotonic_ns()
         self.busy_since_ns = now
+        self._flags(off=Status.ACQUIRED)  # from the previous cycle, if its bit was never dropped
         args: dict = {"trigger_ns": now, "source": source}
         if command is Command.RECIPE_LOAD:
             self._flags(on=Status.BUSY, off=Status.READY | Status.RECIPE_DONE | Status.RECIPE_FAILED)
-            args["recipe"] = self.get("RECIPE")
+            args["recipe"] = self.get("RECIPE") if recipe is None else recipe
         else:
             args["tag"] = self.get("CYCLE_TAG")
             if command is Command.TRIGGER:
@@ -144,6 +155,7 @@ class RegisterImage:
             else:
                 self._flags(on=Status.BUSY, off=Status.READY | Status.TEACH_DONE)
         self._on_command(command, args)
+        return True
 
     # --- the device side ---------------------------------------------------------------------
     def _ready(self) -> Status:
@@ -179,7 +191,10 @@ class RegisterImage:
         self.regs[R.BY_NAME["HEARTBEAT"].address] = (self.get("HEARTBEAT") + 1) & 0xFFFF
 
     def frame_acquired(self) -> None:
+        """The cycle's frame is exposed: ACQ_ID +1 and ACQUIRED (the robot may move) while the command still runs."""
         self.regs[R.BY_NAME["ACQ_ID"].address] = (self.get("ACQ_ID") + 1) & 0xFFFF
+        if self.busy_since_ns is not None:
+            self._flags(on=Status.ACQUIRED)
 
     def _idle(self, on: Status = Status(0)) -> None:
         self.busy_since_ns = None
@@ -215,7 +230,9 @@ class RegisterImage:
         start = R.BY_NAME["PIN_OK_0"].address
         self.regs[start : start + 8] = bitmap
         toggled = (self.status ^ Status.DONE_TOGGLE) & Status.DONE_TOGGLE
-        self._flags(off=Status.DONE_TOGGLE | Status.ACCEPT)
+        # a trigger nobody holds (from the page, or a PLC pulse already dropped) has no falling edge to clear its ack
+        unheld = Status(0) if Control.TRIGGER in Control(self.regs[0]) else Status.TRIGGER_ACK
+        self._flags(off=Status.DONE_TOGGLE | Status.ACCEPT | unheld)
         self._idle(on=Status.RESULT_VALID | toggled | (Status.ACCEPT if result.accept else Status(0)))
         return result_id
 

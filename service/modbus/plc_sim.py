@@ -134,3 +134,31 @@ async def run_plc_sim(
         else None,
     }
     return out
+
+
+async def teach_reference(host: str, port: int, *, recipe: int | None = None, unit_id: int = 1, word_order: str = "big",
+                          timeout_s: float = 10.0, poll_s: float = POLL_S) -> dict:
+    """TEACH_REFERENCE over Modbus, as the PLC sends it (after CLEAR_ERROR, and a recipe load first when
+    ``recipe`` is not the active one): ``ok`` with the taught cycle's values, or the ERROR_CODE why not."""
+    async with PlcClient(host, port, unit_id=unit_id, word_order=word_order, timeout_s=timeout_s, poll_s=poll_s) as plc:
+        await plc.wait_for(on=Status.ONLINE, timeout_s=timeout_s)
+        await plc.control(Control.CLEAR_ERROR)
+        await plc.control(0)
+        load = None
+        if recipe is not None and (await plc.device_block())["ACTIVE_RECIPE"] != recipe:
+            load = await _load_recipe(plc, recipe, timeout_s)
+            if not load["loaded"]:
+                return {"ok": False, "recipe_load": load, "error_code": load["error_code"], "error_name": load["error_name"]}
+        await plc.wait_for(on=Status.READY, timeout_s=timeout_s)
+        await plc.control(Control.TEACH_REFERENCE)
+        deadline = time.monotonic() + timeout_s
+        while (s := await plc.status()) & Status.BUSY or not s & (Status.TEACH_DONE | Status.ERROR):
+            if time.monotonic() > deadline:
+                raise LinkError(f"teach: no TEACH_DONE / ERROR within {timeout_s} s")
+            await asyncio.sleep(plc.poll_s)
+        b = await plc.device_block()
+        await plc.control(0)
+        ok = bool(s & Status.TEACH_DONE)
+        return {"ok": ok, "recipe_load": load, "active_recipe": b["ACTIVE_RECIPE"], "error_code": 0 if ok else b["ERROR_CODE"],
+                "error_name": "none" if ok else _code_name(b["ERROR_CODE"], ErrorCode)}
+

@@ -51,6 +51,7 @@ class Status(IntFlag):
     CAMERA_OK = 1 << 10
     MISSED_TRIGGER = 1 << 11
     TEACH_DONE = 1 << 12
+    ACQUIRED = 1 << 13  # the cycle's frame is exposed: the robot may move; cleared when TRIGGER falls or at the next command
 
 
 class ErrorCode(IntEnum):
@@ -94,12 +95,12 @@ FIELDS: tuple[Field, ...] = (
     _F("RECIPE", 1, "u16", doc="recipe number to load on RECIPE_LOAD"),
     _F("CYCLE_TAG", 2, "u32", doc="PLC's tag, latched at TRIGGER and echoed with the result"),
     _F("STATUS", 100, "u16", doc="device state bits (Status)"),
-    _F("ERROR_CODE", 101, "u16", doc="ErrorCode; 0 = none"),
+    _F("ERROR_CODE", 101, "u16", doc="ErrorCode, why ERROR is set; stays until CLEAR_ERROR"),
     _F("ACTIVE_RECIPE", 102, "u16", doc="recipe in use; 0 = none"),
     _F("HEARTBEAT", 103, "u16", doc="+1 every heartbeat period (250 ms), wraps"),
     _F("ACQ_ID", 104, "u16", doc="frames acquired, wraps"),
     _F("RESULT_ID", 105, "u16", doc="results published, wraps"),
-    _F("RESULT_CODE", 106, "u16", doc="ResultCode: 0 accept, 1 not found, 2 pin defect, 3 pose range, 4 timeout, 5 camera, 6 no recipe"),
+    _F("RESULT_CODE", 106, "u16", doc="ResultCode, why a part is rejected (0 = accept)"),
     _F("FAILED_PIN_COUNT", 107, "u16"),
     _F("CYCLE_MS", 108, "u16", unit="ms", doc="trigger -> result, saturates at 65535"),
     _F("DX_MM", 110, "f32", unit="mm", doc="correction in the TCP frame"),

@@ -20,6 +20,7 @@ class ResultCode(IntEnum):
     TIMEOUT = 4
     CAMERA_FAULT = 5
     NO_RECIPE = 6
+    INTERNAL_ERROR = 7  # the inspector raised or answered nonsense: a bug, never reported as "not found"
 
 
 @dataclass(frozen=True)

@@ -508,7 +508,7 @@ def check_pins(image: np.ndarray, camera: CameraModel, cam_T_obj: np.ndarray, pi
         dev = max(abs(m["deviation_mm"]), rel if counts else 0.0)
         verdicts.append(PinVerdict(
             index=pin.index, ok=bool(dev <= accept_mm), observable=True, tip_deviation_mm=dev, limit_mm=pin.limit_mm,
-            scores={"metric_mm": dev, **sc, "signed_mm": m["deviation_mm"], "relative_mm": rel, "fit_rms_mm": m["fit_rms_mm"],
+            scores={"metric_mm": dev, **sc, "signed_mm": m["deviation_mm"], "tilt": m["tilt"], "relative_mm": rel, "fit_rms_mm": m["fit_rms_mm"],
                     "stations": m["stations"], "accept_mm": accept_mm},
         ))
     return verdicts

@@ -164,7 +164,9 @@ def test_inspection_timeout_and_error_are_rejects_with_error_codes(tmp_path):
     slow, slow_error = asyncio.run(one(factory(delay_s=0.4)))
     assert slow["code_name"] == "timeout" and slow_error == ErrorCode.INSPECT_TIMEOUT
     broken, broken_error = asyncio.run(one(factory(error=ValueError("boom"))))
+    # an inspector that raises is a bug: INTERNAL_ERROR (7), never "part not found" (1)
     assert broken["accept"] is False and broken_error == ErrorCode.INSPECTION_ERROR
+    assert broken["result_code"] == ResultCode.INTERNAL_ERROR == 7 and broken["code_name"] == "internal_error"
 
 
 def test_trigger_while_busy_sets_missed_trigger_and_clear_error_clears_it(tmp_path):
@@ -315,7 +317,7 @@ def test_an_implausible_inspector_answer_never_reaches_the_plc_as_accept(tmp_pat
 
     out, block = asyncio.run(main())
     assert out["ok"] and not any(c["accept"] for c in out["cycles"])
-    assert out["cycles"][0]["code_name"] == "part_not_found" and block["ERROR_CODE"] == ErrorCode.INSPECTION_ERROR
+    assert out["cycles"][0]["code_name"] == "internal_error" and block["ERROR_CODE"] == ErrorCode.INSPECTION_ERROR
 
 
 def test_an_unexpected_failure_inside_a_cycle_still_answers_the_plc(tmp_path, monkeypatch):
@@ -331,5 +333,5 @@ def test_an_unexpected_failure_inside_a_cycle_still_answers_the_plc(tmp_path, mo
             return await run_plc_sim("127.0.0.1", port_of(d), cycles=2)
 
     out = asyncio.run(main())
-    assert out["ok"] and [c["code_name"] for c in out["cycles"]] == ["part_not_found"] * 2
+    assert out["ok"] and [c["code_name"] for c in out["cycles"]] == ["internal_error"] * 2
     assert out["cycles"][1]["error_code"] == ErrorCode.INSPECTION_ERROR

@@ -6,8 +6,6 @@ Modbus TCP.
 
 import asyncio
 import json
-import subprocess
-import sys
 
 import numpy as np
 import cv2
@@ -19,23 +17,7 @@ from service.bundle.archive import read_bundle
 from service.vision.pipeline import Inspector
 from service.modbus.plc_sim import run_plc_sim
 
-FRAMES = 6
-
-
-def _setup(*args):
-    out = subprocess.run([sys.executable, "-m", "setup_tools.cli", *args], capture_output=True, text=True, timeout=600)
-    assert out.returncode == 0, out.stderr
-
-
-@pytest.fixture(scope="module")
-def led(tmp_path_factory):
-    root = tmp_path_factory.mktemp("led")
-    _setup("build", "led5mm", "-o", str(root / "led5mm.pinb"))
-    _setup(
-        "simulate", "led5mm", "--frames", str(FRAMES), "--out", str(root / "set"), "--seed", "3",
-        "--bent-fraction", "0.5", "--bend-deg", "8:15", "--noise", "2", "--blur", "0.7",
-    )
-    return root
+FRAMES = 6  # the session's led set (fixture `led`, tests/service/conftest.py)
 
 
 class _Recording:

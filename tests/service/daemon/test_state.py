@@ -55,7 +55,7 @@ def test_rejected_frames_capped_by_count_and_size(tmp_path):
     small.keep_rejected(noisy, result_id=9, code_name="pin_defect")
     left = sorted((tmp_path / "rejected").glob("*.png"))
     assert sum(p.stat().st_size for p in left) <= 0.35 * 2**20 and left[-1].name.endswith("-r00009-pin_defect.png")
-    assert StateDir(tmp_path).keep_rejected(noisy, result_id=10, code_name="x") is None  # disabled by default
+    assert StateDir(tmp_path, keep_rejected=False).keep_rejected(noisy, result_id=10, code_name="x") is None  # disabled
 
 
 def test_rejected_16_bit_frames_stay_16_bit(tmp_path):

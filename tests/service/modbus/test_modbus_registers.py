@@ -31,9 +31,9 @@ def test_fields_do_not_overlap_and_stay_in_their_blocks():
 def test_status_bits_match_the_design_table():
     assert [b.name for b in sorted(R.Status, key=int)] == [
         "READY", "TRIGGER_ACK", "BUSY", "RESULT_VALID", "DONE_TOGGLE", "ACCEPT", "ERROR", "RECIPE_DONE",
-        "RECIPE_FAILED", "ONLINE", "CAMERA_OK", "MISSED_TRIGGER", "TEACH_DONE",
+        "RECIPE_FAILED", "ONLINE", "CAMERA_OK", "MISSED_TRIGGER", "TEACH_DONE", "ACQUIRED",
     ]
-    assert [int(b) for b in sorted(R.Status, key=int)] == [1 << i for i in range(13)]
+    assert [int(b) for b in sorted(R.Status, key=int)] == [1 << i for i in range(14)]
     assert [int(b) for b in sorted(R.Control, key=int)] == [1, 2, 4, 8, 16]
 
 
