@@ -42,7 +42,8 @@ camera:
 
 recipes:                 # the PLC's RECIPE number -> a part in the bundle store, or a bundle file
   - {number: 1, part: led5mm}        # its active version (pinspect bundle install / activate / rollback);
-  - {number: 2, part: header_1x4}    # an activation is taken before the next trigger, no restart
+  - {number: 2, part: header_1x4, min_score: 0.9}   # an activation is taken before the next trigger, no restart;
+                                                    # min_score: this recipe's minimum match score (default: the bundle's)
   # - {number: 3, bundle: /srv/pinspect/de9-2.pinb}   # a fixed file instead
 
 bundles:                 # the store under state.dir/bundles
@@ -62,8 +63,18 @@ teach:                   # TEACH_REFERENCE stores the measured pose as the recip
 
 heartbeat_ms: 250        # HEARTBEAT (103) +1 period
 
+web:                     # the commissioning page and /metrics (Prometheus)
+  enabled: true
+  host: 127.0.0.1        # this box only (ssh -L 8080:127.0.0.1:8080 box); 0.0.0.0 for the cell network, whose
+                         # viewers must also be in modbus.read_allow (the unit's IP filter lets only those in)
+  port: 8080
+  history: 50            # results listed on the page
+  live_hz: 2             # live-view frames per second at most, all viewers together (only while idle)
+  actions: false         # trigger / teach / recipe-load buttons; true needs a token
+  token: ""              # >= 16 characters, sent as "Authorization: Bearer TOKEN"; keep this file 0600
+
 state:
-  dir: /var/lib/pinspect # teach references, status, last result, rejected frames
-  keep_rejected: true    # keep frames of rejected parts as PNG ...
+  dir: /var/lib/pinspect # teach references, status, last result, rejected parts
+  keep_rejected: true    # keep each reject: frame (PNG), overlay (JPEG) and result (JSON) ...
   rejected_max_files: 200  # ... the newest 200 ...
   rejected_max_mb: 500     # ... and at most 500 MB

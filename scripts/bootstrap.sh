@@ -9,8 +9,9 @@ extras=${2:-setup,dev}
 # builds against (a C compiler, the Python headers, libsystemd), Debian's python3-systemd (the
 # compiler-free journald of `deploy/install.sh --journald`, tested in tests/packaging), the KiCad 3-D
 # models (pin network tests), mbpoll (an independent Modbus master the tests check the register map
-# with), systemd (systemd-analyze checks the unit). The device itself needs none of the build tools.
-debs=(python3-venv python3-dev gcc libegl1 libgl1 libegl-mesa0 libgl1-mesa-dri libsystemd-dev pkg-config python3-systemd kicad-packages3d mbpoll systemd)
+# with), systemd (systemd-analyze checks the unit), chromium (the headless browser the commissioning
+# page is tested in). The device itself needs none of the build tools.
+debs=(python3-venv python3-dev gcc libegl1 libgl1 libegl-mesa0 libgl1-mesa-dri libsystemd-dev pkg-config python3-systemd kicad-packages3d mbpoll systemd chromium)
 
 missing=()
 for p in "${debs[@]}"; do

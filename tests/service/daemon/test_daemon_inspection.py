@@ -6,6 +6,10 @@ Modbus TCP.
 
 import asyncio
 import json
+import signal
+import subprocess
+import sys
+import time
 
 import numpy as np
 import cv2
@@ -75,3 +79,76 @@ def test_replayed_set_through_the_handshake_matches_the_truth(led, tmp_path):
             measured = np.array(result.g_T_obj).reshape(4, 4)
             assert np.allclose(measured[:3, 3], np.array(truth["g_T_obj"])[:3, 3], atol=0.1), i
         assert cycle["trigger_to_valid_ms"] < 1000
+
+
+def _frames(led, *, bent: bool) -> list:
+    truths = [json.loads(p.read_text()) for p in sorted((led / "set").glob("frame_*.json"))]
+    return [led / "set" / f"frame_{t['index']:04d}.png" for t in truths if t["any_bent"] == bent]
+
+
+def test_a_recipe_min_score_is_applied_to_the_match(led, tmp_path):
+    """recipes[].min_score replaces the bundle's minimum: at 1.0 no real frame scores enough (PART_NOT_FOUND),
+    the same frames with the bundle's own minimum are found."""
+    straight = _frames(led, bent=False)[0]
+
+    def cycles(min_score):
+        recipe = {"number": 1, "bundle": str(led / "led5mm.pinb"), **({"min_score": min_score} if min_score else {})}
+        (tmp_path / str(min_score)).mkdir()
+        cfg = write_config(tmp_path / str(min_score), {
+            "recipes": [recipe], "startup_recipe": 1, "camera": {"source": "folder", "path": str(straight)},
+            "timeouts": {"grab_s": 2, "inspect_s": 10, "recipe_load_s": 60}}, frames=None)
+
+        async def main():
+            async with running(cfg) as d:
+                return await run_plc_sim("127.0.0.1", port_of(d), cycles=1, timeout_s=20), d.recipe.bundle
+
+        return asyncio.run(main())
+
+    (strict, bundle), (own, _) = cycles(1.0), cycles(None)
+    assert strict["cycles"][0]["code_name"] == "part_not_found" and strict["cycles"][0]["match_score"] < 1.0
+    assert own["cycles"][0]["code_name"] == "accept"
+    assert bundle.manifest["search"]["min_score"] < 1.0  # the bundle itself is unchanged
+    (tmp_path / "bad").mkdir()
+    with pytest.raises(Exception, match=r"recipes\[0\]\.min_score: must be a match score in \(0, 1\]"):
+        write_config(tmp_path / "bad", {"recipes": [{"number": 1, "bundle": "x.pinb", "min_score": 1.5}]})
+
+
+def test_pinspect_teach_on_the_running_daemon_and_offline_on_a_frame(led, tmp_path, capsys):
+    """`pinspect teach` does what TEACH_REFERENCE does: through the running daemon's Modbus port (the part the
+    camera sees now), or offline from a frame file into the state folder; a bent part never teaches."""
+    from service.cli import main as cli
+
+    straight, bent = _frames(led, bent=False)[0], _frames(led, bent=True)[0]
+    doc = {"recipes": [{"number": 3, "bundle": str(led / "led5mm.pinb")}], "startup_recipe": 3,
+           "camera": {"source": "folder", "path": str(straight)}, "timeouts": {"grab_s": 2, "inspect_s": 10, "recipe_load_s": 60}}
+    tight = write_config(tmp_path, doc, frames=None, name="tight.yaml")  # teach.max_offset_*: 1 mm, 2 deg
+    cfg = write_config(tmp_path, {**doc, "teach": {"max_offset_mm": 5, "max_offset_deg": 15}}, frames=None)
+    teach_file = tmp_path / "state" / "teach" / "recipe-3.json"
+    assert cli(["teach", "--config", tight["source"], "--frame", str(straight), "--json"]) == 1
+    out = json.loads(capsys.readouterr().out)
+    assert out["error_name"] == "teach_out_of_range" and not teach_file.exists()  # the simulated part sits 2.5 mm off
+    assert cli(["teach", "--config", cfg["source"], "--frame", str(bent), "--json"]) == 1
+    refused = json.loads(capsys.readouterr().out)
+    assert refused["ok"] is False and refused["error_name"] == "teach_failed" and not teach_file.exists()
+    assert cli(["teach", "--config", cfg["source"], "--frame", str(straight), "--json"]) == 0
+    offline = json.loads(capsys.readouterr().out)
+    assert offline["ok"] and offline["path"] == str(teach_file)
+    offline_pose = json.loads(teach_file.read_text())["g_T_obj"]
+    teach_file.unlink()
+
+    proc = subprocess.Popen([sys.executable, "-m", "service.cli", "run", "--config", cfg["source"]],
+                            stderr=subprocess.PIPE, text=True)
+    try:
+        status = tmp_path / "state" / "status.json"
+        deadline = time.monotonic() + 60
+        while not (status.exists() and json.loads(status.read_text()).get("active_recipe") == 3):
+            assert time.monotonic() < deadline and proc.poll() is None, "daemon did not start"
+            time.sleep(0.05)
+        assert cli(["teach", "--config", cfg["source"], "--json"]) == 0
+        online = json.loads(capsys.readouterr().out)
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(timeout=10) == 0, proc.stderr.read()
+        proc.stderr.close()
+    assert online["ok"] and online["mode"] == "daemon" and online["active_recipe"] == 3
+    assert np.allclose(json.loads(teach_file.read_text())["g_T_obj"], offline_pose)  # the same frame, the same pose

@@ -81,3 +81,20 @@ def test_summary_of_a_fresh_and_a_used_folder(tmp_path):
     assert summary["teach_references"]["1"]["part_id"] == "p"
     assert summary["last_rejected_image"] is None
     json.dumps(summary)
+
+
+def test_a_kept_reject_is_frame_overlay_and_result_pruned_together(tmp_path):
+    s = StateDir(tmp_path, max_files=2)  # kept by default
+    s.prepare()
+    frame = np.full((30, 40), 7, np.uint8)
+    paths = [s.keep_rejected(frame, result_id=i, code_name="pin_defect", overlay=b"\xff\xd8jpeg%d" % i,
+                             result={"result_id": i, "code_name": "pin_defect"}) for i in range(1, 4)]
+    left = sorted(p.name for p in (tmp_path / "rejected").iterdir())
+    stems = [p.name[: -len(".png")] for p in paths[1:]]
+    assert left == sorted(f"{st}{ext}" for st in stems for ext in (".json", ".overlay.jpg", ".png"))  # the oldest trio gone
+    listed = s.rejected(10)
+    assert [r["result"]["result_id"] for r in listed] == [3, 2] and listed[0]["image"] == paths[2].name
+    assert listed[0]["result"]["image"] == paths[2].name and listed[0]["overlay"] == f"{stems[1]}.overlay.jpg"
+    assert s.rejected_file(listed[0]["overlay"]).read_bytes() == b"\xff\xd8jpeg3"
+    for bad in ("../status.json", "status.json", ".hidden.png", "x/y.png", paths[0].name):
+        assert s.rejected_file(bad) is None
