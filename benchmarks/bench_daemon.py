@@ -9,7 +9,15 @@ is ``service.modbus.plc_sim`` in this process.  Without ``--bundle`` the inspect
 is a constant-time stand-in (measures the daemon, not the matcher); with
 ``--bundle B --set DIR`` it is the real ``service.vision.pipeline.Inspector``.
 
-Usage: python benchmarks/bench_daemon.py [--cycles 2000] [--bundle led5mm.pinb --set sets/led]
+``--page`` (issue 17): the same daemon with a page viewer in a third process that does what the
+page's JS does (the long poll on /api/results, the overlay of each new result, the live view at
+2 Hz, the registers every second, recipes and rejects every 3 s), switched on and off in
+alternate blocks of cycles, so that the loaded machine's drift falls on both alike.  Reports
+trigger -> RESULT_VALID (median, p99) with and without the viewer, and the page's latency: from
+RESULT_VALID (seen by the PLC's 2 ms poll) to the viewer holding that result's JSON and overlay
+(the browser's own drawing not included).
+
+Usage: python benchmarks/bench_daemon.py [--cycles 2000] [--bundle led5mm.pinb --set sets/led] [--page]
 Prints one JSON object.
 """
 
@@ -49,6 +57,7 @@ class _ConstantInspector:
 def _child(config_path: str, real: bool, port_queue) -> None:
     cfg = load_config(config_path)
     cfg["modbus"]["port"] = 0  # an ephemeral port (a file may not say 0: no PLC could find it), reported to the parent
+    cfg["web"]["port"] = 0
     factory = default_inspector_factory if real else _ConstantInspector
 
     async def main():
@@ -56,7 +65,7 @@ def _child(config_path: str, real: bool, port_queue) -> None:
         d = Daemon(cfg, inspector_factory=factory)
         task = asyncio.create_task(d.run(stop))
         await d.started.wait()
-        port_queue.put(d.endpoint.tcp_address[1])
+        port_queue.put((d.endpoint.tcp_address[1], d.web.address[1]))
         await task
 
     asyncio.run(main())
@@ -77,12 +86,106 @@ def _percentile(values, q):
     return s[min(len(s) - 1, round(q * (len(s) - 1)))]
 
 
+def _viewer(web_port: int, on, seen_queue, stop) -> None:
+    """The page's requests (see the module docstring) while ``on`` is set; puts {result_id: when it had the
+    result and its overlay (perf_counter s)} and request counts on ``seen_queue`` at ``stop``."""
+    import aiohttp
+
+    base = f"http://127.0.0.1:{web_port}"
+    seen, counts = {}, {"results": 0, "overlay": 0, "live": 0, "live_fresh": 0, "registers": 0, "device": 0}
+
+    async def every(period_s, fn):
+        while not stop.is_set():
+            if on.is_set():
+                await fn()
+            await asyncio.sleep(period_s)
+
+    async def main():
+        async with aiohttp.ClientSession() as s:
+            async def get(path, key):
+                async with s.get(base + path) as r:
+                    body = await r.read()
+                    counts[key] += 1
+                    return r, body
+
+            async def follow():
+                serial = -1
+                while not stop.is_set():
+                    if not on.is_set():
+                        await asyncio.sleep(0.05)
+                        serial = -1
+                        continue
+                    r, body = await get("/api/results" + (f"?after={serial}" if serial >= 0 else ""), "results")
+                    doc = json.loads(body)
+                    if doc["serial"] != serial and serial >= 0 and doc["last"]:
+                        if doc["has_overlay"]:
+                            await get(f"/api/overlay.jpg?serial={doc['serial']}", "overlay")
+                        seen[doc["last"]["result_id"]] = time.perf_counter()
+                    serial = doc["serial"]
+
+            async def live():
+                r, _ = await get("/api/live.jpg", "live")
+                if r.status == 200 and int(r.headers["X-Age-Ms"]) < 100:
+                    counts["live_fresh"] += 1
+
+            async def quiet(path, key):
+                await get(path, key)
+
+            await asyncio.gather(follow(), every(0.5, live), every(1.0, lambda: quiet("/api/registers", "registers")),
+                                 every(3.0, lambda: quiet("/api/device", "device")),
+                                 every(3.0, lambda: quiet("/api/rejects", "device")))
+
+    asyncio.run(main())
+    seen_queue.put((seen, counts))
+
+
+def _page_run(port: int, web_port: int, cycles: int, block: int) -> dict:
+    """Blocks of ``block`` cycles, the viewer on in every other one (off first)."""
+    ctx = multiprocessing.get_context("fork")
+    on, stop, seen_q = ctx.Event(), ctx.Event(), ctx.Queue()
+    viewer = ctx.Process(target=_viewer, args=(web_port, on, seen_q, stop), daemon=True)
+    viewer.start()
+    by_mode = {False: [], True: []}
+    try:
+        for k in range(0, cycles, block):
+            page = (k // block) % 2 == 1
+            on.set() if page else on.clear()
+            time.sleep(0.6)  # the viewer's loops see the switch (and the live view's first frame) before the block
+            out = asyncio.run(run_plc_sim("127.0.0.1", port, cycles=min(block, cycles - k), timeout_s=10))
+            assert out["ok"], out.get("error")
+            by_mode[page] += out["cycles"]
+        on.clear()
+        time.sleep(0.3)
+    finally:
+        stop.set()
+        seen, counts = seen_q.get(timeout=30)
+        viewer.join(10)
+
+    def summary(cs):
+        t = [c["trigger_to_valid_ms"] for c in cs]
+        return {"cycles": len(cs), "median_ms": statistics.median(t), "p99_ms": _percentile(t, 0.99), "max_ms": max(t)}
+
+    latency = [1000 * (seen[c["result_id"]] - c["result_valid_at_s"]) for c in by_mode[True] if c["result_id"] in seen]
+    off, on_ = summary(by_mode[False]), summary(by_mode[True])
+    return {
+        "trigger_to_valid_without_page": off,
+        "trigger_to_valid_with_page": on_,
+        "p99_increase_pct": 100 * (on_["p99_ms"] / off["p99_ms"] - 1),
+        "median_increase_pct": 100 * (on_["median_ms"] / off["median_ms"] - 1),
+        "page_latency_ms": {"results": len(latency), "of": len(by_mode[True]), "median": statistics.median(latency),
+                            "p99": _percentile(latency, 0.99), "max": max(latency)} if latency else None,
+        "viewer_requests": counts,
+    }
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--cycles", type=int, default=2000)
     ap.add_argument("--bundle", help="a real part bundle (uses service.vision.pipeline.Inspector)")
     ap.add_argument("--set", help="replay folder (a simulated set); default: generated frames")
     ap.add_argument("--frame-size", default="1920x1080", help="generated frames WxH (default 1920x1080)")
+    ap.add_argument("--page", action="store_true", help="with and without a page viewer, interleaved (issue 17)")
+    ap.add_argument("--block", type=int, default=20, help="--page: cycles per block (default 20)")
     args = ap.parse_args()
 
     with tempfile.TemporaryDirectory() as tmp:
@@ -111,7 +214,17 @@ def main() -> None:
         ports = ctx.Queue()
         child = ctx.Process(target=_child, args=(str(tmp / "pinspect.yaml"), args.bundle is not None, ports), daemon=True)
         child.start()
-        port = ports.get(timeout=120)
+        port, web_port = ports.get(timeout=120)
+        if args.page:
+            try:
+                asyncio.run(run_plc_sim("127.0.0.1", port, cycles=20, timeout_s=10))  # warm-up
+                report = _page_run(port, web_port, args.cycles, args.block)
+            finally:
+                child.terminate()
+                child.join(5)
+            inspector = "service.vision.pipeline.Inspector" if args.bundle else "constant stand-in"
+            print(json.dumps({"inspector": inspector, "frames": args.set or f"generated {args.frame_size}", **report}))
+            return
         try:
             warm = asyncio.run(run_plc_sim("127.0.0.1", port, cycles=50, timeout_s=10))
             rss = [_rss_kib(child.pid)]

@@ -34,7 +34,6 @@ import signal
 import sys
 import time
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any, Callable
 
 import numpy as np
@@ -435,31 +434,23 @@ class Daemon:
 
     async def _after_cycle(self, doc: dict, out: _Outcome) -> None:
         """After a result is published, on the I/O thread (off the PLC's critical path): its overlay, drawn
-        and encoded once for the page, and for a reject the kept frame, overlay and result."""
+        and encoded once and posted to the page first, then for a reject the kept frame, overlay and result."""
         doc["at"] = now_iso()
         inspector = self.recipe.inspector if self.recipe else None
-        kept = await self._background(self._picture_and_reject, out, doc, inspector)
-        overlay, path = kept if kept else (None, None)
-        if not out.result.accept:
-            doc["rejected_image"] = str(path) if path else None
+        overlay = await self._background(self._overlay, out, inspector) if out.frame is not None else None
         self.board.post(doc, overlay)
+        if not out.result.accept and out.frame is not None:
+            keep = functools.partial(self.state.keep_rejected, out.frame, result_id=doc["result_id"], code_name=doc["code_name"],
+                                     overlay=overlay, result=doc)
+            path = await self._background(keep)
+            doc["rejected_image"] = str(path) if path else None
         self._latest_result = doc
         self._result_pending.set()
 
-    def _picture_and_reject(self, out: _Outcome, doc: dict, inspector) -> tuple[bytes | None, Path | None]:
-        """(overlay JPEG or None, the kept reject's frame or None); runs on the I/O thread."""
-        if out.frame is None:
-            return None, None
-        try:
-            overlay = encode(draw_overlay(out.frame, out.result, inspector), ".jpg", 85)
-        except Exception:  # a drawing bug must not lose the kept frame
-            log.exception("overlay of result %d failed", doc["result_id"])
-            overlay = None
-        path = None
-        if not out.result.accept:
-            path = self.state.keep_rejected(out.frame, result_id=doc["result_id"], code_name=doc["code_name"],
-                                            overlay=overlay, result=doc)
-        return overlay, path
+    @staticmethod
+    def _overlay(out: _Outcome, inspector) -> bytes:
+        """The overlay of one result as JPEG (``service.vision.overlay``); runs on the I/O thread."""
+        return encode(draw_overlay(out.frame, out.result, inspector), ".jpg", 85)
 
     async def _result_writer(self) -> None:
         """Writes the newest result to last_result.json, at most once per _LAST_RESULT_PERIOD_S."""

@@ -84,6 +84,7 @@ async def _cycle(plc: PlcClient, tag: int, timeout_s: float) -> dict:
         "error_code": b["ERROR_CODE"],
         "device_cycle_ms": b["CYCLE_MS"],
         "trigger_to_valid_ms": 1000 * (t1 - t0),
+        "result_valid_at_s": t1,  # time.perf_counter() (CLOCK_MONOTONIC on Linux): comparable across processes of a host
     }
 
 

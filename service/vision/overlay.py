@@ -45,20 +45,21 @@ def draw_overlay(frame: np.ndarray, result: InspectionResult, inspector=None) ->
 
     if model is not None and result.g_T_obj is not None:
         g_T_obj = np.asarray(result.g_T_obj, dtype=np.float64).reshape(4, 4)
-        _draw_model(img, px, s, model, g_T_obj)
+        _draw_model(img, (u0, v0), s, model, g_T_obj)
         _draw_pins(img, px, s, model, getattr(inspector, "pins", []), float(getattr(inspector, "guard_band_mm", 0.0)),
                    g_T_obj, result)
     return np.vstack([_band(result, img.shape[1]), img])
 
 
-def _draw_model(img, px, s, model, g_T_obj) -> None:
+def _draw_model(img, origin, s, model, g_T_obj) -> None:
     off = g_T_obj @ T.invert(model.g_T_nominal)
     pose = (off[0, 3], off[1, 3], math.atan2(off[1, 0], off[0, 0]))
     k = model.template_of(pose[2])
     rows = np.arange(model.offsets[k], model.offsets[k + 1])
     radius = max(1, int(round(0.6 * s * 2**_SHIFT)))
-    for uv in model.project(pose, model.model_points(rows, pose)):
-        cv2.circle(img, px(uv), radius, CYAN, -1, cv2.LINE_AA, shift=_SHIFT)
+    uv = np.round((model.project(pose, model.model_points(rows, pose)) - origin) * s * 2**_SHIFT).astype(int)
+    for point in map(tuple, uv.tolist()):  # a few thousand points: converted at once, drawn one call each
+        cv2.circle(img, point, radius, CYAN, -1, cv2.LINE_AA, shift=_SHIFT)
 
 
 def across_sight(centre_cam: np.ndarray, axis_cam: np.ndarray, camera) -> tuple[np.ndarray, float]:
