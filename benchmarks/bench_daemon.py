@@ -87,8 +87,8 @@ def _percentile(values, q):
 
 
 def _viewer(web_port: int, on, seen_queue, stop) -> None:
-    """The page's requests (see the module docstring) while ``on`` is set; puts {result_id: when it had the
-    result and its overlay (perf_counter s)} and request counts on ``seen_queue`` at ``stop``."""
+    """The page's requests (see the module docstring) while ``on`` is set; puts {result_id: (when it had the
+    result's JSON, when its overlay) (perf_counter s)} and request counts on ``seen_queue`` at ``stop``."""
     import aiohttp
 
     base = f"http://127.0.0.1:{web_port}"
@@ -109,19 +109,20 @@ def _viewer(web_port: int, on, seen_queue, stop) -> None:
                     return r, body
 
             async def follow():
-                serial = -1
+                version = -1
                 while not stop.is_set():
                     if not on.is_set():
                         await asyncio.sleep(0.05)
-                        serial = -1
+                        version = -1
                         continue
-                    r, body = await get("/api/results" + (f"?after={serial}" if serial >= 0 else ""), "results")
+                    r, body = await get("/api/results" + (f"?after={version}" if version >= 0 else ""), "results")
                     doc = json.loads(body)
-                    if doc["serial"] != serial and serial >= 0 and doc["last"]:
-                        if doc["has_overlay"]:
+                    if doc["version"] != version and version >= 0 and doc["last"]:
+                        got = seen.setdefault(doc["last"]["result_id"], [time.perf_counter(), None])
+                        if doc["has_overlay"] and got[1] is None:
                             await get(f"/api/overlay.jpg?serial={doc['serial']}", "overlay")
-                        seen[doc["last"]["result_id"]] = time.perf_counter()
-                    serial = doc["serial"]
+                            got[1] = time.perf_counter()
+                    version = doc["version"]
 
             async def live():
                 r, _ = await get("/api/live.jpg", "live")
@@ -165,15 +166,20 @@ def _page_run(port: int, web_port: int, cycles: int, block: int) -> dict:
         t = [c["trigger_to_valid_ms"] for c in cs]
         return {"cycles": len(cs), "median_ms": statistics.median(t), "p99_ms": _percentile(t, 0.99), "max_ms": max(t)}
 
-    latency = [1000 * (seen[c["result_id"]] - c["result_valid_at_s"]) for c in by_mode[True] if c["result_id"] in seen]
+    def latency(k):
+        ms = [1000 * (seen[c["result_id"]][k] - c["result_valid_at_s"]) for c in by_mode[True]
+              if c["result_id"] in seen and seen[c["result_id"]][k] is not None]
+        return {"results": len(ms), "of": len(by_mode[True]), "median": statistics.median(ms), "p99": _percentile(ms, 0.99),
+                "max": max(ms)} if ms else None
+
     off, on_ = summary(by_mode[False]), summary(by_mode[True])
     return {
         "trigger_to_valid_without_page": off,
         "trigger_to_valid_with_page": on_,
         "p99_increase_pct": 100 * (on_["p99_ms"] / off["p99_ms"] - 1),
         "median_increase_pct": 100 * (on_["median_ms"] / off["median_ms"] - 1),
-        "page_latency_ms": {"results": len(latency), "of": len(by_mode[True]), "median": statistics.median(latency),
-                            "p99": _percentile(latency, 0.99), "max": max(latency)} if latency else None,
+        "page_result_latency_ms": latency(0),  # RESULT_VALID -> the viewer has the result's row and table
+        "page_overlay_latency_ms": latency(1),  # RESULT_VALID -> ... and its overlay picture
         "viewer_requests": counts,
     }
 

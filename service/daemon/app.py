@@ -60,6 +60,7 @@ _WATCHDOG_SLACK_S = 2.0  # a command may run this much past its own timeouts bef
 _BEHIND_REPORT_S = 1.0  # an inspection this far past its timeout latches ERROR_CODE INSPECTOR_BEHIND
 _SWITCH_INTERVAL_S = 0.0005  # GIL hand-over while the daemon runs (Python's default is 5 ms)
 _LAST_RESULT_PERIOD_S = 1.0  # last_result.json is rewritten at most this often (flash wear), the newest wins
+_IDLE_QUIET_S = 0.5  # the page's live view takes a frame only this long after the last command ended
 
 
 def default_inspector_factory(bundle: Bundle):
@@ -138,6 +139,7 @@ class Daemon:
         self.metrics = Metrics(camera_ok=lambda: self.camera.ok, heartbeat=lambda: self.image.get("HEARTBEAT"),
                                ready=lambda: Status.READY in self.image.status, error_code=lambda: self.image.get("ERROR_CODE"))
         self.web = None  # service.web.server.PageServer once started (web.enabled)
+        self._command_ended = 0.0  # time.monotonic() when the last command finished
 
     # --- start and stop ------------------------------------------------------------------------
     async def run(self, stop: asyncio.Event) -> None:
@@ -252,10 +254,11 @@ class Daemon:
         }
 
     def idle(self) -> bool:
-        """Online with no command queued or running: the only time the page may take a live frame."""
+        """Online, no command queued or running, and none for ``_IDLE_QUIET_S``: the only time the page may take
+        a live frame (a cell in production, triggering back to back, is never idle; one being set up is)."""
         status = self.image.status
         return (Status.ONLINE in status and Status.BUSY not in status and self._queue.empty()
-                and not self._inspect.busy)
+                and not self._inspect.busy and time.monotonic() - self._command_ended >= _IDLE_QUIET_S)
 
     def device_doc(self) -> dict:
         """For the page: the status document, the config's recipes and the store's versions (file reads: off the loop)."""
@@ -310,6 +313,8 @@ class Daemon:
                 log.exception("%s failed", command.value)
                 if self.image.busy_since_ns is not None:
                     self._abort(command, args, f"{type(e).__name__}: {e}")
+            finally:
+                self._command_ended = time.monotonic()
 
     def _abort(self, command: Command, args: dict, message: str) -> None:
         if command is Command.TRIGGER:
@@ -319,7 +324,7 @@ class Daemon:
             result_id = self.image.publish_result(result, tag=args["tag"], cycle_ms=cycle_ms)
             self.metrics.observe(result.code, cycle_ms)
             self.board.post({**result.to_dict(), "result_id": result_id, "tag": args["tag"], "cycle_ms": cycle_ms,
-                             "error_code": "inspection_error", "at": now_iso()}, None)
+                             "error_code": "inspection_error", "at": now_iso()})
         elif command is Command.RECIPE_LOAD:
             self.image.recipe_failed(ErrorCode.INSPECTION_ERROR)
         else:
@@ -433,12 +438,13 @@ class Daemon:
         self._spawn(self._after_cycle(doc, out))
 
     async def _after_cycle(self, doc: dict, out: _Outcome) -> None:
-        """After a result is published, on the I/O thread (off the PLC's critical path): its overlay, drawn
-        and encoded once and posted to the page first, then for a reject the kept frame, overlay and result."""
+        """After a result is published: to the page at once, then on the I/O thread (off the PLC's critical
+        path) its overlay, drawn and encoded once, and for a reject the kept frame, overlay and result."""
         doc["at"] = now_iso()
-        inspector = self.recipe.inspector if self.recipe else None
+        self.board.post(doc)
+        serial, inspector = self.board.serial, self.recipe.inspector if self.recipe else None
         overlay = await self._background(self._overlay, out, inspector) if out.frame is not None else None
-        self.board.post(doc, overlay)
+        self.board.set_overlay(serial, overlay)
         if not out.result.accept and out.frame is not None:
             keep = functools.partial(self.state.keep_rejected, out.frame, result_id=doc["result_id"], code_name=doc["code_name"],
                                      overlay=overlay, result=doc)

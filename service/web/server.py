@@ -3,10 +3,11 @@
 Routes (``web.host:web.port``, 127.0.0.1:8080 by default)::
 
     GET  /                  the page (plain HTML + JS from package data, no build step)
-    GET  /api/results       the last result, the last N, counts by code; ?after=SERIAL waits (long poll, <= 10 s)
+    GET  /api/results       the last result, the last N, counts by code; ?after=VERSION waits (long poll, <= 10 s)
     GET  /api/overlay.jpg   the last result's overlay (encoded once per result on the I/O thread)
-    GET  /api/live.jpg      the live picture, X-Focus (variance of the Laplacian) and X-Exposure headers;
-                            only while no command runs, at most web.live_hz frames/s for all viewers together
+    GET  /api/live.jpg      the live picture, X-Focus (variance of the Laplacian) and X-Exposure headers; a new
+                            frame only while the device is idle (no command for 0.5 s), at most web.live_hz
+                            frames/s for all viewers together; otherwise the last one (X-Age-Ms says how old)
     GET  /api/registers     the register map with live values
     GET  /api/device        status, recipes and the store's bundle versions, whether actions are on
     GET  /api/rejects       the kept rejects, newest first; GET /rejects/NAME one of their files
@@ -15,8 +16,8 @@ Routes (``web.host:web.port``, 127.0.0.1:8080 by default)::
 
 Never a stall for an inspection: handlers on the loop only hand out bytes prepared elsewhere or
 decode a few registers; file reads, the live view's focus figure and JPEG run on the page's own
-worker thread, one at a time, and a live frame is taken only while the device is idle (READY,
-not BUSY), never more often than ``live_hz``.
+worker thread, one at a time, and a live frame is taken only while the device is idle
+(``Daemon.idle``), never more often than ``live_hz``.
 """
 
 from __future__ import annotations
@@ -108,7 +109,7 @@ class PageServer:
             try:
                 await board.wait_newer(int(after), LONG_POLL_S)
             except ValueError:
-                raise web.HTTPBadRequest(text="after: an integer (the serial the page shows)") from None
+                raise web.HTTPBadRequest(text="after: an integer (the version the page shows)") from None
         return web.Response(body=board.json, content_type="application/json", headers={"Cache-Control": "no-store"})
 
     async def _overlay(self, request: web.Request) -> web.Response:

@@ -40,20 +40,21 @@ function renderLast(doc) {
   });
   $("#counts").textContent = Object.entries(doc.counts).filter(([, n]) => n).map(([k, n]) => `${k} ${n}`).join(", ");
   const img = $("#overlay");
-  if (doc.has_overlay) {
+  if (doc.has_overlay && img.dataset.serial !== String(doc.serial)) {  // the overlay follows its result
+    img.dataset.serial = doc.serial;
     img.onload = () => { document.body.dataset.overlaySerial = doc.serial; };
     img.src = `api/overlay.jpg?serial=${doc.serial}`;
   }
   document.body.dataset.serial = doc.serial;
 }
 
-async function followResults() {  // long poll: the server answers as soon as a newer result is posted
-  let serial = -1;
+async function followResults() {  // long poll: the server answers as soon as the results change
+  let version = -1;
   for (;;) {
     try {
-      const r = await fetch(serial < 0 ? "api/results" : `api/results?after=${serial}`);
+      const r = await fetch(version < 0 ? "api/results" : `api/results?after=${version}`);
       const doc = await r.json();
-      if (doc.serial !== serial) { serial = doc.serial; renderLast(doc); }
+      if (doc.version !== version) { version = doc.version; renderLast(doc); }
     } catch (e) {
       await new Promise((ok) => setTimeout(ok, 1000));
     }
