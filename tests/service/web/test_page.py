@@ -27,7 +27,11 @@ def test_the_page_shows_what_the_device_saw(led, tmp_path):
         "camera": {"source": "replay", "path": str(led / "set")},
         "timeouts": {"grab_s": 2, "inspect_s": 10, "recipe_load_s": 60},
     }, frames=None)
-    truth = [json.loads((led / "set" / f"frame_{i:04d}.json").read_text()) for i in range(3)]
+    frames = sorted((led / "set").glob("frame_*.json"))
+    bent = [json.loads(f.read_text())["any_bent"] for f in frames]
+    # cycles while the page is open, up to a frame with a bent lead: the last result shown is a reject
+    more = next(k for k in range(1, 2 * len(frames)) if bent[(2 + k - 1) % len(frames)])
+    truth = [bent[i % len(frames)] for i in range(2 + more)]
 
     async def main():
         async with running(cfg) as d:
@@ -36,9 +40,9 @@ def test_the_page_shows_what_the_device_saw(led, tmp_path):
                 await b.goto(f"http://127.0.0.1:{d.web.address[1]}/")
                 await b.wait_for("document.body.dataset.overlaySerial === '2'")
                 before = await _read_page(b)
-                # a cycle while the page is open: it follows without a reload
-                second = await run_plc_sim("127.0.0.1", port_of(d), cycles=1, timeout_s=20)
-                await b.wait_for("document.body.dataset.overlaySerial === '3'")
+                # cycles while the page is open: it follows without a reload
+                second = await run_plc_sim("127.0.0.1", port_of(d), cycles=more, timeout_s=20)
+                await b.wait_for(f"document.body.dataset.overlaySerial === '{2 + more}'")
                 await b.wait_for("document.querySelector('#live').naturalWidth > 0 && "
                                  "document.querySelector('#registers tbody').rows.length > 0 && "
                                  "document.querySelector('#recipes tbody').rows.length > 0")
@@ -49,21 +53,21 @@ def test_the_page_shows_what_the_device_saw(led, tmp_path):
             return first["cycles"] + second["cycles"], before, after, d.board.overlay_jpeg
 
     cycles, before, after, jpeg = asyncio.run(main())
-    assert [c["accept"] for c in cycles] == [not t["any_bent"] for t in truth]
+    assert [c["accept"] for c in cycles] == [not b for b in truth] and not cycles[-1]["accept"]
     # the last result's table is the PLC's last result
-    for page, last in ((before, cycles[1]), (after, cycles[2])):
+    for page, last in ((before, cycles[1]), (after, cycles[-1])):
         assert page["code"] == f"{last['code_name']} ({last['result_code']})"
         assert page["result"].startswith(f"#{last['result_id']} ")
         assert page["dx"].startswith(f"{last['dx_mm']:.3f} mm")
         assert page["history_ids"] == [str(c["result_id"]) for c in reversed(cycles[: len(page["history_ids"])])]
-    assert len(before["history_ids"]) == 2 and len(after["history_ids"]) == 3
+    assert len(before["history_ids"]) == 2 and len(after["history_ids"]) == len(cycles)
     # the overlay shown is the daemon's picture of the last result, its band coloured by the verdict
     shown = cv2.imdecode(np.frombuffer(jpeg, np.uint8), cv2.IMREAD_COLOR)
     assert (after["overlay_w"], after["overlay_h"]) == (shown.shape[1], shown.shape[0]) == (overlay.WIDTH_PX, shown.shape[0])
     band = np.array(after["band_rgb"], dtype=int)
     accept_rgb, reject_rgb = np.array((40, 90, 40)), np.array((120, 40, 40))  # the band's BGR as RGB
-    want, other = (accept_rgb, reject_rgb) if cycles[2]["accept"] else (reject_rgb, accept_rgb)
-    assert np.abs(band - want).max() < 25 < np.abs(band - other).max()
+    assert np.abs(band - reject_rgb).max() < 25 < np.abs(band - accept_rgb).max()
+    assert np.abs(np.array(before["band_rgb"], dtype=int) - (accept_rgb if cycles[1]["accept"] else reject_rgb)).max() < 25
     counts = {k: sum(c["code_name"] == k for c in cycles) for k in {c["code_name"] for c in cycles}}
     assert all(f"{k} {n}" in after["counts"] for k, n in counts.items())
     # read-only by default: no action buttons; the live picture carries its focus figure
