@@ -21,7 +21,7 @@ from service.errors import UserError
 # reports them; a command that imports a missing one is refused naming its extra.
 EXTRAS = {
     "device": {"pymodbus": "pymodbus", "pyserial": "serial", "cryptography": "cryptography", "aiohttp": "aiohttp",
-               "prometheus-client": "prometheus_client"},
+               "prometheus_client": "prometheus_client"},
     "oak": {"depthai": "depthai"},
     "journald": {"systemd-python": "systemd"},
 }

@@ -83,3 +83,18 @@ def test_actions_are_off_by_default_even_with_the_right_token(tmp_path):
 def test_web_config_mistakes_name_the_key(tmp_path, web, message):
     with pytest.raises(ConfigError, match=message.replace(".", r"\.", 1)):
         write_config(tmp_path, {"web": web})
+
+
+def test_a_web_port_in_use_is_a_one_line_error(tmp_path, capsys):
+    import socket
+
+    from service.cli import main
+
+    with socket.socket() as busy:
+        busy.bind(("127.0.0.1", 0))
+        busy.listen()
+        port = busy.getsockname()[1]
+        cfg = write_config(tmp_path, {"web": {"port": port}})
+        assert main(["run", "--config", cfg["source"]]) == 2
+    last = capsys.readouterr().err.strip().splitlines()[-1]
+    assert last.startswith(f"pinspect: error: web 127.0.0.1:{port}: cannot listen") and "Traceback" not in last
