@@ -27,6 +27,7 @@ import argparse
 import asyncio
 import json
 import multiprocessing
+import os
 import statistics
 import tempfile
 import time
@@ -140,19 +141,31 @@ def _viewer(web_port: int, on, seen_queue, stop) -> None:
     seen_queue.put((seen, counts))
 
 
-def _page_run(port: int, web_port: int, cycles: int, block: int) -> dict:
-    """Blocks of ``block`` cycles, the viewer on in every other one (off first)."""
+def _cpu_s(pid: int) -> float:
+    """User + system CPU seconds of process ``pid`` (all its threads), from /proc."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def _page_run(port: int, web_port: int, cycles: int, block: int, daemon_pid: int) -> dict:
+    """Blocks of ``block`` cycles, the viewer on in every other one (off first); the daemon's CPU time per
+    block too (a figure the other jobs on the machine do not move, unlike the wall-clock times)."""
     ctx = multiprocessing.get_context("fork")
     on, stop, seen_q = ctx.Event(), ctx.Event(), ctx.Queue()
     viewer = ctx.Process(target=_viewer, args=(web_port, on, seen_q, stop), daemon=True)
     viewer.start()
     by_mode = {False: [], True: []}
+    cpu = {False: 0.0, True: 0.0}
+    viewer_cpu = 0.0
     try:
         for k in range(0, cycles, block):
             page = (k // block) % 2 == 1
             on.set() if page else on.clear()
             time.sleep(0.6)  # the viewer's loops see the switch (and the live view's first frame) before the block
+            c0, v0 = _cpu_s(daemon_pid), _cpu_s(viewer.pid)
             out = asyncio.run(run_plc_sim("127.0.0.1", port, cycles=min(block, cycles - k), timeout_s=10))
+            cpu[page] += _cpu_s(daemon_pid) - c0
+            viewer_cpu += _cpu_s(viewer.pid) - v0
             assert out["ok"], out.get("error")
             by_mode[page] += out["cycles"]
         on.clear()
@@ -177,6 +190,8 @@ def _page_run(port: int, web_port: int, cycles: int, block: int) -> dict:
         "trigger_to_valid_without_page": off,
         "trigger_to_valid_with_page": on_,
         "p99_increase_pct": 100 * (on_["p99_ms"] / off["p99_ms"] - 1),
+        "daemon_cpu_ms_per_cycle": {"without_page": 1000 * cpu[False] / off["cycles"], "with_page": 1000 * cpu[True] / on_["cycles"]},
+        "viewer_cpu_ms_per_cycle": 1000 * viewer_cpu / on_["cycles"],
         "median_increase_pct": 100 * (on_["median_ms"] / off["median_ms"] - 1),
         "page_result_latency_ms": latency(0),  # RESULT_VALID -> the viewer has the result's row and table
         "page_overlay_latency_ms": latency(1),  # RESULT_VALID -> ... and its overlay picture
@@ -224,7 +239,7 @@ def main() -> None:
         if args.page:
             try:
                 asyncio.run(run_plc_sim("127.0.0.1", port, cycles=20, timeout_s=10))  # warm-up
-                report = _page_run(port, web_port, args.cycles, args.block)
+                report = _page_run(port, web_port, args.cycles, args.block, child.pid)
             finally:
                 child.terminate()
                 child.join(5)
