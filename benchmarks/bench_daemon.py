@@ -87,11 +87,12 @@ def _percentile(values, q):
     return s[min(len(s) - 1, round(q * (len(s) - 1)))]
 
 
-def _viewer(web_port: int, on, seen_queue, stop) -> None:
+def _viewer(web_port: int, on, seen_queue, stop, nice: int) -> None:
     """The page's requests (see the module docstring) while ``on`` is set; puts {result_id: (when it had the
     result's JSON, when its overlay) (perf_counter s)} and request counts on ``seen_queue`` at ``stop``."""
     import aiohttp
 
+    os.nice(nice)
     base = f"http://127.0.0.1:{web_port}"
     seen, counts = {}, {"results": 0, "overlay": 0, "live": 0, "live_fresh": 0, "registers": 0, "device": 0}
 
@@ -147,12 +148,12 @@ def _cpu_s(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
-def _page_run(port: int, web_port: int, cycles: int, block: int, daemon_pid: int) -> dict:
+def _page_run(port: int, web_port: int, cycles: int, block: int, daemon_pid: int, nice: int) -> dict:
     """Blocks of ``block`` cycles, the viewer on in every other one (off first); the daemon's CPU time per
     block too (a figure the other jobs on the machine do not move, unlike the wall-clock times)."""
     ctx = multiprocessing.get_context("fork")
     on, stop, seen_q = ctx.Event(), ctx.Event(), ctx.Queue()
-    viewer = ctx.Process(target=_viewer, args=(web_port, on, seen_q, stop), daemon=True)
+    viewer = ctx.Process(target=_viewer, args=(web_port, on, seen_q, stop, nice), daemon=True)
     viewer.start()
     by_mode = {False: [], True: []}
     cpu = {False: 0.0, True: 0.0}
@@ -207,6 +208,9 @@ def main() -> None:
     ap.add_argument("--frame-size", default="1920x1080", help="generated frames WxH (default 1920x1080)")
     ap.add_argument("--page", action="store_true", help="with and without a page viewer, interleaved (issue 17)")
     ap.add_argument("--block", type=int, default=20, help="--page: cycles per block (default 20)")
+    ap.add_argument("--viewer-nice", type=int, default=0,
+                    help="--page: the viewer's nice value (19: a viewer that takes only CPU the device leaves, as a "
+                         "browser on another machine would)")
     args = ap.parse_args()
 
     with tempfile.TemporaryDirectory() as tmp:
@@ -239,12 +243,13 @@ def main() -> None:
         if args.page:
             try:
                 asyncio.run(run_plc_sim("127.0.0.1", port, cycles=20, timeout_s=10))  # warm-up
-                report = _page_run(port, web_port, args.cycles, args.block, child.pid)
+                report = _page_run(port, web_port, args.cycles, args.block, child.pid, args.viewer_nice)
             finally:
                 child.terminate()
                 child.join(5)
             inspector = "service.vision.pipeline.Inspector" if args.bundle else "constant stand-in"
-            print(json.dumps({"inspector": inspector, "frames": args.set or f"generated {args.frame_size}", **report}))
+            print(json.dumps({"inspector": inspector, "frames": args.set or f"generated {args.frame_size}",
+                              "viewer_nice": args.viewer_nice, **report}))
             return
         try:
             warm = asyncio.run(run_plc_sim("127.0.0.1", port, cycles=50, timeout_s=10))
