@@ -94,3 +94,16 @@ async def _read_page(b) -> dict:
         registers: [...document.querySelectorAll('#registers tbody tr')].map((r) => r.cells[0].textContent + r.cells[1].textContent),
       };
     })()""")
+
+
+def test_a_missing_chromium_fails_saying_how_to_install_it(monkeypatch):
+    """Not a skip: a CI without the browser must go red, with the line that fixes it."""
+    import shutil
+
+    import pytest
+
+    import browser_support
+
+    monkeypatch.setattr(shutil, "which", lambda name: None)
+    with pytest.raises(AssertionError, match=r"chromium is not installed: apt-get install -y chromium"):
+        browser_support.chromium()
