@@ -29,6 +29,7 @@ import json
 import multiprocessing
 import os
 import statistics
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -37,8 +38,11 @@ import cv2
 import numpy as np
 import yaml
 
-from service.daemon.app import Daemon, default_inspector_factory
-from service.bundle.archive import write_bundle
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+
+from bundle_support import arrays, manifest  # noqa: E402
+from service.daemon.app import Daemon, default_inspector_factory  # noqa: E402
+from service.bundle.archive import write_bundle  # noqa: E402
 from service.daemon.config import load_config
 from service.modbus.plc_sim import run_plc_sim
 from service.vision.result import InspectionResult, PinVerdict, ResultCode
@@ -216,11 +220,15 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         bundle = args.bundle
-        if bundle is None:
-            bundle = str(write_bundle(tmp / "bench.pinb", {"schema_version": 1, "part": {"id": "bench", "version": 1}}, {}))
+        w, h = (int(x) for x in args.frame_size.split("x"))
+        if bundle is None:  # a contract-valid bundle whose camera is the generated frames' (the stand-in ignores the rest)
+            m, a = manifest("bench"), arrays()
+            m["camera"].update(width=w, height=h, cx=(w - 1) / 2, cy=(h - 1) / 2)
+            m["search"]["window"] = [8, 8, w - 8, h - 8]
+            a["finger_mask_bits"] = np.packbits(np.zeros(w * h, bool))
+            bundle = str(write_bundle(tmp / "bench.pinb", m, a))
         frames = args.set
         if frames is None:
-            w, h = (int(x) for x in args.frame_size.split("x"))
             (tmp / "frames").mkdir()
             rng = np.random.default_rng(0)
             for i in range(8):
