@@ -9,7 +9,15 @@ is ``service.modbus.plc_sim`` in this process.  Without ``--bundle`` the inspect
 is a constant-time stand-in (measures the daemon, not the matcher); with
 ``--bundle B --set DIR`` it is the real ``service.vision.pipeline.Inspector``.
 
-Usage: python benchmarks/bench_daemon.py [--cycles 2000] [--bundle led5mm.pinb --set sets/led]
+``--page`` (issue 17): the same daemon with a page viewer in a third process that does what the
+page's JS does (the long poll on /api/results, the overlay of each new result, the live view at
+2 Hz, the registers every second, recipes and rejects every 3 s), switched on and off in
+alternate blocks of cycles, so that the loaded machine's drift falls on both alike.  Reports
+trigger -> RESULT_VALID (median, p99) with and without the viewer, and the page's latency: from
+RESULT_VALID (seen by the PLC's 2 ms poll) to the viewer holding that result's JSON and overlay
+(the browser's own drawing not included).
+
+Usage: python benchmarks/bench_daemon.py [--cycles 2000] [--bundle led5mm.pinb --set sets/led] [--page]
 Prints one JSON object.
 """
 
@@ -19,7 +27,9 @@ import argparse
 import asyncio
 import json
 import multiprocessing
+import os
 import statistics
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -28,8 +38,11 @@ import cv2
 import numpy as np
 import yaml
 
-from service.daemon.app import Daemon, default_inspector_factory
-from service.bundle.archive import write_bundle
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+
+from bundle_support import arrays, manifest  # noqa: E402
+from service.daemon.app import Daemon, default_inspector_factory  # noqa: E402
+from service.bundle.archive import write_bundle  # noqa: E402
 from service.daemon.config import load_config
 from service.modbus.plc_sim import run_plc_sim
 from service.vision.result import InspectionResult, PinVerdict, ResultCode
@@ -49,6 +62,7 @@ class _ConstantInspector:
 def _child(config_path: str, real: bool, port_queue) -> None:
     cfg = load_config(config_path)
     cfg["modbus"]["port"] = 0  # an ephemeral port (a file may not say 0: no PLC could find it), reported to the parent
+    cfg["web"]["port"] = 0
     factory = default_inspector_factory if real else _ConstantInspector
 
     async def main():
@@ -56,7 +70,7 @@ def _child(config_path: str, real: bool, port_queue) -> None:
         d = Daemon(cfg, inspector_factory=factory)
         task = asyncio.create_task(d.run(stop))
         await d.started.wait()
-        port_queue.put(d.endpoint.tcp_address[1])
+        port_queue.put((d.endpoint.tcp_address[1], d.web.address[1]))
         await task
 
     asyncio.run(main())
@@ -77,22 +91,144 @@ def _percentile(values, q):
     return s[min(len(s) - 1, round(q * (len(s) - 1)))]
 
 
+def _viewer(web_port: int, on, seen_queue, stop, nice: int) -> None:
+    """The page's requests (see the module docstring) while ``on`` is set; puts {result_id: (when it had the
+    result's JSON, when its overlay) (perf_counter s)} and request counts on ``seen_queue`` at ``stop``."""
+    import aiohttp
+
+    os.nice(nice)
+    base = f"http://127.0.0.1:{web_port}"
+    seen, counts = {}, {"results": 0, "overlay": 0, "live": 0, "live_fresh": 0, "registers": 0, "device": 0}
+
+    async def every(period_s, fn):
+        while not stop.is_set():
+            if on.is_set():
+                await fn()
+            await asyncio.sleep(period_s)
+
+    async def main():
+        async with aiohttp.ClientSession() as s:
+            async def get(path, key):
+                async with s.get(base + path) as r:
+                    body = await r.read()
+                    counts[key] += 1
+                    return r, body
+
+            async def follow():
+                version = -1
+                while not stop.is_set():
+                    if not on.is_set():
+                        await asyncio.sleep(0.05)
+                        version = -1
+                        continue
+                    r, body = await get("/api/results" + (f"?after={version}" if version >= 0 else ""), "results")
+                    doc = json.loads(body)
+                    if doc["version"] != version and version >= 0 and doc["last"]:
+                        got = seen.setdefault(doc["last"]["result_id"], [time.perf_counter(), None])
+                        if doc["has_overlay"] and got[1] is None:
+                            await get(f"/api/overlay.jpg?serial={doc['serial']}", "overlay")
+                            got[1] = time.perf_counter()
+                    version = doc["version"]
+
+            async def live():
+                r, _ = await get("/api/live.jpg", "live")
+                if r.status == 200 and int(r.headers["X-Age-Ms"]) < 100:
+                    counts["live_fresh"] += 1
+
+            async def quiet(path, key):
+                await get(path, key)
+
+            await asyncio.gather(follow(), every(0.5, live), every(1.0, lambda: quiet("/api/registers", "registers")),
+                                 every(3.0, lambda: quiet("/api/device", "device")),
+                                 every(3.0, lambda: quiet("/api/rejects", "device")))
+
+    asyncio.run(main())
+    seen_queue.put((seen, counts))
+
+
+def _cpu_s(pid: int) -> float:
+    """User + system CPU seconds of process ``pid`` (all its threads), from /proc."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def _page_run(port: int, web_port: int, cycles: int, block: int, daemon_pid: int, nice: int) -> dict:
+    """Blocks of ``block`` cycles, the viewer on in every other one (off first); the daemon's CPU time per
+    block too (a figure the other jobs on the machine do not move, unlike the wall-clock times)."""
+    ctx = multiprocessing.get_context("fork")
+    on, stop, seen_q = ctx.Event(), ctx.Event(), ctx.Queue()
+    viewer = ctx.Process(target=_viewer, args=(web_port, on, seen_q, stop, nice), daemon=True)
+    viewer.start()
+    by_mode = {False: [], True: []}
+    cpu = {False: 0.0, True: 0.0}
+    viewer_cpu = 0.0
+    try:
+        for k in range(0, cycles, block):
+            page = (k // block) % 2 == 1
+            on.set() if page else on.clear()
+            time.sleep(0.6)  # the viewer's loops see the switch (and the live view's first frame) before the block
+            c0, v0 = _cpu_s(daemon_pid), _cpu_s(viewer.pid)
+            out = asyncio.run(run_plc_sim("127.0.0.1", port, cycles=min(block, cycles - k), timeout_s=10))
+            cpu[page] += _cpu_s(daemon_pid) - c0
+            viewer_cpu += _cpu_s(viewer.pid) - v0
+            assert out["ok"], out.get("error")
+            by_mode[page] += out["cycles"]
+        on.clear()
+        time.sleep(0.3)
+    finally:
+        stop.set()
+        seen, counts = seen_q.get(timeout=30)
+        viewer.join(10)
+
+    def summary(cs):
+        t = [c["trigger_to_valid_ms"] for c in cs]
+        return {"cycles": len(cs), "median_ms": statistics.median(t), "p99_ms": _percentile(t, 0.99), "max_ms": max(t)}
+
+    def latency(k):
+        ms = [1000 * (seen[c["result_id"]][k] - c["result_valid_at_s"]) for c in by_mode[True]
+              if c["result_id"] in seen and seen[c["result_id"]][k] is not None]
+        return {"results": len(ms), "of": len(by_mode[True]), "median": statistics.median(ms), "p99": _percentile(ms, 0.99),
+                "max": max(ms)} if ms else None
+
+    off, on_ = summary(by_mode[False]), summary(by_mode[True])
+    return {
+        "trigger_to_valid_without_page": off,
+        "trigger_to_valid_with_page": on_,
+        "p99_increase_pct": 100 * (on_["p99_ms"] / off["p99_ms"] - 1),
+        "daemon_cpu_ms_per_cycle": {"without_page": 1000 * cpu[False] / off["cycles"], "with_page": 1000 * cpu[True] / on_["cycles"]},
+        "viewer_cpu_ms_per_cycle": 1000 * viewer_cpu / on_["cycles"],
+        "median_increase_pct": 100 * (on_["median_ms"] / off["median_ms"] - 1),
+        "page_result_latency_ms": latency(0),  # RESULT_VALID -> the viewer has the result's row and table
+        "page_overlay_latency_ms": latency(1),  # RESULT_VALID -> ... and its overlay picture
+        "viewer_requests": counts,
+    }
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--cycles", type=int, default=2000)
     ap.add_argument("--bundle", help="a real part bundle (uses service.vision.pipeline.Inspector)")
     ap.add_argument("--set", help="replay folder (a simulated set); default: generated frames")
     ap.add_argument("--frame-size", default="1920x1080", help="generated frames WxH (default 1920x1080)")
+    ap.add_argument("--page", action="store_true", help="with and without a page viewer, interleaved (issue 17)")
+    ap.add_argument("--block", type=int, default=20, help="--page: cycles per block (default 20)")
+    ap.add_argument("--viewer-nice", type=int, default=0,
+                    help="--page: the viewer's nice value (19: a viewer that takes only CPU the device leaves, as a "
+                         "browser on another machine would)")
     args = ap.parse_args()
 
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         bundle = args.bundle
-        if bundle is None:
-            bundle = str(write_bundle(tmp / "bench.pinb", {"schema_version": 1, "part": {"id": "bench", "version": 1}}, {}))
+        w, h = (int(x) for x in args.frame_size.split("x"))
+        if bundle is None:  # a contract-valid bundle whose camera is the generated frames' (the stand-in ignores the rest)
+            m, a = manifest("bench"), arrays()
+            m["camera"].update(width=w, height=h, cx=(w - 1) / 2, cy=(h - 1) / 2)
+            m["search"]["window"] = [8, 8, w - 8, h - 8]
+            a["finger_mask_bits"] = np.packbits(np.zeros(w * h, bool))
+            bundle = str(write_bundle(tmp / "bench.pinb", m, a))
         frames = args.set
         if frames is None:
-            w, h = (int(x) for x in args.frame_size.split("x"))
             (tmp / "frames").mkdir()
             rng = np.random.default_rng(0)
             for i in range(8):
@@ -111,7 +247,18 @@ def main() -> None:
         ports = ctx.Queue()
         child = ctx.Process(target=_child, args=(str(tmp / "pinspect.yaml"), args.bundle is not None, ports), daemon=True)
         child.start()
-        port = ports.get(timeout=120)
+        port, web_port = ports.get(timeout=120)
+        if args.page:
+            try:
+                asyncio.run(run_plc_sim("127.0.0.1", port, cycles=20, timeout_s=10))  # warm-up
+                report = _page_run(port, web_port, args.cycles, args.block, child.pid, args.viewer_nice)
+            finally:
+                child.terminate()
+                child.join(5)
+            inspector = "service.vision.pipeline.Inspector" if args.bundle else "constant stand-in"
+            print(json.dumps({"inspector": inspector, "frames": args.set or f"generated {args.frame_size}",
+                              "viewer_nice": args.viewer_nice, **report}))
+            return
         try:
             warm = asyncio.run(run_plc_sim("127.0.0.1", port, cycles=50, timeout_s=10))
             rss = [_rss_kib(child.pid)]
