@@ -59,6 +59,10 @@ class ListOf:
     min_items: int = 0
     doc: str = ""
 
+    @property
+    def required(self) -> bool:
+        return self.default is _REQUIRED
+
 
 @dataclass
 class _Source:
@@ -153,6 +157,8 @@ def _validate(spec, data, path: tuple, src: _Source):
                 out[key] = _default(sub, path + (key,), src)
         return out
     if isinstance(spec, ListOf):
+        if data is None and spec.default is None:  # an explicit null where absence means None
+            return None
         if not isinstance(data, list):
             _fail(src, path, f"expected a list, got {_describe(data)}")
         if len(data) < spec.min_items:

@@ -174,3 +174,18 @@ def command_peaks(runs: list[list[str]]) -> tuple[list[dict], float]:
                           env=env, timeout=600)
     lines = done.stdout.splitlines()
     return [json.loads(line) for line in lines if line.startswith("{")], float(lines[-1])
+
+
+def two_view_manifest(part_id: str = "testpart", version: int = 1) -> dict:
+    """``manifest`` with a second view (a camera turned 90 deg about the pins), schema 3."""
+    m = manifest(part_id, version)
+    side = np.array([[0.0, 0.0, -1.0, 0.0], [0.0, 1.0, 0.0, 0.0], [1.0, 0.0, 0.0, 150.0], [0.0, 0.0, 0.0, 1.0]])
+    m["views"] = [{"name": "side", "camera_id": "cam0", "camera": dict(m["camera"]), "cam_T_g": side.tolist(),
+                   "window": [8, 8, 72, 52], "guard_band_mm": 0.02, "pins": [{"index": p["index"]} for p in m["pins"]]}]
+    m["inspection"] = {**m["inspection"], "vector_guard_band_mm": 0.03, "max_tilt_deg": 1.0}
+    return m
+
+
+def two_view_arrays(fill: float = 0.0) -> dict:
+    """``arrays`` for both views of ``two_view_manifest``."""
+    return {**arrays(fill), **{f"view1_{k}": v for k, v in arrays(fill).items()}}

@@ -38,7 +38,8 @@ import yaml
 
 from service.atomic_file import atomic_write
 from service.bundle.contract import (MAX_ARRAY_BYTES, MAX_INFLATED_BYTES, MAX_MANIFEST_BYTES, MAX_MANIFEST_DEPTH,
-                                     MAX_MANIFEST_NODES, MAX_PREVIEW_BYTES, SCHEMA_VERSION, check_arrays, check_manifest)
+                                     MAX_MANIFEST_NODES, MAX_PREVIEW_BYTES, READABLE_SCHEMAS, SCHEMA_VERSION, check_arrays,
+                                     check_manifest)
 from service.config_schema import ConfigError
 from service.errors import UserError
 
@@ -50,7 +51,7 @@ PREVIEW = "preview.png"
 _ARRAY_NAME = re.compile(r"^arrays/([A-Za-z0-9_.-]{1,100})\.npy$")
 MAX_MEMBER_BYTES = MAX_ARRAY_BYTES
 MAX_TOTAL_BYTES = MAX_INFLATED_BYTES
-MAX_MEMBERS = 64  # the contract declares 17 arrays, plus manifest, sums, signature, preview
+MAX_MEMBERS = 64  # the contract declares 17 arrays per view (at most 3), plus manifest, sums, signature, preview
 _MEMBER_LIMITS = {MANIFEST: MAX_MANIFEST_BYTES, SUMS: 64 * 2**10, SIGNATURE: 1024, PREVIEW: MAX_PREVIEW_BYTES}
 _YAML_LOADER = getattr(yaml, "CSafeLoader", yaml.SafeLoader)  # libyaml when built with it: 5-7x faster
 _NPY_HEADERS = {(1, 0): np.lib.format.read_array_header_1_0, (2, 0): np.lib.format.read_array_header_2_0}
@@ -182,9 +183,10 @@ def _parse_manifest(path: Path, data: bytes) -> dict:
         raise BundleError(f"{path}: {MANIFEST} is not valid YAML: {first}") from None
     if not isinstance(manifest, dict):
         raise BundleError(f"{path}: {MANIFEST} is not a mapping")
-    if manifest.get("schema_version") != SCHEMA_VERSION:
+    if manifest.get("schema_version") not in READABLE_SCHEMAS:
+        older = ", ".join(str(v) for v in READABLE_SCHEMAS if v != SCHEMA_VERSION)
         raise BundleError(
-            f"{path}: schema version {manifest.get('schema_version')!r}, this software reads {SCHEMA_VERSION}"
+            f"{path}: schema version {manifest.get('schema_version')!r}, this software reads {SCHEMA_VERSION} (and {older})"
         )
     try:
         return check_manifest(manifest, f"{path}: {MANIFEST}")

@@ -14,7 +14,11 @@ Schema history (a change of a declared section or array is a new ``SCHEMA_VERSIO
 
 1. the first bundles (manifest built ad hoc, read key by key);
 2. this declared contract; the unused ``tmpl_level0_*`` arrays dropped; each pin's bar template
-   and view-aware bar model instead of ``bar_shift``.
+   and view-aware bar model instead of ``bar_shift``;
+3. views: ``inspection_pose.camera_id``, an optional ``views`` list (the second and later inspection
+   views, each with its camera, pose, search window, per-pin look and guard band; its arrays are the
+   first view's names prefixed ``view{k}_``), ``inspection.vector_guard_band_mm`` (the circle rule's
+   guard band over all views) and ``inspection.max_tilt_deg``.  Schema 2 bundles (one view) still load.
 """
 
 from __future__ import annotations
@@ -27,7 +31,9 @@ import numpy as np
 from service.config_schema import ConfigError, ListOf, Section, Value, non_negative, positive, validate
 from service.transforms import is_rigid
 
-SCHEMA_VERSION = 2
+SCHEMA_VERSION = 3
+READABLE_SCHEMAS = (2, 3)  # a schema 2 bundle is a one-view bundle of schema 3
+MAX_VIEWS = 3  # views per bundle (the first included): 17 arrays each fit the archive's member cap
 
 # pyramid levels of the matcher's coarse and mid searches (level L: 1/2^L resolution); the build
 # thins its search templates to these levels' pixel spacing
@@ -112,8 +118,27 @@ PIN = Section({
     "bar_slopes_mm_per_deg": Value("vector", None, length=5, doc="how the bar's offset moves with those angles"),
 })
 
+# the per-view part of a pin: how the pin looks from that view and whether that view checks it
+_PIN_LOOK_KEYS = ("index", "inspect", "visibility", "bar_polarity", "bar_width_mm", "bar_contrast", "bar_profile",
+                  "bar_offset_mm", "bar_reference_deg", "bar_slopes_mm_per_deg")
+VIEW = Section({
+    "name": _TEXT,
+    "camera_id": Value("str", "cam0", doc="which camera sees this view; views of one camera are presented one after the other"),
+    "camera": CAMERA,
+    "cam_T_g": _MATRIX4,
+    "window": Value("vector", length=4, check=_window, doc="search window [u0, v0, u1, v1] in this view, px"),
+    "guard_band_mm": Value("number", check=non_negative, doc="this view's guard band across its line of sight"),
+    "pins": ListOf(Section({k: PIN.fields[k] for k in _PIN_LOOK_KEYS}), min_items=1),
+    "setup": Value("any", None, doc="this view's set-up figures (for a person)"),
+})
+
+
+def _schema(v) -> str | None:
+    return None if v in READABLE_SCHEMAS else f"this software reads {' or '.join(map(str, READABLE_SCHEMAS))}, got {v}"
+
+
 MANIFEST = Section({
-    "schema_version": Value("int", check=lambda v: None if v == SCHEMA_VERSION else f"this software reads {SCHEMA_VERSION}, got {v}"),
+    "schema_version": Value("int", check=_schema),
     "part": Section({
         "id": Value("str", check=part_id_problem),
         "version": Value("int", check=lambda v: None if v >= 1 else f"must be >= 1, got {v}"),
@@ -125,9 +150,11 @@ MANIFEST = Section({
     "camera": CAMERA,
     "inspection_pose": Section({
         "name": _TEXT,
+        "camera_id": Value("str", "cam0", doc="which camera sees the first view"),
         "cam_T_g": _MATRIX4,
         "selection": Value("any", None, doc="the set-up's candidate table (for a person)"),
     }),
+    "views": ListOf(VIEW, default=None, doc="the second and later views (None: one view)"),
     "grasp": Section({
         "g_T_obj": _MATRIX4,
         "gap_mm": Value("number", check=non_negative),
@@ -150,6 +177,10 @@ MANIFEST = Section({
         "guard_band_rule": _TEXT,
         "setup": Value("any", None, doc="the set-up simulation's figures (for a person)"),
         "cutoffs": Value("any", None, doc="cut-offs of the reported scores, per method"),
+        "vector_guard_band_mm": Value("number", None, check=non_negative,
+                                      doc="several views: the guard band of the tip's deviation vector (circle rule)"),
+        "max_tilt_deg": Value("number", None, check=positive,
+                              doc="several views: a part tilted out of the grasp plane by more is rejected"),
     }),
 })
 
@@ -195,7 +226,7 @@ def check_manifest(manifest, source: str) -> dict:
 
     Beyond each key's type and range, what only makes sense together: a pin's allowed deviation is at
     most its hole clearance (a limit edited wider would pass bent pins), the search window lies in
-    the image, and the pins fit the PIN_OK bitmap.
+    the image, the pins fit the PIN_OK bitmap, and every further view names the manifest's pins, once each.
     """
     m = validate(MANIFEST, manifest, source=source)
     pins = m["pins"]
@@ -209,11 +240,63 @@ def check_manifest(manifest, source: str) -> dict:
         if pin["allowed_deviation_mm"] > clearance + 1e-9:
             raise ConfigError(f"{source}: pins[{i}].allowed_deviation_mm: {pin['allowed_deviation_mm']} mm is more than "
                               f"the hole clearance (hole - pin) / 2 = {clearance:g} mm")
-    cam, (u0, v0, u1, v1) = m["camera"], m["search"]["window"]
-    if u1 > cam["width"] or v1 > cam["height"]:
-        raise ConfigError(f"{source}: search.window: {[u0, v0, u1, v1]} reaches outside the "
-                          f"{cam['width']}x{cam['height']} image")
+    _check_window(m["camera"], m["search"]["window"], f"{source}: search.window")
+    views = m["views"]
+    if views is not None:
+        if m["schema_version"] < 3:
+            raise ConfigError(f"{source}: views: schema {m['schema_version']} bundles hold one view")
+        if len(views) + 1 > MAX_VIEWS:
+            raise ConfigError(f"{source}: views: {len(views) + 1} views, a bundle holds at most {MAX_VIEWS}")
+        indices = sorted(p["index"] for p in pins)
+        names = [m["inspection_pose"]["name"]]
+        for k, v in enumerate(views):
+            where = f"{source}: views[{k}]"
+            if v["name"] in names:
+                raise ConfigError(f"{where}.name: view '{v['name']}' appears twice")
+            names.append(v["name"])
+            _check_window(v["camera"], v["window"], f"{where}.window")
+            if sorted(p["index"] for p in v["pins"]) != indices:
+                raise ConfigError(f"{where}.pins: must list the manifest's pins {indices} once each")
     return m
+
+
+def _check_window(cam: dict, window, where: str) -> None:
+    u0, v0, u1, v1 = window
+    if u1 > cam["width"] or v1 > cam["height"]:
+        raise ConfigError(f"{where}: {[u0, v0, u1, v1]} reaches outside the {cam['width']}x{cam['height']} image")
+
+
+def view_count(manifest: dict) -> int:
+    """How many views a validated manifest holds (1 without ``views``)."""
+    return 1 + len(manifest.get("views") or ())
+
+
+def view_array_name(view: int, name: str) -> str:
+    """The bundle's name of view ``view``'s array ``name`` (view 0 keeps the plain names)."""
+    return name if view == 0 else f"view{view}_{name}"
+
+
+def view_manifest(manifest: dict, view: int) -> dict:
+    """View ``view`` of a validated manifest as a one-view manifest: what ``MatchModel`` and the pin
+    check read (camera, pose, window, each pin's look, guard band); view 0 is the manifest itself."""
+    if view == 0:
+        return manifest
+    v = manifest["views"][view - 1]
+    looks = {p["index"]: p for p in v["pins"]}
+    return {
+        **manifest,
+        "camera": v["camera"],
+        "inspection_pose": {"name": v["name"], "camera_id": v["camera_id"], "cam_T_g": v["cam_T_g"], "selection": None},
+        "search": {**manifest["search"], "window": v["window"]},
+        "pins": [{**p, **looks[p["index"]]} for p in manifest["pins"]],
+        "inspection": {**manifest["inspection"], "guard_band_mm": v["guard_band_mm"], "setup": v["setup"]},
+        "views": None,
+    }
+
+
+def view_arrays(arrays: dict, view: int) -> dict:
+    """View ``view``'s arrays under the plain names."""
+    return {a.name: arrays[view_array_name(view, a.name)] for a in ARRAYS}
 
 
 def _rows(a: np.ndarray) -> int:
@@ -221,13 +304,26 @@ def _rows(a: np.ndarray) -> int:
 
 
 def check_arrays(arrays: dict, manifest: dict, source: str) -> str | None:
-    """What is wrong with the arrays of a validated manifest (one line), or None."""
-    missing = [a.name for a in ARRAYS if a.name not in arrays]
+    """What is wrong with the arrays of a validated manifest (one line), or None: every view's arrays
+    (``view_array_name``), nothing else."""
+    views = view_count(manifest)
+    declared = [view_array_name(k, a.name) for k in range(views) for a in ARRAYS]
+    missing = [n for n in declared if n not in arrays]
     if missing:
         return f"{source}: missing array '{missing[0]}'" + (f" (and {len(missing) - 1} more)" if len(missing) > 1 else "")
-    extra = sorted(set(arrays) - {a.name for a in ARRAYS})
+    extra = sorted(set(arrays) - set(declared))
     if extra:
-        return f"{source}: array '{extra[0]}' is not part of schema {SCHEMA_VERSION}"
+        return f"{source}: array '{extra[0]}' is not part of schema {manifest['schema_version']} with {views} view(s)"
+    for k in range(views):
+        problem = _check_view_arrays(view_arrays(arrays, k), view_manifest(manifest, k), source,
+                                     "" if k == 0 else f"view{k}_")
+        if problem:
+            return problem
+    return None
+
+
+def _check_view_arrays(arrays: dict, manifest: dict, source: str, prefix: str) -> str | None:
+    """One view's arrays (plain names) against its one-view manifest; names in messages get ``prefix``."""
     cam = manifest["camera"]
     sizes = {"T": _rows(arrays["tmpl_angles_deg"]), "N": _rows(arrays["tmpl_points_obj"]),
              "F": (cam["width"] * cam["height"] + 7) // 8}
@@ -235,32 +331,32 @@ def check_arrays(arrays: dict, manifest: dict, source: str) -> str | None:
     for spec in ARRAYS:
         a = arrays[spec.name]
         if a.dtype.kind != spec.kind:
-            return f"{source}: array '{spec.name}' has dtype {a.dtype}, expected kind '{spec.kind}' ({spec.doc})"
+            return f"{source}: array '{prefix}{spec.name}' has dtype {a.dtype}, expected kind '{spec.kind}' ({spec.doc})"
         want = tuple(sizes.get(d, d) for d in spec.shape)
         if len(a.shape) != len(want) or any(isinstance(w, int) and s != w for s, w in zip(a.shape, want)):
-            return f"{source}: array '{spec.name}' has shape {a.shape}, expected {spec.shape} = {want}"
+            return f"{source}: array '{prefix}{spec.name}' has shape {a.shape}, expected {spec.shape} = {want}"
     counts = {**sizes, "M": max(len(arrays[search_rows_arrays(lv, whole)[0]]) for lv in SEARCH_LEVELS for whole in (False, True))}
     for symbol, limit in SYMBOL_LIMITS.items():
         if counts[symbol] > limit:
-            return f"{source}: {counts[symbol]} {_SYMBOL_NAMES[symbol]}, more than the {limit} a bundle may hold"
+            return f"{source}: {prefix}{counts[symbol]} {_SYMBOL_NAMES[symbol]}, more than the {limit} a bundle may hold"
     if sizes["T"] < 1:
-        return f"{source}: no templates (tmpl_angles_deg is empty)"
+        return f"{source}: no templates ({prefix}tmpl_angles_deg is empty)"
     offsets = arrays["tmpl_offsets"]
     if offsets[0] != 0 or offsets[-1] != sizes["N"] or np.any(np.diff(offsets) < 0):
-        return f"{source}: tmpl_offsets must rise from 0 to the {sizes['N']} model points"
+        return f"{source}: {prefix}tmpl_offsets must rise from 0 to the {sizes['N']} model points"
     labels = arrays["tmpl_labels"]
     pins = {p["index"] for p in manifest["pins"]}
     if not set(np.unique(labels).tolist()) <= pins | {0}:
-        return f"{source}: tmpl_labels name a pin the manifest does not list"
+        return f"{source}: {prefix}tmpl_labels name a pin the manifest does not list"
     for lv in SEARCH_LEVELS:
         for whole in (False, True):
             index_name, offsets_name = search_rows_arrays(lv, whole)
             index, offs = arrays[index_name], arrays[offsets_name]
             if offs[0] != 0 or offs[-1] != len(index) or np.any(np.diff(offs) < 0):
-                return f"{source}: {offsets_name} must rise from 0 to the {len(index)} rows of {index_name}"
+                return f"{source}: {prefix}{offsets_name} must rise from 0 to the {len(index)} rows of {prefix}{index_name}"
             if len(index) and (index.min() < 0 or index.max() >= sizes["N"]):
-                return f"{source}: {index_name} points outside the {sizes['N']} model points"
+                return f"{source}: {prefix}{index_name} points outside the {sizes['N']} model points"
     for name in ("tmpl_angles_deg", "tmpl_points_obj", "tmpl_tangents_obj", "tmpl_flip_normals_obj"):
         if not np.all(np.isfinite(arrays[name])):
-            return f"{source}: array '{name}' holds NaN or infinite values"
+            return f"{source}: array '{prefix}{name}' holds NaN or infinite values"
     return None

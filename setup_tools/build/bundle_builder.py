@@ -23,7 +23,7 @@ from service import __version__
 from service import transforms as T
 from service.atomic_file import atomic_write
 from service.bundle.archive import BundleError, generate_key_pair, read_bundle, write_bundle
-from service.bundle.contract import COARSE_LEVEL, SCHEMA_VERSION
+from service.bundle.contract import COARSE_LEVEL, SCHEMA_VERSION, VIEW, view_array_name
 from service.errors import UserError
 from setup_tools.cell.description import Cell, InspectionPose
 from setup_tools.cell.grasp import Grasp, finger_mesh
@@ -38,6 +38,8 @@ from setup_tools.build.templates import angle_step_deg, build_templates
 FINGER_MARGIN_PX = 3
 WINDOW_MARGIN_PX = 24
 MIN_SCORE = 0.75  # Steger similarity of the visible model; other parts reached 0.62 on the LED model
+DEFAULT_MAX_TILT_DEG = 1.0  # two views: a part tilted out of the grasp plane by more is rejected (TILTED)
+VIEW_PIN_KEYS = tuple(VIEW.fields["pins"].item.fields)  # what a further view keeps of each pin (its look)
 
 
 BUILD_STAGES = ("load", "segmentation", "pose_selection", "templates", "finger_mask", "pin_models", "bundle_write")
@@ -201,6 +203,8 @@ def build_bundle(
     sheet_png: str | Path | None = None,
     clock: StageClock | None = None,
     warnings: list | None = None,
+    views: int = 1,
+    max_tilt_deg: float = DEFAULT_MAX_TILT_DEG,
 ) -> BuildReport:
     """Build and write a bundle; returns the report with per-stage timings (seconds).
 
@@ -212,7 +216,12 @@ def build_bundle(
     ``version`` None: one more than the bundle already at ``out`` if it is of the same part, else 1.
     The preview sheet of the candidates goes to ``sheet_png`` (default: next to the bundle), also
     when the build is refused, so that the engineer sees why.
+    ``views`` 2: the pair of poses ``view_pairs`` ranks first (``pose_name``: "a,b" forces a pair), each
+    with its own templates, finger mask, window and pin models; the device then estimates the tilt out
+    of the grasp plane and rejects a part tilted by more than ``max_tilt_deg``.
     """
+    if max_tilt_deg <= 0:
+        raise UserError(f"--max-tilt-deg must be > 0, got {max_tilt_deg}")
     out = Path(out)
     clock = clock or StageClock()
     warnings = list(warnings or [])
@@ -231,26 +240,25 @@ def build_bundle(
             raise UserError(f"{folder}: cannot create the output folder ({exc.strerror or exc})") from None
     with Renderer(cell.camera) as renderer:
         with clock.stage("pose_selection"):
-            selection = select_pose(part, cell, grasp, pose_name=pose_name, turn_range_deg=turn_range_deg, pins=pins)
+            selection = select_pose(part, cell, grasp, pose_name=pose_name, turn_range_deg=turn_range_deg, pins=pins,
+                                    views=views)
             write_sheet(selection, sheet_png)
         occluded = _check_visibility(selection, part, grasp, sheet_png, allow_occluded, warnings)
         poor = _check_quality(selection, part, sheet_png, allow_poor_pins, warnings)
-        pose = cell.pose(selection.chosen)
-        with clock.stage("templates"):
-            radius = _projected_radius_px(part, cell, pose, grasp)
-            step = angle_step_deg(radius, level=COARSE_LEVEL)
-            half = cell.in_hand_range.dtheta_deg + step
-            n = int(np.ceil(half / step))
-            angles = np.arange(-n, n + 1) * step
-            templates = build_templates(part, cell.camera, pose.cam_T_g, grasp.g_T_obj, angles,
-                                        lighting=cell.lighting, renderer=renderer)
-        with clock.stage("finger_mask"):
-            mask = finger_mask(cell, pose, grasp, renderer)
-            window = search_window(part, cell, pose, grasp, dtheta_deg=cell.in_hand_range.dtheta_deg + step)
-        with clock.stage("pin_models"):  # built by the selection's prediction for this very pose
-            pins, inspection = selection.chosen_candidate.quality.models
+        built = [_build_view(part, cell, grasp, cell.pose(name), selection, renderer, clock)
+                 for name in (selection.views or (selection.chosen,))]
 
     with clock.stage("bundle_write"):
+        first = built[0]
+        pose = first.pose
+        inspection = dict(first.inspection)
+        if len(built) > 1:
+            inspection["vector_guard_band_mm"] = float(selection.chosen_pair.vector_guard_band_mm)
+            inspection["max_tilt_deg"] = float(max_tilt_deg)
+            inspection["rule"] = ("reject the part when a pin's tip deviation vector, solved in the plane across the pin "
+                                  "from every view's deviation across its line of sight, is longer than its allowed "
+                                  "deviation (hole - pin) / 2 minus the vector guard band, a checked pin cannot be "
+                                  "observed, or the part is tilted out of the grasp plane by more than max_tilt_deg")
         manifest = {
             "schema_version": SCHEMA_VERSION,
             "part": {"id": part_id, "version": version, "name": part.name},
@@ -258,7 +266,13 @@ def build_bundle(
             "tool_version": __version__,
             "cad": None if cad_file is None else {"file": Path(cad_file).name, "sha256": hashlib.sha256(Path(cad_file).read_bytes()).hexdigest()},
             "camera": cell.camera.to_dict(),
-            "inspection_pose": {"name": pose.name, "cam_T_g": pose.cam_T_g.tolist(), "selection": _selection_summary(selection)},
+            "inspection_pose": {"name": pose.name, "camera_id": pose.camera_id, "cam_T_g": pose.cam_T_g.tolist(),
+                                "selection": _selection_summary(selection)},
+            "views": [{"name": v.pose.name, "camera_id": v.pose.camera_id, "camera": cell.camera.to_dict(),
+                       "cam_T_g": v.pose.cam_T_g.tolist(), "window": v.window,
+                       "guard_band_mm": v.inspection["guard_band_mm"], "setup": v.inspection["setup"],
+                       "pins": [{k: p[k] for k in VIEW_PIN_KEYS if k in p} for p in v.pins]}
+                      for v in built[1:]] or None,
             "grasp": {
                 "g_T_obj": grasp.g_T_obj.tolist(),
                 "gap_mm": float(grasp.gap_mm),
@@ -268,22 +282,57 @@ def build_bundle(
                 "dx_mm": cell.in_hand_range.dx_mm,
                 "dy_mm": cell.in_hand_range.dy_mm,
                 "dtheta_deg": cell.in_hand_range.dtheta_deg,
-                "angle_step_deg": step,
+                "angle_step_deg": first.step,
                 "coarse_level": COARSE_LEVEL,
                 "min_score": MIN_SCORE,
-                "window": window,
+                "window": first.window,
             },
-            "pins": pins,
+            "pins": first.pins,
             "inspection": inspection,
         }
-        arrays = templates.arrays()
-        arrays["finger_mask_bits"] = np.packbits(mask.ravel())
+        arrays = {view_array_name(k, name): a for k, v in enumerate(built) for name, a in v.arrays.items()}
         path = write_bundle(out, _plain(manifest), arrays, preview_png=png_bytes(selection.chosen_candidate.tile),
                             signing_key=signing_key)
-    return BuildReport(bundle=path, part_id=part_id, version=version, pose=pose.name, selection=selection,
-                       stages_s=clock.close(), templates=len(angles), model_points=int(len(templates.points_obj)),
-                       angle_step_deg=step, sheet=sheet_png, signed=signing_key is not None,
+    return BuildReport(bundle=path, part_id=part_id, version=version, pose=" + ".join(v.pose.name for v in built),
+                       selection=selection, stages_s=clock.close(), templates=first.templates,
+                       model_points=first.model_points, angle_step_deg=first.step, sheet=sheet_png, signed=signing_key is not None,
                        uninspected_pins=sorted(occluded), poor_pins=poor, warnings=warnings)
+
+
+@dataclass(frozen=True)
+class _View:
+    """One view's part of the bundle: its pose, arrays (plain names), window, pins with their looks, inspection."""
+
+    pose: InspectionPose
+    arrays: dict
+    window: list
+    step: float
+    pins: list
+    inspection: dict
+    templates: int
+    model_points: int
+
+
+def _build_view(part: PartMesh, cell: Cell, grasp: Grasp, pose: InspectionPose, selection: PoseSelection,
+                renderer: Renderer, clock: StageClock) -> _View:
+    """Templates, finger mask, search window and pin models of one chosen view."""
+    with clock.stage("templates"):
+        radius = _projected_radius_px(part, cell, pose, grasp)
+        step = angle_step_deg(radius, level=COARSE_LEVEL)
+        half = cell.in_hand_range.dtheta_deg + step
+        n = int(np.ceil(half / step))
+        angles = np.arange(-n, n + 1) * step
+        templates = build_templates(part, cell.camera, pose.cam_T_g, grasp.g_T_obj, angles,
+                                    lighting=cell.lighting, renderer=renderer)
+    with clock.stage("finger_mask"):
+        mask = finger_mask(cell, pose, grasp, renderer)
+        window = search_window(part, cell, pose, grasp, dtheta_deg=cell.in_hand_range.dtheta_deg + step)
+    with clock.stage("pin_models"):  # built by the selection's prediction for this very pose
+        candidate = next(c for c in selection.candidates if c.name == pose.name)
+        pins, inspection = candidate.quality.models
+    arrays = templates.arrays()
+    arrays["finger_mask_bits"] = np.packbits(mask.ravel())
+    return _View(pose, arrays, window, step, pins, inspection, len(angles), int(len(templates.points_obj)))
 
 
 def _check_visibility(selection: PoseSelection, part: PartMesh, grasp: Grasp, sheet: Path, allow_occluded: bool,

@@ -39,6 +39,7 @@ from setup_tools.cell.grasp import Grasp
 from setup_tools.cad.mesh import BODY, PartMesh
 from setup_tools.build.pin_models import pins_with_limits
 from setup_tools.build.pin_quality import POOR_ACCEPT_SHARE, PoseQuality, predict_quality
+from setup_tools.build.view_pairs import pair_quality, rank_pairs
 from setup_tools.sim.render import RenderItem, Renderer
 from setup_tools.sim.scene import CellScene, InHandState, range_corners
 
@@ -141,18 +142,30 @@ class PoseSelection:
     angles_deg: np.ndarray
     forced: bool = False
     slip_corners: tuple = ()  # (dx mm, dy mm, dtheta deg) tested besides the turns
+    pairs: tuple = ()  # two views: every ranked ``view_pairs.ViewPair``, the chosen one first among the predicted
+    views: tuple = ()  # the chosen views' names, the first being ``chosen`` (two views: the chosen pair)
 
     @property
     def chosen_candidate(self) -> PoseCandidate | None:
         return next((c for c in self.candidates if c.name == self.chosen), None)
 
+    @property
+    def chosen_pair(self):
+        return next((p for p in self.pairs if p.names == self.views), None)
+
     def occluded_pins(self) -> list[int]:
-        """Pins of the chosen pose that are not fully visible over the turn range."""
-        c = self.chosen_candidate
-        return [] if c is None else [p.index for p in c.pins if p.visible < FULLY_VISIBLE]
+        """Pins of the chosen pose(s) that are not fully visible over the turn range."""
+        names = self.views or (self.chosen,)
+        return sorted({p.index for c in self.candidates if c.name in names for p in c.pins if p.visible < FULLY_VISIBLE})
 
     def problem(self) -> str | None:
-        """One line on what keeps the chosen pose from showing every pin, or None when nothing does."""
+        """One line on what keeps the chosen pose(s) from showing every pin, or None when nothing does."""
+        for name in self.views[1:]:
+            c = next(c for c in self.candidates if c.name == name)
+            if c.status != "ok":
+                w = c.worst
+                return (f"view '{c.name}' of the pair {' + '.join(self.views)} does not show pin {w.index} whole: "
+                        f"{100 * w.visible:.0f} % visible at {state_text(w.state)} ({_main_cause(w)})")
         c = self.chosen_candidate
         if c is None:
             first = self.candidates[0].reason if self.candidates else "no candidate poses"
@@ -168,13 +181,26 @@ class PoseSelection:
                 f"{pins} {'are' if ',' in pins else 'is'} not fully visible: {worst}")
 
     def poor_pins(self) -> list:
-        """The chosen pose's inspected pins whose predicted accept limit is under half their allowed deviation."""
+        """The chosen pose's inspected pins whose predicted accept limit is under half their allowed deviation
+        (two views: all pins when the pair's circle rule leaves that little)."""
+        pair = self.chosen_pair
+        if pair is not None:
+            c = self.chosen_candidate
+            return list(c.quality.pins) if pair.poor and c is not None and c.quality is not None else []
         c = self.chosen_candidate
         return [] if c is None or c.quality is None else c.quality.poor_pins
 
     def quality_problem(self) -> str | None:
         """One line on the chosen pose's poor pins (the worst named, with its numbers and what to change),
         or None when every inspected pin keeps at least half its allowed deviation."""
+        pair = self.chosen_pair
+        if pair is not None:
+            if not pair.poor:
+                return None
+            guard = "no guard band" if pair.vector_guard_band_mm is None else f"guard band {pair.vector_guard_band_mm:.3f} mm"
+            return (f"views {' + '.join(pair.names)}: the circle rule's {guard} leaves "
+                    f"{100 * (pair.accept_share if pair.accept_share is not None else 0):.0f} % of the allowed deviation, "
+                    f"under {100 * POOR_ACCEPT_SHARE:.0f} %; change: a cell with other poses or a larger hole (--hole-diameter)")
         c = self.chosen_candidate
         if c is None or c.quality is None or not c.quality.poor:
             return None
@@ -194,7 +220,8 @@ class PoseSelection:
                 f"or a larger hole (--hole-diameter)")
 
     def to_dict(self) -> dict:
-        return {"chosen": self.chosen, "forced": self.forced, "fully_visible": FULLY_VISIBLE,
+        return {"chosen": self.chosen, "views": list(self.views or (self.chosen,)),
+                "pairs": [p.to_dict() for p in self.pairs], "forced": self.forced, "fully_visible": FULLY_VISIBLE,
                 "slip_visible": SLIP_VISIBLE, "turn_angles_deg": [round(float(a), 3) for a in self.angles_deg],
                 "slip_corners": [_state_dict(s) for s in self.slip_corners],
                 "candidates": [c.to_dict() for c in self.candidates]}
@@ -207,7 +234,7 @@ class PoseSelection:
                  "guard band predicted by the pin models):",
                  f"  {'pose':<12} {'status':<13} {'worst':>8}  {'pin':>3} {'at':<31} {'pin px':>7} {'guard mm':>9}  lost to"]
         for c in self.candidates:
-            mark = "*" if c.name == self.chosen else " "
+            mark = "*" if c.name in (self.views or (self.chosen,)) else " "
             if c.status == "out_of_image":
                 lines.append(f"{mark} {c.name:<12} {'out of image':<13} {'-':>8}  {'-':>3} {'-':<31} {'-':>7} {'-':>9}  "
                              f"{c.reason}")
@@ -221,6 +248,16 @@ class PoseSelection:
             lines.append("  <=: scan stopped at the first state where the pose could no longer win")
         lines.append(f"  guard mm: POOR leaves a pin less than {100 * POOR_ACCEPT_SHARE:.0f} % of its allowed deviation; "
                      "-: not predicted (the pose could not win)")
+        if self.pairs:
+            lines.append("view pairs (worst pin visibility in either view; worst pin's angle between its two measuring "
+                         "directions, 90 covers every bend; circle rule's guard band):")
+            lines.append(f"  {'views':<24} {'worst':>7} {'sep deg':>8} {'pin px':>7} {'guard mm':>9} {'accept':>7}")
+            for p in self.pairs:
+                mark = "*" if p.names == self.views else " "
+                guard = "-" if p.vector_guard_band_mm is None else f"{p.vector_guard_band_mm:.3f}"
+                share = "-" if p.accept_share is None else f"{100 * p.accept_share:.0f}%"
+                lines.append(f"{mark} {' + '.join(p.names):<24} {100 * p.visible:6.1f}% {p.separation_deg:8.1f} "
+                             f"{p.pin_image_px:7.0f} {guard:>9} {share:>7}")
         return "\n".join(lines)
 
 
@@ -425,8 +462,9 @@ def _colour_pins(tile: np.ndarray, labels: np.ndarray, pins: tuple) -> np.ndarra
 
 
 def select_pose(part: PartMesh, cell: Cell, grasp: Grasp, *, pose_name: str | None = None,
-                turn_range_deg: float | None = None, pins: list[dict] | None = None) -> PoseSelection:
-    """Evaluate the cell's candidate poses (or only ``pose_name``) and choose one.
+                turn_range_deg: float | None = None, pins: list[dict] | None = None, views: int = 1) -> PoseSelection:
+    """Evaluate the cell's candidate poses (or only ``pose_name``; with two views a comma-separated pair)
+    and choose one, or with ``views`` 2 the pair of ``view_pairs.rank_pairs``.
 
     ``turn_range_deg``: +- turn about the closing axis (default: 20 deg or the cell's range if wider).
     ``pins``: ``pins_with_limits`` (default: holes of pin + 0.4 mm), the allowed deviations the
@@ -441,7 +479,14 @@ def select_pose(part: PartMesh, cell: Cell, grasp: Grasp, *, pose_name: str | No
     if turn < 0:
         raise UserError(f"turn range must be >= 0 deg, got {turn}")
     angles_deg = np.linspace(-turn, turn, int(np.ceil(2 * turn / ANGLE_STEP_DEG)) + 1)
-    poses = [cell.pose(pose_name)] if pose_name is not None else list(cell.inspection_poses)
+    if views not in (1, 2):
+        raise UserError(f"--views must be 1 or 2, got {views}")
+    forced = None if pose_name is None else tuple(n.strip() for n in pose_name.split(","))
+    if forced is not None and len(forced) != views:
+        raise UserError(f"--pose: {views} view(s) asked for, {len(forced)} pose(s) named ('{pose_name}')")
+    poses = [cell.pose(n) for n in forced] if forced is not None else list(cell.inspection_poses)
+    if views == 2 and len(poses) < 2:
+        raise UserError(f"{cell.source}: inspection_poses: two views need at least two candidate poses, the cell has {len(poses)}")
     corners = slip_corners(cell.in_hand_range)
     short = _short_fingers(cell, part, grasp)
     samples = pin_samples(part)
@@ -451,11 +496,16 @@ def select_pose(part: PartMesh, cell: Cell, grasp: Grasp, *, pose_name: str | No
     with Renderer(_scaled_camera(cell.camera, RENDER_SCALE), samples=0, jitter=1) as half:
         for p in poses:
             done = [min(c.score, FULLY_VISIBLE) for c in candidates if c.status != "out_of_image" and c.complete]
-            stop_below = max(done) - TIE_VISIBILITY if done else -np.inf  # below it a pose can't win any more
+            stop_below = max(done) - TIE_VISIBILITY if done and views == 1 else -np.inf  # below it a pose can't win any more
             candidates.append(_evaluate_pose(part, short, grasp, p, angles_deg, corners, half, samples,
                                              bare_part=bare_part, stop_below=stop_below))
     pins = pins_with_limits(part, None) if pins is None else pins
     with Renderer(cell.camera) as full:  # the pin models' own resolution and anti-aliasing
+        if views == 2:
+            candidates, pairs = _choose_pair(candidates, part, cell, grasp, pins, full)
+            names = pairs[0].names if pairs else ()
+            return PoseSelection(tuple(candidates), names[0] if names else None, angles_deg, forced=forced is not None,
+                                 slip_corners=corners, pairs=tuple(pairs), views=names)
         candidates, chosen = _choose(candidates, part, cell, grasp, pins, full)
     return PoseSelection(tuple(candidates), chosen, angles_deg, forced=pose_name is not None, slip_corners=corners)
 
@@ -519,6 +569,37 @@ def _choose(candidates: list, part: PartMesh, cell: Cell, grasp: Grasp, pins: li
     return candidates, candidates[order[0]].name if order else None
 
 
+MAX_PAIRS_PREDICTED = 4  # pin models cost ~5 s a pose: the best-ranked pairs are predicted until one measures well
+
+
+def _choose_pair(candidates: list, part: PartMesh, cell: Cell, grasp: Grasp, pins: list[dict],
+                 renderer: Renderer) -> tuple[list, list]:
+    """(candidates with the predicted quality of the poses tried, the ranked pairs with the chosen one first):
+    in ``rank_pairs`` order the first pair whose circle rule leaves every pin at least half its allowed
+    deviation, else the predicted pair that leaves the most (the build then refuses it)."""
+    ranked = rank_pairs(candidates, part, cell, grasp, fully_visible=FULLY_VISIBLE)
+    candidates = list(candidates)
+    index = {c.name: i for i, c in enumerate(candidates)}
+    qualities, predicted = {}, []
+    for k, pair in enumerate(ranked[:MAX_PAIRS_PREDICTED]):
+        for name in pair.names:
+            if name not in qualities:
+                c = candidates[index[name]]
+                q = predict_quality(part, cell, cell.pose(name), grasp, c.models_input(pins), renderer)
+                candidates[index[name]] = replace(c, quality=q)
+                qualities[name] = q
+        ranked[k] = pair_quality(pair, qualities, part, cell, grasp)
+        predicted.append(k)
+        if not ranked[k].poor:
+            break
+    if predicted:
+        best = next((k for k in predicted if not ranked[k].poor), None)
+        if best is None:
+            best = max(predicted, key=lambda k: ranked[k].accept_share)
+        ranked.insert(0, ranked.pop(best))
+    return candidates, ranked
+
+
 SHEET_CELL = (320, 400)  # (width, height) px of one pose's picture on the preview sheet
 _CAPTION_PX = 80
 
@@ -526,7 +607,7 @@ _CAPTION_PX = 80
 def write_sheet(selection: PoseSelection, path: str | Path) -> Path:
     """The preview sheet (the paper's Fig. 6): every candidate at the nominal grasp, pins coloured by
     their worst visibility (green whole, amber partly, red mostly lost), name, score and predicted
-    guard band; the chosen pose framed.  Written atomically as PNG."""
+    guard band; the chosen pose framed (two views: both, and the pair under them).  Written atomically as PNG."""
     tiles = [c.tile for c in selection.candidates]
     scale = min(2.0, *(min(SHEET_CELL[0] / t.shape[1], SHEET_CELL[1] / t.shape[0]) for t in tiles))
     cw, ch = SHEET_CELL
@@ -546,9 +627,11 @@ def write_sheet(selection: PoseSelection, path: str | Path) -> Path:
             w = c.worst
             score = (("" if c.complete else "<= ") + f"{100 * w.visible:.0f} %"
                      + ("" if c.status == "ok" else f" (pin {w.index}) at {state_text(w.state)}"))
-        chosen = c.name == selection.chosen
+        views = selection.views or (selection.chosen,)
+        chosen = c.name in views
         colour = (60, 200, 60) if c.status == "ok" else (0, 170, 255) if c.status == "occluded" else (40, 40, 230)
-        cv2.putText(sheet, c.name + ("  CHOSEN" if chosen else ""), (x0 + 8, y0 + 18), cv2.FONT_HERSHEY_SIMPLEX, 0.55,
+        mark = "" if not chosen else "  CHOSEN" if len(views) == 1 else f"  VIEW {views.index(c.name) + 1}"
+        cv2.putText(sheet, c.name + mark, (x0 + 8, y0 + 18), cv2.FONT_HERSHEY_SIMPLEX, 0.55,
                     (255, 255, 255), 1, cv2.LINE_AA)
         for line, text in enumerate(score.split(" at ", 1)):  # the state that hides the pin on a line of its own
             cv2.putText(sheet, ("at " if line else "") + text, (x0 + 8, y0 + 38 + 18 * line), cv2.FONT_HERSHEY_SIMPLEX,
@@ -560,6 +643,13 @@ def write_sheet(selection: PoseSelection, path: str | Path) -> Path:
                     (200, 200, 200) if q is None else (40, 40, 230) if q.poor else (60, 200, 60), 1, cv2.LINE_AA)
         if chosen:
             cv2.rectangle(sheet, (x0 + 2, y0 + 2), (x0 + cw - 3, y0 + ch + _CAPTION_PX - 3), (60, 200, 60), 3)
+    pair = selection.chosen_pair
+    if pair is not None:  # the pair on a line of its own under the poses
+        strip = np.full((_CAPTION_PX // 2, sheet.shape[1], 3), 24, np.uint8)
+        guard = "" if pair.vector_guard_band_mm is None else f", circle guard band {pair.vector_guard_band_mm:.3f} mm"
+        cv2.putText(strip, f"views {' + '.join(pair.names)}: directions {pair.separation_deg:.0f} deg apart{guard}",
+                    (8, 26), cv2.FONT_HERSHEY_SIMPLEX, 0.55, (40, 40, 230) if pair.poor else (60, 200, 60), 1, cv2.LINE_AA)
+        sheet = np.concatenate([sheet, strip])
     return atomic_write(Path(path), png_bytes(sheet))
 
 

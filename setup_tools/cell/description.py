@@ -19,6 +19,7 @@ Example (every key optional; the defaults are the paper's cell)::
     inspection_poses:
       - {name: front, view: {azimuth_deg: 0, elevation_deg: 0, distance_mm: 150}}
       - {name: calibrated, cam_T_g: [[1,0,0,0],[0,1,0,0],[0,0,1,150],[0,0,0,1]]}
+      - {name: side, camera_id: cam1, view: {azimuth_deg: 90}}   # a second camera: seen at the same trigger
     robot: {tcp_T_g: [[1,0,0,0],[0,1,0,0],[0,0,1,120],[0,0,0,1]]}   # optional, for hand-eye calibration
 
 For ``pinspect-setup calibrate hand-eye`` a pose may also carry the robot's
@@ -30,6 +31,10 @@ A ``view`` places the camera on a sphere around the grasp origin: it starts on
 the closing axis (g's -z side, looking along +z, image up = g's +y, i.e. away
 from the pins), is raised by ``elevation_deg`` about g's x axis and turned by
 ``azimuth_deg`` about g's y axis.  ``cam_T_g`` gives a calibrated pose exactly.
+Each pose is a view of one camera (``camera_id``, default ``cam0``): two views of
+one camera are the robot presenting the part twice, views of two cameras (a second
+OAK, the other sensor of a stereo OAK) see it at one trigger.  ``pinspect-setup
+build --views 2`` picks the pair of poses that inspects the pins best.
 
 Lights are distant and move with the camera: ``off_axis_deg`` from the optical
 axis, tilted towards ``around_deg`` in the image (0 = up, 90 = right).  Left
@@ -164,6 +169,8 @@ CELL_SCHEMA = Section(
             Section(
                 {
                     "name": Value("str"),
+                    "camera_id": Value("str", "cam0", "which camera sees this view: views of one camera are presented "
+                                                      "one after the other, views of different cameras at one trigger"),
                     "cam_T_g": Value("matrix", None, "calibrated camera pose, 4x4, mm", length=4),
                     "base_T_tcp": Value("matrix", None, "robot tool pose at this inspection pose, 4x4, mm", length=4),
                     "view": Section(
@@ -200,6 +207,7 @@ class InspectionPose:
     name: str
     cam_T_g: np.ndarray
     base_T_tcp: np.ndarray | None = None  # where the robot holds the tool for this view (hand-eye calibration)
+    camera_id: str = "cam0"  # which camera sees this view (several: seen at one trigger)
 
 
 @dataclass(frozen=True)
@@ -286,10 +294,11 @@ def cell_from_dict(d: dict, *, source: str) -> Cell:
                 raise ConfigError(f"{where}: give exactly one of cam_T_g or view")
             base_T_tcp = _rigid(p["base_T_tcp"], f"{where}.base_T_tcp")
             if p["cam_T_g"] is not None:
-                poses.append(InspectionPose(p["name"], _rigid(p["cam_T_g"], f"{where}.cam_T_g"), base_T_tcp))
+                poses.append(InspectionPose(p["name"], _rigid(p["cam_T_g"], f"{where}.cam_T_g"), base_T_tcp, p["camera_id"]))
             else:
                 v = p["view"]
-                poses.append(InspectionPose(p["name"], view_pose(v["azimuth_deg"], v["elevation_deg"], v["distance_mm"]), base_T_tcp))
+                poses.append(InspectionPose(p["name"], view_pose(v["azimuth_deg"], v["elevation_deg"], v["distance_mm"]),
+                                            base_T_tcp, p["camera_id"]))
     robot = d["robot"]
     return Cell(
         camera, gripper, lighting, in_hand, tuple(poses), source=source, raw=d,

@@ -61,7 +61,8 @@ def _build(args) -> Report:
                               version=args.version, cad_file=cad, hole_diameter_mm=args.hole_diameter,
                               turn_range_deg=args.turn_range_deg, allow_occluded=args.allow_occluded,
                               allow_poor_pins=args.allow_poor_pins,
-                              signing_key=key, sheet_png=args.sheet, clock=clock, warnings=warnings)
+                              signing_key=key, sheet_png=args.sheet, clock=clock, warnings=warnings,
+                              views=args.views, max_tilt_deg=args.max_tilt_deg)
     return Report(report.to_dict(), report.text())
 
 
@@ -170,7 +171,13 @@ def add_commands(sub) -> None:
     p.add_argument("-o", "--output", required=True, help="bundle file to write (.pinb)")
     p.add_argument("--cell", help="cell description YAML (default: the paper-like cell)")
     p.add_argument("--grasp", help="grasp YAML with g_T_obj (default: automatic grasp on the body)")
-    p.add_argument("--pose", help="force this inspection pose (default: the cell's candidate that shows the pins best)")
+    p.add_argument("--pose", help="force this inspection pose, with --views 2 a pair 'a,b' (default: the cell's "
+                                  "candidate(s) that show the pins best)")
+    p.add_argument("--views", type=int, default=1, choices=(1, 2),
+                   help="inspection views per part: 2 picks the pair that sees every pin and best covers bend "
+                        "directions, and the device estimates the tilt out of the grasp plane (default 1)")
+    p.add_argument("--max-tilt-deg", type=float, default=1.0,
+                   help="with --views 2: reject a part tilted out of the grasp plane by more, deg (default 1)")
     p.add_argument("--turn-range-deg", type=float,
                    help="in-hand turn +- about the closing axis for the visibility check, deg (default 20 or the cell's range)")
     p.add_argument("--allow-occluded", action="store_true",

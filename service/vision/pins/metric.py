@@ -178,16 +178,7 @@ def _stations(crop: Crop, camera: CameraModel, cam_T_obj: np.ndarray, pins: list
     s = np.concatenate([fr * p.length_mm for p in pins])
     centres = T.apply(cam_T_obj, base + s[:, None] * axis)
     axis_cam, e1_cam = T.rotate_vectors(cam_T_obj, axis), T.rotate_vectors(cam_T_obj, _cross_reference(axis))
-    uv = camera.project(centres)
-    along = camera.project(centres + 0.1 * axis_cam) - uv
-    along /= np.maximum(np.linalg.norm(along, axis=1, keepdims=True), 1e-12)
-    across = np.stack([-along[:, 1], along[:, 0]], 1)
-    # the tip moves across the line of sight: mm per pixel of that move, through the full camera model
-    n_cam = np.cross(centres / np.linalg.norm(centres, axis=1, keepdims=True), axis_cam)
-    n_cam /= np.linalg.norm(n_cam, axis=1, keepdims=True)
-    seen = np.einsum("ij,ij->i", camera.project(centres + 0.01 * n_cam) - uv, across)
-    n_cam *= np.sign(seen)[:, None]
-    mm_per_px = 0.01 / np.abs(seen)
+    uv, along, across, n_cam, mm_per_px = _across_sight(camera, centres, axis_cam)
     reach = float((reach_mm / mm_per_px).max())
     t = np.arange(-np.ceil(reach / _STEP_PX), np.ceil(reach / _STEP_PX) + 1) * _STEP_PX
     pts = uv[:, None, :] + t[None, :, None] * across[:, None, :] - (crop.u0, crop.v0)
@@ -202,6 +193,33 @@ def _stations(crop: Crop, camera: CameraModel, cam_T_obj: np.ndarray, pins: list
     pin_row = np.repeat(np.arange(len(pins)), len(fr))
     return _Stations(pin_row, s, mm_per_px, t, prof * polarity[:, None], valid, _view_angles(axis_cam, e1_cam, centres, along),
                      centres, axis_cam, e1_cam, n_cam)
+
+
+def _across_sight(camera: CameraModel, centres: np.ndarray, axis_cam: np.ndarray):
+    """At points ``centres`` (N, 3) of pins along ``axis_cam`` (N, 3), camera frame, mm: pixels (N, 2), the unit
+    image directions along and across the projected pin, the unit direction ``n_cam`` across the line of
+    sight that a move across the projected pin sees (the signed deviation's direction) and mm of that move
+    per pixel, through the full camera model."""
+    uv = camera.project(centres)
+    along = camera.project(centres + 0.1 * axis_cam) - uv
+    along /= np.maximum(np.linalg.norm(along, axis=1, keepdims=True), 1e-12)
+    across = np.stack([-along[:, 1], along[:, 0]], 1)
+    n_cam = np.cross(centres / np.linalg.norm(centres, axis=1, keepdims=True), axis_cam)
+    n_cam /= np.linalg.norm(n_cam, axis=1, keepdims=True)
+    seen = np.einsum("ij,ij->i", camera.project(centres + 0.01 * n_cam) - uv, across)
+    n_cam *= np.sign(seen)[:, None]
+    return uv, along, across, n_cam, 0.01 / np.abs(seen)
+
+
+def deviation_directions(camera: CameraModel, cam_T_obj: np.ndarray, pins: list[PinModel]) -> np.ndarray:
+    """(P, 3) unit vectors, object frame: the direction each pin's signed tip deviation (``measure_pins``)
+    is measured along at this pose: across the line of sight to the straight tip, perpendicular to the pin."""
+    if not pins:
+        return np.zeros((0, 3))
+    tips = T.apply(cam_T_obj, np.stack([p.tip_mm for p in pins]))
+    axis = T.rotate_vectors(cam_T_obj, np.stack([(p.tip_mm - p.base_mm) / p.length_mm for p in pins]))
+    n_cam = _across_sight(camera, tips, axis)[3]
+    return T.rotate_vectors(T.invert(cam_T_obj), n_cam)
 
 
 def _bent_angles(st: _Stations, camera: CameraModel, tilt: np.ndarray) -> np.ndarray:

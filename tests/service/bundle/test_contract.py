@@ -18,8 +18,7 @@ def _required_paths(spec, path=()):
     """Every key path the contract requires (list items: the first item; inside optional sections: none)."""
     if isinstance(spec, Section):
         for key, sub in spec.fields.items():
-            required = not sub.optional if isinstance(sub, Section) else (
-                True if isinstance(sub, ListOf) else sub.required)
+            required = not sub.optional if isinstance(sub, Section) else sub.required
             if required:
                 yield path + (key,)
                 yield from _required_paths(sub, path + (key,))
