@@ -20,6 +20,8 @@ class ResultCode(IntEnum):
     TIMEOUT = 4
     CAMERA_FAULT = 5
     NO_RECIPE = 6
+    VIEW_MISSING = 8  # a view of a multi-view recipe missing or out of order: never a silent accept
+    TILTED = 9  # the part sits tilted out of the grasp plane beyond the bundle's max_tilt_deg
 
 
 @dataclass(frozen=True)
@@ -48,6 +50,10 @@ class InspectionResult:
     timings_ms: dict = field(default_factory=dict)
     message: str = ""
     g_T_obj: tuple | None = None  # measured in-hand pose, 16 floats row-major (for TEACH_REFERENCE)
+    views: int = 1  # views the result combines
+    tilt_deg: float = 0.0  # measured tilt out of the grasp plane (two or more views), deg
+    tilt_rx_deg: float = 0.0  # the insertion correction's turn about the TCP x axis (6-axis robots), deg
+    tilt_ry_deg: float = 0.0  # ... and about its y axis, deg
 
     @property
     def accept(self) -> bool:

@@ -89,6 +89,7 @@ class SimulationSpec:
     bit_depth: int = 8
     protocol: str | None = None  # 'paper': calibration pose + 12 known offsets, frames ignored
     pose: str | None = None  # inspection pose name; None: the cell's first
+    views: tuple = ()  # several inspection pose names: every frame rendered in each (the same in-hand state)
     jitter: int = 4  # anti-aliasing passes: 4 puts edges to ~1/16 px (accuracy sets), 1 is ~3x faster
     appearance: AppearanceRange | None = None  # None: every frame has the cell's own look
     shading: str = "phong"  # 'heldout': the shading no set-up step renders with
@@ -169,10 +170,13 @@ def simulate_set(
     out_dir = Path(out_dir)
     if out_dir.exists() and any(out_dir.iterdir()) and not overwrite:
         raise UserError(f"{out_dir}: folder exists and is not empty (use --overwrite to replace it)")
-    pose = cell.pose(spec.pose)
-    scene = CellScene(cell, part, grasp, pose)
+    poses = [cell.pose(n) for n in spec.views] if spec.views else [cell.pose(spec.pose)]
+    pose = poses[0]
+    scenes = [CellScene(cell, part, grasp, p) for p in poses]
+    scene = scenes[0]
     slip = spec.slip or cell.in_hand_range
-    scene.check_in_image(range_corners(slip.dx_mm, slip.dy_mm, slip.dtheta_deg))
+    for sc in scenes:
+        sc.check_in_image(range_corners(slip.dx_mm, slip.dy_mm, slip.dtheta_deg))
     plans = plan_frames(part, cell, spec)
 
     partial = out_dir.with_name(out_dir.name + ".partial")
@@ -193,6 +197,14 @@ def simulate_set(
             truth = _truth(i, part, mesh, bent, plan, scene, g_T_obj, labels, spec)
             truth.update(lighting=look.mode, appearance=look.to_dict(), contrast=contrast, appearance_redraws=redraws)
             name = f"frame_{i:04d}"
+            if len(scenes) > 1:  # the further views of the same state, the same look, their own sensor noise
+                truth["views"] = [_view_truth(scene, g_T_obj, mesh, truth["image"])]
+                for k, sc in enumerate(scenes[1:], start=1):
+                    r = renderer.render(sc.items(mesh, g_T_obj), lighting=look)
+                    im = sensor.expose(r.gray, plan.disturbance, bit_depth=spec.bit_depth,
+                                       rng=np.random.default_rng([plan.noise_seed, k]), content=r.content)
+                    truth["views"].append(_view_truth(sc, g_T_obj, mesh, view_image_name(i, k)))
+                    pending.append(writer.submit(_write_image, partial / view_image_name(i, k), im))
             pending.append(writer.submit(_write_frame, partial, name, image, truth))
             if len(pending) > 4:  # bounded queue: rendering never runs far ahead of the disk
                 pending.pop(0).result()
@@ -207,6 +219,7 @@ def simulate_set(
         "camera": cell.camera.to_dict(),
         "inspection_pose": pose.name,
         "cam_T_g": pose.cam_T_g.tolist(),
+        "views": [{"name": p.name, "camera_id": p.camera_id, "cam_T_g": p.cam_T_g.tolist()} for p in poses],
         "grasp": grasp.to_dict(),
         "lighting": cell.lighting.mode,
         "spec": _spec_dict(spec, slip, cell.lighting.mode),
@@ -253,9 +266,26 @@ def _contrast(gray: np.ndarray, labels: np.ndarray, background: float) -> dict:
     return out
 
 
+def view_image_name(index: int, view: int) -> str:
+    """File name of frame ``index``'s view ``view`` (view 0 is ``frame_NNNN.png``, what a one-view replay reads)."""
+    return f"frame_{index:04d}.png" if view == 0 else f"frame_{index:04d}.view{view}.png"
+
+
+def _view_truth(scene: CellScene, g_T_obj: np.ndarray, mesh: PartMesh, image: str) -> dict:
+    """One view's truth: its pose, image and where each pin's tip lands in it."""
+    cam_T_obj = scene.pose.cam_T_g @ g_T_obj
+    tips = np.array([mesh.pin(p.index).tip_mm for p in scene.part.pins])
+    return {"name": scene.pose.name, "camera_id": scene.pose.camera_id, "cam_T_g": scene.pose.cam_T_g.tolist(),
+            "image": image, "tip_px": scene.cell.camera.project(T.apply(cam_T_obj, tips)).tolist()}
+
+
+def _write_image(path: Path, image: np.ndarray) -> None:
+    if not cv2.imwrite(str(path), image, [cv2.IMWRITE_PNG_COMPRESSION, 1]):
+        raise OSError(f"cannot write {path}")
+
+
 def _write_frame(folder: Path, name: str, image: np.ndarray, truth: dict) -> None:
-    if not cv2.imwrite(str(folder / f"{name}.png"), image, [cv2.IMWRITE_PNG_COMPRESSION, 1]):
-        raise OSError(f"cannot write {folder / name}.png")
+    _write_image(folder / f"{name}.png", image)
     (folder / f"{name}.json").write_text(json.dumps(truth, indent=1))
 
 

@@ -1,0 +1,205 @@
+"""One inspection from several views: each view found on its own, one pose from all, the tip in its hole.
+
+A view arrives (``measure``: its frame found and polished by that view's own ``Inspector``, the 3-DOF
+pose of one camera); once every view is in, ``combine`` fits one pose to all of them
+(``joint_pose.refine_joint``: with two or more views the tilt out of the grasp plane too), rejects a
+part tilted beyond the bundle's ``max_tilt_deg`` (``TILTED``), measures every pin in every view at that
+pose and solves each tip's deviation vector in the plane across the pin (``pins.circle``): a pin passes
+when its length is at most the hole clearance minus the vector guard band.  A pin any view cannot
+observe fails; a view whose frame cannot be matched rejects the part with its own code, naming the view.
+
+Bent pins are left out of the joint fit as in one view's fit: a pin whose points sit far from their
+edges against the body's and the best pin's is dropped and the fit repeated (the rule and its figures
+are ``MatchParameters``' ``bent_pin_*``).
+
+The correction: ``planar_correction`` of the joint pose, as with one view, plus the correction's turn
+about the TCP's x and y axes (``tilt_rx_deg``, ``tilt_ry_deg``), which a 6-axis robot applies to bring
+a tilted part's pins upright over their holes.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+
+from service import transforms as T
+from service.bundle.archive import Bundle
+from service.bundle.contract import view_arrays, view_count, view_manifest
+from service.vision.joint_pose import JointPose, refine_joint
+from service.vision.matching import MatchFailure, MatchResult
+from service.vision.pins.circle import deviation_vector
+from service.vision.pins.metric import deviation_directions
+from service.vision.pipeline import Inspector, planar_correction
+from service.vision.result import InspectionResult, PinVerdict, ResultCode
+from service.vision.search import SearchFrame
+
+
+@dataclass(frozen=True)
+class ViewMeasurement:
+    """One view's frame, found (``match``, polished) or not, with the prepared frame for the joint fit."""
+
+    view: int
+    image: np.ndarray = field(repr=False)
+    frame: SearchFrame | None = field(default=None, repr=False)
+    match: MatchResult | None = None
+    timings_ms: dict = field(default_factory=dict)
+    problem: InspectionResult | None = None  # the reject this view alone decides (camera fault, not found)
+
+
+class MultiViewInspector:
+    """The inspection of one bundle with one or more views (prepared once; ``measure`` per view, then ``combine``)."""
+
+    def __init__(self, bundle: Bundle):
+        self.bundle = bundle
+        m = bundle.manifest
+        self.view_count = view_count(m)
+        self.views = [Inspector(replace(bundle, manifest=view_manifest(m, k), arrays=view_arrays(bundle.arrays, k)))
+                      for k in range(self.view_count)]
+        self.names = [v.bundle.manifest["inspection_pose"]["name"] for v in self.views]
+        insp = m["inspection"]
+        self.vector_guard_mm = float(insp["vector_guard_band_mm"] if insp["vector_guard_band_mm"] is not None
+                                     else insp["guard_band_mm"])
+        self.max_tilt_deg = None if insp["max_tilt_deg"] is None else float(insp["max_tilt_deg"])
+        self.tcp_T_g = self.views[0].tcp_T_g
+
+    def measure(self, view: int, image: np.ndarray) -> ViewMeasurement:
+        """Find the part in view ``view``'s frame (3-DOF, that view's camera only)."""
+        t0 = time.perf_counter()
+        insp = self.views[view]
+        cam = insp.model.camera
+        where = f"view {view} ({self.names[view]})"
+        if image.ndim != 2 or image.shape != (cam.height, cam.width):
+            return ViewMeasurement(view, image, problem=InspectionResult(
+                ResultCode.CAMERA_FAULT, message=f"{where}: frame {image.shape}, bundle expects {cam.height}x{cam.width}"))
+        frame = insp.model.prepare(image)
+        m = insp.model.match(frame)
+        if not m.found:
+            code = ResultCode.POSE_OUT_OF_RANGE if m.failure is MatchFailure.OUT_OF_RANGE else ResultCode.PART_NOT_FOUND
+            return ViewMeasurement(view, image, frame, m, {"match": _ms(t0)}, InspectionResult(
+                code, match_score=m.score, message=f"{where}: {m.reason}", views=self.view_count))
+        m = insp.model.polish(frame, m)
+        return ViewMeasurement(view, image, frame, m, {"measure": _ms(t0)})
+
+    def inspect(self, images: list[np.ndarray], *, reference_g_T_obj: np.ndarray | None = None) -> InspectionResult:
+        """Every view's frame at once (cameras on one trigger, or a replay): ``measure`` each, ``combine``."""
+        if len(images) != self.view_count:
+            return InspectionResult(ResultCode.VIEW_MISSING, views=self.view_count,
+                                    message=f"{len(images)} frame(s) for a bundle of {self.view_count} view(s)")
+        return self.combine([self.measure(k, im) for k, im in enumerate(images)], reference_g_T_obj=reference_g_T_obj)
+
+    def combine(self, measured: list[ViewMeasurement], *, reference_g_T_obj: np.ndarray | None = None) -> InspectionResult:
+        """The verdict from every view's measurement (in view order; see the module docstring)."""
+        t0 = time.perf_counter()
+        if [v.view for v in measured] != list(range(self.view_count)):
+            return InspectionResult(ResultCode.VIEW_MISSING, views=self.view_count,
+                                    message=f"views {[v.view for v in measured]} measured, the bundle needs "
+                                            f"{list(range(self.view_count))} in order")
+        for v in measured:
+            if v.problem is not None:
+                return replace(v.problem, views=self.view_count)
+        timings = {f"view{v.view}_{k}": t for v in measured for k, t in v.timings_ms.items()}
+        t = time.perf_counter()
+        joint = self._joint_pose(measured)
+        timings["joint_pose"] = _ms(t)
+        first = measured[0].match
+        if not joint.found:
+            return InspectionResult(ResultCode.PART_NOT_FOUND, match_score=first.score, views=self.view_count,
+                                    timings_ms={**timings, "total": _ms(t0)}, message="joint fit lost the part")
+        ref = self.views[0].model.g_T_nominal if reference_g_T_obj is None else np.asarray(reference_g_T_obj, np.float64)
+        dx, dy, dth = planar_correction(ref, joint.g_T_obj, self.tcp_T_g)
+        c = self.tcp_T_g @ ref @ T.invert(joint.g_T_obj) @ T.invert(self.tcp_T_g)
+        rx, ry = (float(np.degrees(a)) for a in _rotation_vector(c[:3, :3])[:2])
+        common = dict(dx_mm=dx, dy_mm=dy, dtheta_deg=dth, match_score=min(v.match.score for v in measured),
+                      g_T_obj=tuple(float(x) for x in joint.g_T_obj.ravel()), views=self.view_count,
+                      tilt_deg=joint.tilt_deg, tilt_rx_deg=rx, tilt_ry_deg=ry)
+        if self.view_count > 1 and self.max_tilt_deg is not None and joint.tilt_deg > self.max_tilt_deg:
+            timings["total"] = _ms(t0)
+            return InspectionResult(ResultCode.TILTED, timings_ms=timings, **common,
+                                    message=f"part tilted {joint.tilt_deg:.2f} deg out of the grasp plane, "
+                                            f"limit {self.max_tilt_deg:.2f} deg")
+        t = time.perf_counter()
+        pins = self._pins(measured, joint)
+        timings["pins"] = _ms(t)
+        failed = [p for p in pins if not p.ok]
+        worst = max((p.tip_deviation_mm / max(p.limit_mm - self.vector_guard_mm, 1e-9) for p in pins
+                     if p.tip_deviation_mm is not None and p.limit_mm), default=0.0)
+        message = "; ".join(
+            f"pin {p.index} tip deviation {p.tip_deviation_mm:.3f} mm, limit {p.limit_mm:.3f} mm "
+            f"(guard band {self.vector_guard_mm:.3f} mm)" if p.observable else f"pin {p.index} not observable"
+            for p in failed)
+        timings["total"] = _ms(t0)
+        return InspectionResult(ResultCode.PIN_DEFECT if failed else ResultCode.ACCEPT, worst_pin_score=float(worst),
+                                pins=tuple(pins), timings_ms=timings, message=message, **common)
+
+    def _joint_pose(self, measured: list[ViewMeasurement]) -> JointPose:
+        """The joint fit from the views' mean 3-DOF pose; pins that disagree with the rest left out and refitted."""
+        views = [(self.views[v.view].model, v.frame) for v in measured]
+        start = np.mean([(v.match.dx_mm, v.match.dy_mm, np.radians(v.match.dtheta_deg)) for v in measured], axis=0)
+        tilt = self.view_count > 1
+        # the body and the pins near their base first (a tilt moves them least), then the whole leads
+        joint = refine_joint(views, start, tilt=tilt, whole=False)
+        joint = refine_joint(views, joint.params if joint.found else start, tilt=tilt)
+        if not joint.found:
+            return joint
+        p = self.views[0].model.params
+        per_label = dict(joint.per_label_px)
+        body = per_label.pop(0, 0.0)
+        reference = max(body, min(per_label.values(), default=0.0), 0.05)
+        bent = tuple(k for k, r in per_label.items() if r > max(p.bent_pin_ratio * reference, p.bent_pin_px))
+        if bent:
+            again = refine_joint(views, joint.params, tilt=tilt, drop_labels=bent)
+            joint = again if again.found else joint
+        return joint
+
+    def _pins(self, measured: list[ViewMeasurement], joint: JointPose) -> list[PinVerdict]:
+        """Each pin's deviation vector from every view's measurement at the joint pose (``pins.circle``)."""
+        dth = joint.dtheta_deg
+        per_view, directions = [], []
+        for v in measured:
+            insp = self.views[v.view]
+            at = replace(v.match, dx_mm=joint.params[0], dy_mm=joint.params[1], dtheta_deg=dth, g_T_obj=joint.g_T_obj)
+            per_view.append({p.index: p for p in insp.check_pins(v.image, at)})
+            directions.append(dict(zip((p.index for p in insp.pins), deviation_directions(
+                insp.model.camera, insp.model.cam_T_g @ joint.g_T_obj, insp.pins))))
+        out = []
+        for k, pin in enumerate(self.views[0].pins):
+            checks = [pv[pin.index] for pv in per_view]
+            inspected = [c for c, insp in zip(checks, self.views) if insp.pins[k].inspect]
+            if not inspected:
+                out.append(PinVerdict(pin.index, ok=True, observable=False, limit_mm=pin.limit_mm,
+                                      scores={"note": "excluded at set-up: no view sees this pin"}))
+                continue
+            accept = pin.limit_mm - self.vector_guard_mm
+            if not all(c.observable for c in inspected):
+                blind = [self.names[i] for i, c in enumerate(checks) if self.views[i].pins[k].inspect and not c.observable]
+                out.append(PinVerdict(pin.index, ok=False, observable=False, limit_mm=pin.limit_mm,
+                                      scores={"not_observable_in": blind, "accept_mm": accept}))
+                continue
+            # each view's signed deviation across its sight, at least as large as its tilt against the other
+            # pins where that counts (as one view's verdict takes the larger of the two)
+            signed = np.array([np.copysign(c.tip_deviation_mm, c.scores["signed_mm"]) if self.views[i].pins[k].inspect
+                               else np.nan for i, c in enumerate(checks)])
+            dirs = np.stack([directions[i][pin.index] for i in range(len(checks))])
+            vec = deviation_vector(dirs, signed, pin.tip_mm - pin.base_mm)
+            length = float(np.linalg.norm(vec))
+            out.append(PinVerdict(pin.index, ok=bool(length <= accept), observable=True, tip_deviation_mm=length,
+                                  limit_mm=pin.limit_mm, scores={
+                                      "metric_mm": length, "vector_obj_mm": [round(float(x), 5) for x in vec],
+                                      "per_view_mm": [None if not np.isfinite(s) else round(float(s), 5) for s in signed],
+                                      "accept_mm": accept}))
+        return out
+
+
+def _rotation_vector(r: np.ndarray) -> np.ndarray:
+    """(3,) axis times angle (rad) of a rotation matrix."""
+    angle = float(np.arccos(np.clip((np.trace(r) - 1) / 2, -1.0, 1.0)))
+    if angle < 1e-12:
+        return np.zeros(3)
+    w = np.array([r[2, 1] - r[1, 2], r[0, 2] - r[2, 0], r[1, 0] - r[0, 1]])
+    return w / (2 * np.sin(angle)) * angle
+
+
+def _ms(t0: float) -> float:
+    return round(1000 * (time.perf_counter() - t0), 3)
