@@ -66,6 +66,18 @@ def _run(args) -> Report:
     return Report({"config": str(args.config), "stopped": True})
 
 
+def _view_order(text: str | None) -> list[int] | None:
+    if text is None:
+        return None
+    try:
+        order = [int(v) for v in text.split(",")]
+    except ValueError:
+        raise UserError(f"--view-order {text!r}: expected view numbers separated by commas, e.g. 0,1") from None
+    if not order or min(order) < 0 or max(order) > 0xFFFF:
+        raise UserError(f"--view-order {text!r}: view numbers must be 0..65535")
+    return order
+
+
 def _plc_sim(args) -> Report:
     from service.modbus.plc_sim import run_plc_sim
 
@@ -82,6 +94,7 @@ def _plc_sim(args) -> Report:
             word_order=args.word_order,
             timeout_s=args.timeout,
             poll_s=args.poll_ms / 1000,
+            view_order=_view_order(args.view_order),
         )
     )
     lines = []
@@ -89,10 +102,13 @@ def _plc_sim(args) -> Report:
         r = out["recipe_load"]
         lines.append(f"recipe {r['recipe']}: {'loaded' if r['loaded'] else 'FAILED (' + r['error_name'] + ')'}")
     for c in out["cycles"]:
+        views = "".join(f"  view {v['view']} {'VIEW_DONE' if v['view_done'] else 'result'} {v['trigger_to_step_ms']:.1f} ms"
+                        for v in c.get("views", ()))
+        tilt = f"  tilt {c['tilt_deg']:.2f}°" if "tilt_deg" in c else ""
         lines.append(
             f"#{c['tag']}: {c['code_name']:<17} dx {c['dx_mm']:+.3f} mm  dy {c['dy_mm']:+.3f} mm  "
-            f"dθ {c['dtheta_deg']:+.3f}°  score {c['match_score']:.3f}  failed pins {c['failed_pin_count']}  "
-            f"{c['trigger_to_valid_ms']:.1f} ms"
+            f"dθ {c['dtheta_deg']:+.3f}°{tilt}  score {c['match_score']:.3f}  failed pins {c['failed_pin_count']}  "
+            f"{c['trigger_to_valid_ms']:.1f} ms{views}"
         )
     t = out["summary"]["trigger_to_valid_ms"]
     if t:
@@ -279,6 +295,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--word-order", choices=("big", "little"), default="big", help="32-bit word order of the device")
     p.add_argument("--timeout", type=float, default=5.0, help="seconds to wait for each handshake step")
     p.add_argument("--poll-ms", type=float, default=2.0, help="ms between STATUS polls, like a PLC task's scan (default 2)")
+    p.add_argument("--view-order", help="VIEW values sent per part, e.g. '0,1' (default: 0 .. VIEWS_EXPECTED - 1; "
+                                        "another order commissions the PLC's VIEW_MISSING path)")
     add_json_flag(p)
     p.set_defaults(func=_plc_sim)
 

@@ -11,6 +11,7 @@ from __future__ import annotations
 import asyncio
 import socket
 import time
+from types import SimpleNamespace
 from pathlib import Path
 
 import cv2
@@ -121,3 +122,38 @@ async def wait_until(predicate, timeout_s: float = 5.0, interval_s: float = 0.01
         if time.monotonic() > deadline:
             raise AssertionError("condition not met in time")
         await asyncio.sleep(interval_s)
+
+
+class ScriptedViews:
+    """A two-view inspector (``measure`` per view, ``combine`` per part) answering from the frames' grey values:
+    dx = mean of the views' values / 100 mm, tilt = view 1's value / 100 deg; a view of grey 0 is not found.
+    ``calls`` records (view, grey value) per measured view."""
+
+    view_count = 2
+
+    def __init__(self, bundle):
+        self.bundle = bundle
+        self.calls: list = []
+
+    def measure(self, view, image):
+        v = float(image.mean())
+        self.calls.append((view, v))
+        problem = InspectionResult(ResultCode.PART_NOT_FOUND, message=f"view {view}: nothing") if v == 0 else None
+        return SimpleNamespace(view=view, value=v, problem=problem)
+
+    def combine(self, measured, *, reference_g_T_obj=None) -> InspectionResult:
+        assert [m.view for m in measured] == [0, 1]
+        values = [m.value for m in measured]
+        return InspectionResult(code=ResultCode.ACCEPT, dx_mm=sum(values) / 200, match_score=0.9, views=2,
+                                tilt_deg=values[1] / 100, pins=(PinVerdict(index=1, ok=True),), g_T_obj=tuple(np.eye(4).ravel()))
+
+
+def views_factory():
+    made = []
+
+    def make(bundle):
+        made.append(ScriptedViews(bundle))
+        return made[-1]
+
+    make.made = made
+    return make

@@ -24,7 +24,7 @@ import numpy as np
 from service.bundle.contract import MAX_IMAGE_SIDE
 from service.cameras.base import Camera, CameraError, as_gray
 
-_FRAME = re.compile(r"^frame_(\d+)\.png$")
+_FRAME = re.compile(r"^frame_(\d+)(?:\.view(\d+))?\.png$")
 _IMAGE_SUFFIXES = (".png", ".tif", ".tiff", ".bmp", ".jpg", ".jpeg", ".pgm")
 _PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 
@@ -96,14 +96,15 @@ class _FileListCamera(Camera):
 
 
 class ReplayCamera(_FileListCamera):
-    """A simulated set's frames (``frame_NNNN.png``) in frame-number order."""
+    """A simulated set's frames (``frame_NNNN.png``) in frame-number order; a set of several views holds
+    ``frame_NNNN.viewK.png`` too, served after view 0 of the same frame, as the robot presents them."""
 
     name = "replay"
 
     def _list(self) -> list[Path]:
         if not self.path.is_dir():
             raise CameraError(f"replay: {self.path} is not a folder")
-        found = [(int(m.group(1)), p) for p in self.path.iterdir() if (m := _FRAME.match(p.name))]
+        found = [((int(m.group(1)), int(m.group(2) or 0)), p) for p in self.path.iterdir() if (m := _FRAME.match(p.name))]
         return [p for _, p in sorted(found)]
 
 

@@ -39,6 +39,7 @@ import numpy as np
 
 from service import transforms as T
 from service.bundle.archive import Bundle, BundleError
+from service.bundle.contract import view_count
 from service.bundle.store import store_for
 from service.cameras import Camera, CameraError, GrabTimeout, make_camera
 from service.cameras.runner import CameraRunner
@@ -61,7 +62,12 @@ _LAST_RESULT_PERIOD_S = 1.0  # last_result.json is rewritten at most this often 
 
 
 def default_inspector_factory(bundle: Bundle):
-    """``service.vision.pipeline.Inspector(bundle)``, imported only when a recipe loads."""
+    """``service.vision.pipeline.Inspector(bundle)`` (a bundle of several views: ``multi_view.MultiViewInspector``),
+    imported only when a recipe loads."""
+    if view_count(bundle.manifest) > 1:
+        from service.vision.multi_view import MultiViewInspector
+
+        return MultiViewInspector(bundle)
     from service.vision.pipeline import Inspector
 
     return Inspector(bundle)
@@ -75,6 +81,8 @@ class ActiveRecipe:
     reference_g_T_obj: np.ndarray | None  # taught 4x4 in-hand pose (mm), None = the bundle's nominal grasp
     part: str = ""  # from the bundle store: follows the part's active version
     pointer_mtime_ns: int | None = None  # the store's active pointer when this bundle was resolved
+    views: int = 1  # views per part (VIEWS_EXPECTED)
+    pending: list = field(default_factory=list)  # the current part's views measured so far (several views)
 
 
 @dataclass
@@ -85,6 +93,7 @@ class _Outcome:
     frame: np.ndarray | None = None
     error: ErrorCode | None = None
     timings_ms: dict = field(default_factory=dict)
+    measurement: Any = None  # a non-final view's ``ViewMeasurement`` (no result yet: VIEW_DONE)
 
 
 class Daemon:
@@ -268,6 +277,8 @@ class Daemon:
 
     def _abort(self, command: Command, args: dict, message: str) -> None:
         if command is Command.TRIGGER:
+            if self.recipe is not None:
+                self.recipe.pending.clear()  # the part's earlier views go with it
             self.image.set_error(ErrorCode.INSPECTION_ERROR)
             result = InspectionResult(ResultCode.PART_NOT_FOUND, message=f"internal error: {message}")
             cycle_ms = (time.monotonic_ns() - args["trigger_ns"]) / 1e6
@@ -321,8 +332,11 @@ class Daemon:
             await asyncio.sleep(self.notifier.watchdog_interval_s)
 
     # --- commands ------------------------------------------------------------------------------
-    async def _grab_and_inspect(self, trigger_ns: int, reference) -> _Outcome:
-        """Grab a frame exposed after the trigger and inspect it; every failure becomes a reject."""
+    async def _grab_and_inspect(self, trigger_ns: int, reference, *, view: int | None = None) -> _Outcome:
+        """Grab a frame exposed after the trigger and inspect it; every failure becomes a reject.
+
+        ``view`` (a recipe of several views): measure that view; the final one is combined with the
+        part's earlier views into the result, a non-final one comes back as ``measurement``."""
         r = self.recipe
         if r is None:
             return _Outcome(InspectionResult(ResultCode.NO_RECIPE, message="no recipe loaded"), error=ErrorCode.NO_RECIPE)
@@ -345,7 +359,8 @@ class Daemon:
             return _Outcome(InspectionResult(ResultCode.CAMERA_FAULT, message=message), frame, ErrorCode.BAD_FRAME)
         t1 = time.perf_counter()
         timings = {"grab": 1000 * (t1 - t0)}
-        call = functools.partial(r.inspector.inspect, frame, reference_g_T_obj=reference)
+        call = (functools.partial(r.inspector.inspect, frame, reference_g_T_obj=reference) if view is None
+                else functools.partial(_view_step, r.inspector, view, frame, list(r.pending), r.views, reference))
         try:
             result = await self._inspect.run(call, timeout_s=t["inspect_s"])
         except asyncio.TimeoutError:
@@ -356,6 +371,8 @@ class Daemon:
             message = f"inspection error: {type(e).__name__}: {e}"
             return _Outcome(InspectionResult(ResultCode.PART_NOT_FOUND, message=message), frame, ErrorCode.INSPECTION_ERROR, timings)
         timings["inspect"] = 1000 * (time.perf_counter() - t1)
+        if view is not None and not isinstance(result, InspectionResult):  # a non-final view, measured
+            return _Outcome(InspectionResult(ResultCode.ACCEPT, views=r.views), frame, None, timings, measurement=result)
         problem = _implausible(result)
         if problem:
             log.error("inspector: %s", problem)
@@ -363,13 +380,44 @@ class Daemon:
         return _Outcome(result, frame, None, timings)
 
     async def _cycle(self, args: dict) -> None:
-        await self._follow_activation()
+        if self.recipe is None or self.recipe.views == 1:  # between a part's views the recipe stays as it is
+            await self._follow_activation()
         r = self.recipe
+        if r is not None and r.views > 1:
+            await self._view_cycle(r, args)
+            return
         out = await self._grab_and_inspect(args["trigger_ns"], r.reference_g_T_obj if r else None)
+        self._publish(args, out)
+
+    async def _view_cycle(self, r: ActiveRecipe, args: dict) -> None:
+        """One view of a part (VIEW, in order): a non-final one ends with VIEW_DONE, the final one (or any
+        failure, or a view out of order) with the part's result; the next part starts at view 0."""
+        view, expected = args["view"], len(r.pending)
+        if view != expected:
+            r.pending.clear()
+            message = (f"view {view} presented, view {expected} expected (views 0..{r.views - 1} in order); "
+                       "the part is rejected, the next starts at view 0")
+            log.warning("cycle: %s", message)
+            out = _Outcome(InspectionResult(ResultCode.VIEW_MISSING, views=r.views, message=message),
+                           error=ErrorCode.VIEW_SEQUENCE)
+            self._publish(args, out, view=view)
+            return
+        out = await self._grab_and_inspect(args["trigger_ns"], r.reference_g_T_obj, view=view)
+        if out.measurement is not None:
+            r.pending.append(out.measurement)
+            self.image.view_done(view)
+            log.info("cycle: view %d of %d measured (%.0f ms), VIEW_DONE", view, r.views, out.timings_ms.get("inspect", 0))
+            return
+        r.pending.clear()
+        self._publish(args, out, view=view)
+
+    def _publish(self, args: dict, out: _Outcome, *, view: int = 0) -> None:
+        """The result block for the PLC, the cycle's log line, and its state files (in the background)."""
+        r = self.recipe
         if out.error is not None:
             self.image.set_error(out.error)
         cycle_ms = (time.monotonic_ns() - args["trigger_ns"]) / 1e6
-        result_id = self.image.publish_result(out.result, tag=args["tag"], cycle_ms=cycle_ms)
+        result_id = self.image.publish_result(out.result, tag=args["tag"], cycle_ms=cycle_ms, view=view)
         self.cycles += 1
         self._log_cycle(out, result_id=result_id, tag=args["tag"], cycle_ms=cycle_ms)
         doc = {
@@ -473,8 +521,9 @@ class Daemon:
         except Exception as e:
             log.exception("recipe %d: the inspector could not be set up from %s", number, path)
             return ErrorCode.INSPECTION_ERROR if not isinstance(e, OSError) else ErrorCode.BUNDLE_INVALID
-        self.recipe = ActiveRecipe(number, bundle, inspector, reference, part, mtime)
+        self.recipe = ActiveRecipe(number, bundle, inspector, reference, part, mtime, views=view_count(bundle.manifest))
         self.image.set_active_recipe(number)
+        self.image.set_views_expected(self.recipe.views)
         if fallback:
             log.warning("recipe %d: %s; serving v%d, the last version that loaded", number, fallback[0], bundle.version)
             self.image.set_error(ErrorCode.BUNDLE_INVALID)
@@ -502,6 +551,11 @@ class Daemon:
         moves by the taught offset, so a stray or hostile teach would insert every part off.
         """
         log.info("teach: requested by %s", args["source"])
+        if self.recipe is not None and self.recipe.views > 1:
+            log.warning("teach: recipe %d inspects %d views; a reference is taught from one-view recipes only",
+                        self.recipe.number, self.recipe.views)
+            self.image.teach_failed(ErrorCode.TEACH_FAILED)
+            return
         out = await self._grab_and_inspect(args["trigger_ns"], None)
         r = self.recipe
         if out.error is not None or not out.result.accept or out.result.g_T_obj is None or r is None:
@@ -529,6 +583,17 @@ class Daemon:
         log.info("teach: recipe %d reference stored in %s", r.number, path)
         self.image.teach_done()
         self._save_status()
+
+
+def _view_step(inspector, view: int, frame: np.ndarray, earlier: list, views: int, reference):
+    """On the inspection thread: measure ``view``; a failure or the final view gives the part's result
+    (``combine`` with the ``earlier`` views), a non-final view its measurement."""
+    m = inspector.measure(view, frame)
+    if m.problem is not None:
+        return m.problem
+    if view < views - 1:
+        return m
+    return inspector.combine(earlier + [m], reference_g_T_obj=reference)
 
 
 def _offset_from_nominal(bundle: Bundle, g_T_obj: np.ndarray) -> tuple[float, float]:

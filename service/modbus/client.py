@@ -86,7 +86,7 @@ class PlcClient:
             await asyncio.sleep(self.poll_s)
 
     async def device_block(self) -> dict:
-        """The whole device block (100-147), decoded by name."""
+        """The whole device block (100-155), decoded by name."""
         start, end = R.DEVICE_BLOCK
         regs = await self.read(start, end - start)
         out = {f.name: R.read_block(regs, start, f.name, self.word_order) for f in R.FIELDS if f.address >= start}

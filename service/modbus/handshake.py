@@ -21,6 +21,12 @@ Handshake (every command acts on the rising edge of its CONTROL bit):
 - TEACH_REFERENCE: a cycle whose measured pose becomes the recipe's reference;
   TEACH_DONE, cleared when the bit falls; failure sets ERROR.
 - CLEAR_ERROR: clears ERROR, ERROR_CODE and MISSED_TRIGGER at once.
+- Several views (VIEWS_EXPECTED > 1): the PLC writes VIEW with each TRIGGER (0, 1, ... in order).
+  A non-final view ends with VIEW_DONE instead of RESULT_VALID (VIEW_ECHO names the view, BUSY
+  clears, READY sets): the robot may move to the next view.  VIEW_DONE clears on RESULT_ACK rising
+  and on the next TRIGGER.  The final view's result block carries the combined verdict, correction,
+  TILT_DEG and PIN_OK.  A view out of order is answered with RESULT_VALID and RESULT_CODE
+  VIEW_MISSING (ERROR_CODE VIEW_SEQUENCE); the part starts again at view 0.
 
 ERROR does not block triggers: every trigger gets an answer (a reject with a
 RESULT_CODE when the device cannot inspect), so a PLC never hangs on READY.
@@ -46,7 +52,7 @@ class Command(Enum):
 
 
 class RegisterImage:
-    """All registers (0..147) plus the handshake; ``on_command(command, args)`` is called for accepted commands.
+    """All registers (0..155) plus the handshake; ``on_command(command, args)`` is called for accepted commands.
 
     ``args`` holds ``trigger_ns`` (``time.monotonic_ns()`` at the request), ``source`` (who wrote it),
     ``tag`` (the latched CYCLE_TAG) for triggers and teaches, and ``recipe`` for loads.
@@ -88,7 +94,7 @@ class RegisterImage:
 
     # --- the PLC side ------------------------------------------------------------------------
     def plc_write(self, address: int, values: list[int], *, source: str = "") -> bool:
-        """Apply a master's write; False (refuse the request) when it touches anything outside 0..3.
+        """Apply a master's write; False (refuse the request) when it touches anything outside 0..4.
 
         ``source`` (the master's address, e.g. ``10.0.0.5:50211``) travels with the commands it starts,
         so a teach or recipe load is logged with who asked for it.
@@ -107,7 +113,7 @@ class RegisterImage:
         if Control.TRIGGER in fall:
             self._flags(off=Status.TRIGGER_ACK)
         if Control.RESULT_ACK in rise:
-            self._flags(off=Status.RESULT_VALID)
+            self._flags(off=Status.RESULT_VALID | Status.VIEW_DONE)
         if Control.RECIPE_LOAD in fall:
             self._flags(off=Status.RECIPE_DONE | Status.RECIPE_FAILED)
         if Control.TEACH_REFERENCE in fall:
@@ -139,7 +145,8 @@ class RegisterImage:
         else:
             args["tag"] = self.get("CYCLE_TAG")
             if command is Command.TRIGGER:
-                off = Status.READY | Status.RESULT_VALID | Status.ACCEPT
+                args["view"] = self.get("VIEW")
+                off = Status.READY | Status.RESULT_VALID | Status.ACCEPT | Status.VIEW_DONE
                 self._flags(on=Status.BUSY | Status.TRIGGER_ACK, off=off)
             else:
                 self._flags(on=Status.BUSY, off=Status.READY | Status.TEACH_DONE)
@@ -186,7 +193,15 @@ class RegisterImage:
         self._flags(on=on, off=Status.BUSY)
         self._flags(on=self._ready())
 
-    def publish_result(self, result: InspectionResult, *, tag: int, cycle_ms: float) -> int:
+    def set_views_expected(self, views: int) -> None:
+        self._put("VIEWS_EXPECTED", views)
+
+    def view_done(self, view: int) -> None:
+        """A non-final view is measured: VIEW_ECHO, then VIEW_DONE; BUSY off, READY on (no RESULT_VALID)."""
+        self._put("VIEW_ECHO", view)
+        self._idle(on=Status.VIEW_DONE)
+
+    def publish_result(self, result: InspectionResult, *, tag: int, cycle_ms: float, view: int = 0) -> int:
         """Write the whole result block, then RESULT_VALID + DONE_TOGGLE; returns the new RESULT_ID.
 
         Every value is computed before the first register changes, so a bad result
@@ -201,6 +216,10 @@ class RegisterImage:
             ("MATCH_SCORE", result.match_score),
             ("WORST_PIN", result.worst_pin_score),
             ("CYCLE_TAG_ECHO", tag),
+            ("VIEW_ECHO", view),
+            ("TILT_DEG", result.tilt_deg),
+            ("TILT_RX_DEG", result.tilt_rx_deg),
+            ("TILT_RY_DEG", result.tilt_ry_deg),
         ]
         for value, names in (
             (result.dx_mm, ("DX_MM", "DX_I16", "DX_I32")),

@@ -6,6 +6,11 @@ optional recipe load, then per cycle CYCLE_TAG -> TRIGGER -> wait RESULT_VALID
 -> read the result block -> drop TRIGGER -> RESULT_ACK.  Times each cycle from
 sending the trigger to seeing RESULT_VALID (host clock, ms; resolution one
 status poll, 2 ms by default like a fast PLC task).
+
+A recipe of several views (VIEWS_EXPECTED > 1) is driven per part: for each view VIEW ->
+TRIGGER -> wait VIEW_DONE (the robot may move on) or RESULT_VALID (the final view, or the
+part rejected early) -> drop TRIGGER -> RESULT_ACK; ``view_order`` sends other VIEW values
+(commissioning a PLC program's error path: a view out of order is answered VIEW_MISSING).
 """
 
 from __future__ import annotations
@@ -14,6 +19,7 @@ import asyncio
 import statistics
 import time
 
+from service.modbus import registers as R
 from service.modbus.client import POLL_S, LinkError, PlcClient
 from service.modbus.registers import Control, ErrorCode, Status
 from service.vision.result import ResultCode
@@ -66,6 +72,52 @@ async def _cycle(plc: PlcClient, tag: int, timeout_s: float) -> dict:
     await plc.control(Control.RESULT_ACK)
     await plc.wait_for(off=Status.RESULT_VALID, timeout_s=timeout_s)
     await plc.control(0)
+    return {**_result(b, status, tag), "trigger_to_valid_ms": 1000 * (t1 - t0)}
+
+
+async def _wait_any(plc: PlcClient, bits: Status, timeout_s: float) -> Status:
+    """Poll STATUS until any of ``bits`` is set."""
+    deadline = time.monotonic() + timeout_s
+    while not (s := await plc.status()) & bits:
+        if time.monotonic() > deadline:
+            raise LinkError(f"timeout after {timeout_s} s waiting for any of {bits!r}; STATUS={s!r}")
+        await asyncio.sleep(plc.poll_s)
+    return s
+
+
+async def _part(plc: PlcClient, tag: int, order: list[int], timeout_s: float) -> dict:
+    """One part over several views (see the module docstring): the final result with each view's step."""
+    steps, b, status = [], None, Status(0)
+    t_part = time.perf_counter()
+    for view in order:
+        await plc.wait_for(on=Status.READY, off=Status.BUSY, timeout_s=timeout_s)
+        await plc.write(R.BY_NAME["VIEW"].address, [view])
+        await plc.control(0, tag=tag)
+        t0 = time.perf_counter()
+        await plc.control(Control.TRIGGER)
+        status = await _wait_any(plc, Status.VIEW_DONE | Status.RESULT_VALID, timeout_s)
+        t1 = time.perf_counter()
+        final = bool(status & Status.RESULT_VALID)
+        echo = (await plc.read(R.BY_NAME["VIEW_ECHO"].address, 1))[0]
+        if final:
+            b = await plc.device_block()
+        steps.append({"view": view, "view_done": not final, "view_echo": echo, "trigger_to_step_ms": 1000 * (t1 - t0)})
+        await plc.control(0)
+        await plc.wait_for(off=Status.TRIGGER_ACK, timeout_s=timeout_s)
+        await plc.control(Control.RESULT_ACK)
+        await plc.wait_for(off=Status.RESULT_VALID | Status.VIEW_DONE, timeout_s=timeout_s)
+        await plc.control(0)
+        if final:
+            break
+    if b is None:
+        raise LinkError(f"part #{tag}: views {order} sent, no RESULT_VALID after the last (VIEWS_EXPECTED larger?)")
+    out = _result(b, status, tag)
+    out.update(views=steps, tilt_deg=b["TILT_DEG"], view_echo=b["VIEW_ECHO"],
+               trigger_to_valid_ms=steps[-1]["trigger_to_step_ms"], part_ms=1000 * (time.perf_counter() - t_part))
+    return out
+
+
+def _result(b: dict, status: Status, tag: int) -> dict:
     if b["CYCLE_TAG_ECHO"] != tag:
         raise LinkError(f"cycle tag echo {b['CYCLE_TAG_ECHO']} != {tag} (word order or map mismatch?)")
     return {
@@ -83,7 +135,6 @@ async def _cycle(plc: PlcClient, tag: int, timeout_s: float) -> dict:
         "pins_ok": b["PINS_OK"],
         "error_code": b["ERROR_CODE"],
         "device_cycle_ms": b["CYCLE_MS"],
-        "trigger_to_valid_ms": 1000 * (t1 - t0),
     }
 
 
@@ -98,8 +149,11 @@ async def run_plc_sim(
     timeout_s: float = 5.0,
     clear_error: bool = True,
     poll_s: float = POLL_S,
+    view_order: list[int] | None = None,
 ) -> dict:
-    """Run the handshake ``cycles`` times; returns a JSON-ready dict (``ok`` False when a step or the recipe load failed)."""
+    """Run the handshake ``cycles`` times (parts, with several views); returns a JSON-ready dict (``ok`` False
+    when a step or the recipe load failed).  ``view_order``: the VIEW values sent per part (default 0, 1, ...
+    up to the device's VIEWS_EXPECTED)."""
     out: dict = {"host": host, "port": port, "recipe_load": None, "cycles": []}
     async with PlcClient(host, port, unit_id=unit_id, word_order=word_order, timeout_s=timeout_s, poll_s=poll_s) as plc:
         try:
@@ -109,8 +163,14 @@ async def run_plc_sim(
                 await plc.control(0)
             if recipe is not None:
                 out["recipe_load"] = await _load_recipe(plc, recipe, timeout_s)
+            views = (await plc.device_block())["VIEWS_EXPECTED"]
+            out["views_expected"] = views
+            order = list(view_order) if view_order is not None else list(range(max(views, 1)))
             for i in range(cycles):  # after a failed load the device serves its previous recipe, as a PLC sees it
-                out["cycles"].append(await _cycle(plc, i + 1, timeout_s))
+                if views > 1 or view_order is not None:
+                    out["cycles"].append(await _part(plc, i + 1, order, timeout_s))
+                else:
+                    out["cycles"].append(await _cycle(plc, i + 1, timeout_s))
             load = out["recipe_load"]
             out["ok"] = load is None or load["loaded"]
             if not out["ok"]:

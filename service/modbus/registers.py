@@ -1,8 +1,8 @@
 """The Modbus register map (DESIGN.md: "Modbus TCP interface"), declared once, with its encoding.
 
 Holding registers, 0-based protocol addresses (a master that counts from 1, such
-as ``mbpoll`` without ``-0``, must add one).  The PLC block (0-3) is the only
-writable one; the device block (100-147) is also readable with function code 4.
+as ``mbpoll`` without ``-0``, must add one).  The PLC block (0-4) is the only
+writable one; the device block (100-155) is also readable with function code 4.
 
 32-bit values (float32, u32, int32) take two registers; their word order is
 configurable (``big``: most significant word first, the default; ``little``:
@@ -17,8 +17,8 @@ import struct
 from dataclasses import dataclass
 from enum import IntEnum, IntFlag
 
-PLC_BLOCK = (0, 4)  # [start, end): written by the PLC
-DEVICE_BLOCK = (100, 148)  # [start, end): written only by the device
+PLC_BLOCK = (0, 5)  # [start, end): written by the PLC
+DEVICE_BLOCK = (100, 156)  # [start, end): written only by the device
 TEST_F32_VALUE = 1.0
 TEST_U32_VALUE = 0x01020304
 PIN_BITMAP_PINS = 128  # PIN_OK bitmap capacity (8 registers x 16 bits)
@@ -51,6 +51,7 @@ class Status(IntFlag):
     CAMERA_OK = 1 << 10
     MISSED_TRIGGER = 1 << 11
     TEACH_DONE = 1 << 12
+    VIEW_DONE = 1 << 14  # a non-final view is measured (VIEW_ECHO names it): the robot may present the next
 
 
 class ErrorCode(IntEnum):
@@ -70,6 +71,7 @@ class ErrorCode(IntEnum):
     STATE_WRITE_FAILED = 11  # the state directory could not be written (teach reference lost)
     TEACH_OUT_OF_RANGE = 12  # the taught pose lies farther from the nominal grasp than teach.max_offset_*; old reference kept
     INSPECTOR_BEHIND = 13  # an inspection overran its timeout and its thread still runs (READY off meanwhile)
+    VIEW_SEQUENCE = 14  # a trigger presented a view out of order (one missing): the part is rejected, VIEW_MISSING
 
 
 @dataclass(frozen=True)
@@ -93,15 +95,18 @@ FIELDS: tuple[Field, ...] = (
     _F("CONTROL", 0, "u16", doc="PLC command bits (Control)"),
     _F("RECIPE", 1, "u16", doc="recipe number to load on RECIPE_LOAD"),
     _F("CYCLE_TAG", 2, "u32", doc="PLC's tag, latched at TRIGGER and echoed with the result"),
+    _F("VIEW", 4, "u16", doc="the view the robot presents with this TRIGGER, 0-based (recipes with several views)"),
     _F("STATUS", 100, "u16", doc="device state bits (Status)"),
     _F("ERROR_CODE", 101, "u16", doc="ErrorCode; 0 = none"),
     _F("ACTIVE_RECIPE", 102, "u16", doc="recipe in use; 0 = none"),
     _F("HEARTBEAT", 103, "u16", doc="+1 every heartbeat period (250 ms), wraps"),
     _F("ACQ_ID", 104, "u16", doc="frames acquired, wraps"),
     _F("RESULT_ID", 105, "u16", doc="results published, wraps"),
-    _F("RESULT_CODE", 106, "u16", doc="ResultCode: 0 accept, 1 not found, 2 pin defect, 3 pose range, 4 timeout, 5 camera, 6 no recipe"),
+    _F("RESULT_CODE", 106, "u16", doc="ResultCode: 0 accept, 1 not found, 2 pin defect, 3 pose range, 4 timeout, 5 camera, "
+                                      "6 no recipe, 8 view missing or out of order, 9 part tilted beyond its limit"),
     _F("FAILED_PIN_COUNT", 107, "u16"),
     _F("CYCLE_MS", 108, "u16", unit="ms", doc="trigger -> result, saturates at 65535"),
+    _F("VIEWS_EXPECTED", 109, "u16", doc="views the active recipe inspects per part (1: one trigger per part)"),
     _F("DX_MM", 110, "f32", unit="mm", doc="correction in the TCP frame"),
     _F("DY_MM", 112, "f32", unit="mm"),
     _F("DTHETA_DEG", 114, "f32", unit="deg"),
@@ -117,6 +122,10 @@ FIELDS: tuple[Field, ...] = (
     _F("TEST_F32", 132, "f32", doc="always 1.0: lets the integrator check the word order"),
     _F("TEST_U32", 134, "u32", doc="always 0x01020304"),
     *(_F(f"PIN_OK_{i}", 140 + i, "bits", doc=f"pins {16 * i}..{16 * i + 15}, bit = pin index % 16") for i in range(8)),
+    _F("VIEW_ECHO", 148, "u16", doc="the view VIEW_DONE or the result answers"),
+    _F("TILT_DEG", 150, "f32", unit="deg", doc="measured tilt out of the grasp plane (several views; 0 with one)"),
+    _F("TILT_RX_DEG", 152, "f32", unit="deg", doc="the correction's turn about the TCP x axis (6-axis robots)"),
+    _F("TILT_RY_DEG", 154, "f32", unit="deg", doc="the correction's turn about the TCP y axis"),
 )
 BY_NAME = {f.name: f for f in FIELDS}
 

@@ -81,7 +81,7 @@ def test_recipe_load_done_and_dropped(img):
     assert Status.RECIPE_DONE not in img.status
 
 
-@pytest.mark.parametrize("address, values", [(100, [1]), (3, [0, 0]), (4, [1]), (2, [])])
+@pytest.mark.parametrize("address, values", [(100, [1]), (4, [0, 0]), (5, [1]), (2, [])])
 def test_writes_outside_the_plc_block_are_refused(img, address, values):
     before = list(img.regs)
     assert not img.plc_write(address, values)

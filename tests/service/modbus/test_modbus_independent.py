@@ -49,9 +49,9 @@ def _raw_handshake(port: int) -> dict:
         c.write(0, [0])
         refused = {
             "write_status": c.exception_of(struct.pack(">BHH", 6, 100, 1)),
-            "write_across_block": c.exception_of(struct.pack(">BHHBHH", 16, 3, 2, 4, 0, 0)),
+            "write_across_block": c.exception_of(struct.pack(">BHHBHH", 16, 4, 2, 4, 0, 0)),
             "read_gap": c.exception_of(struct.pack(">BHH", 3, 50, 1)),
-            "read_past_end": c.exception_of(struct.pack(">BHH", 3, 140, 9)),
+            "read_past_end": c.exception_of(struct.pack(">BHH", 3, 148, 9)),
             "write_coil": c.exception_of(struct.pack(">BHH", 5, 0, 0xFF00)),
         }
         return {"test": test, "test_fc4": test_fc4, "block": block, "after_ack": after_ack, "refused": refused}

@@ -11,6 +11,8 @@ DESIGN_ADDRESSES = {
     "CYCLE_MS": 108, "DX_MM": 110, "DY_MM": 112, "DTHETA_DEG": 114, "MATCH_SCORE": 116, "WORST_PIN": 118,
     "CYCLE_TAG_ECHO": 120, "DX_I16": 122, "DY_I16": 123, "DTHETA_I16": 124, "DX_I32": 126, "DY_I32": 128,
     "DTHETA_I32": 130, "TEST_F32": 132, "TEST_U32": 134, "PIN_OK_0": 140, "PIN_OK_7": 147,
+    # DESIGN's additions for views (issue 16's assignment: VIEW_ECHO 148, TILT_DEG 150)
+    "VIEW": 4, "VIEWS_EXPECTED": 109, "VIEW_ECHO": 148, "TILT_DEG": 150,
 }
 
 
@@ -29,11 +31,11 @@ def test_fields_do_not_overlap_and_stay_in_their_blocks():
 
 
 def test_status_bits_match_the_design_table():
-    assert [b.name for b in sorted(R.Status, key=int)] == [
+    bits = {b.name: int(b) for b in R.Status}
+    assert {k: v for k, v in bits.items() if v < 1 << 13} == {name: 1 << i for i, name in enumerate([
         "READY", "TRIGGER_ACK", "BUSY", "RESULT_VALID", "DONE_TOGGLE", "ACCEPT", "ERROR", "RECIPE_DONE",
-        "RECIPE_FAILED", "ONLINE", "CAMERA_OK", "MISSED_TRIGGER", "TEACH_DONE",
-    ]
-    assert [int(b) for b in sorted(R.Status, key=int)] == [1 << i for i in range(13)]
+        "RECIPE_FAILED", "ONLINE", "CAMERA_OK", "MISSED_TRIGGER", "TEACH_DONE"])}
+    assert bits["VIEW_DONE"] == 1 << 14
     assert [int(b) for b in sorted(R.Control, key=int)] == [1, 2, 4, 8, 16]
 
 
