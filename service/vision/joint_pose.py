@@ -30,6 +30,8 @@ from service.vision.search import SearchFrame
 TILT_PRIOR_DEG = 5.0  # one sigma of the tilt prior: far wider than any tilt a part survives the grasp with
 _STEPS = np.array([1e-3, 1e-3, 1e-5, 1e-5, 1e-5])  # mm, mm, rad, rad, rad for the numeric derivatives
 _SEARCH_PX = (4.0, 2.0, 2.0, 1.5)  # edge search per iteration; the last one repeats
+# a step under this moves a 25 mm lead's tip by < 5 um (rx), the tilt about the leads' own axis (ry) far less
+_CONVERGED = np.array([2e-3, 2e-3, 2e-5, 2e-4, 5e-4])
 _WHOLE_SEARCH_PX = (8.0, 4.0, 2.0, 2.0, 1.5)  # the whole leads: a tilt the views' own fits missed moves tips px
 
 
@@ -91,8 +93,23 @@ def _view_rows(model: MatchModel, frame: SearchFrame, params, search: float, dro
     return -offset, jac, model.labels[rows]
 
 
+def label_residuals(views: list[tuple[MatchModel, SearchFrame]], params, *, search_px: float = _WHOLE_SEARCH_PX[0]) -> dict:
+    """{label: median |point-to-edge distance| (px) over all views} of the whole model at ``params`` (5,):
+    who disagrees with the pose before a fit with the whole leads can lean towards a bent one."""
+    labels, res = [], []
+    for model, frame in views:
+        got = _view_rows(model, frame, np.asarray(params, dtype=np.float64), search_px, (), True)
+        if got is not None:
+            labels.append(got[2])
+            res.append(np.abs(got[0]))
+    if not labels:
+        return {}
+    lab, r = np.concatenate(labels), np.concatenate(res)
+    return {int(k): float(np.median(r[lab == k])) for k in np.unique(lab)}
+
+
 def refine_joint(views: list[tuple[MatchModel, SearchFrame]], start, *, tilt: bool = True, whole: bool = True,
-                 drop_labels: tuple = (), iterations: int = 8) -> JointPose:
+                 drop_labels: tuple = (), iterations: int = 8, debug: list | None = None) -> JointPose:
     """Gauss-Newton over every view's residuals from ``start`` ((dx mm, dy mm, dtheta rad) or the 5 params).
 
     views : one (model, prepared frame) per view, the models of one bundle (one grasp)
@@ -134,8 +151,10 @@ def refine_joint(views: list[tuple[MatchModel, SearchFrame]], start, *, tilt: bo
         delta = np.zeros(5)
         delta[free] = np.linalg.solve(h[np.ix_(free, free)] + 1e-9 * np.eye(len(free)), -g[free])
         params = params + delta
+        if debug is not None:
+            debug.append(delta.copy())
         residual = float(np.sqrt(sq / max(wsum, 1e-9)))
-        if np.all(np.abs(delta[:2]) < 5e-4) and np.all(np.abs(delta[2:]) < 5e-6):
+        if np.all(np.abs(delta) < _CONVERGED):
             break
     rx, ry = params[3], params[4]
     lab, r = np.concatenate(labels), np.concatenate(res)

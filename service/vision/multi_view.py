@@ -1,7 +1,7 @@
 """One inspection from several views: each view found on its own, one pose from all, the tip in its hole.
 
-A view arrives (``measure``: its frame found and polished by that view's own ``Inspector``, the 3-DOF
-pose of one camera); once every view is in, ``combine`` fits one pose to all of them
+A view arrives (``measure``: its frame found by that view's own matcher, the 3-DOF pose of one camera;
+the joint fit then refits the whole leads, so no per-view polish); once every view is in, ``combine`` fits one pose to all of them
 (``joint_pose.refine_joint``: with two or more views the tilt out of the grasp plane too), rejects a
 part tilted beyond the bundle's ``max_tilt_deg`` (``TILTED``), measures every pin in every view at that
 pose and solves each tip's deviation vector in the plane across the pin (``pins.circle``): a pin passes
@@ -27,7 +27,7 @@ import numpy as np
 from service import transforms as T
 from service.bundle.archive import Bundle
 from service.bundle.contract import view_arrays, view_count, view_manifest
-from service.vision.joint_pose import JointPose, refine_joint
+from service.vision.joint_pose import JointPose, label_residuals, refine_joint
 from service.vision.matching import MatchFailure, MatchResult
 from service.vision.pins.circle import deviation_vector
 from service.vision.pins.metric import deviation_directions
@@ -46,6 +46,10 @@ class ViewMeasurement:
     match: MatchResult | None = None
     timings_ms: dict = field(default_factory=dict)
     problem: InspectionResult | None = None  # the reject this view alone decides (camera fault, not found)
+
+
+TILT_CHECKED_ABOVE_DEG = 0.3  # a tilt above this is checked against each pin left out (``_tilt_or_bend``)
+TILT_CARRIED_DEG = 0.3  # ... and put down to one pin's bend when leaving that pin out lowers it by more
 
 
 class MultiViewInspector:
@@ -79,7 +83,6 @@ class MultiViewInspector:
             code = ResultCode.POSE_OUT_OF_RANGE if m.failure is MatchFailure.OUT_OF_RANGE else ResultCode.PART_NOT_FOUND
             return ViewMeasurement(view, image, frame, m, {"match": _ms(t0)}, InspectionResult(
                 code, match_score=m.score, message=f"{where}: {m.reason}", views=self.view_count))
-        m = insp.model.polish(frame, m)
         return ViewMeasurement(view, image, frame, m, {"measure": _ms(t0)})
 
     def inspect(self, images: list[np.ndarray], *, reference_g_T_obj: np.ndarray | None = None) -> InspectionResult:
@@ -138,20 +141,43 @@ class MultiViewInspector:
         views = [(self.views[v.view].model, v.frame) for v in measured]
         start = np.mean([(v.match.dx_mm, v.match.dy_mm, np.radians(v.match.dtheta_deg)) for v in measured], axis=0)
         tilt = self.view_count > 1
-        # the body and the pins near their base first (a tilt moves them least), then the whole leads
-        joint = refine_joint(views, start, tilt=tilt, whole=False)
-        joint = refine_joint(views, joint.params if joint.found else start, tilt=tilt)
+        # the body and the pins near their base first (a tilt moves them least), then the whole leads without
+        # the pins that disagree with that pose (a bent lead would pull the weak tilt about the leads' axis)
+        first = refine_joint(views, start, tilt=tilt, whole=False, iterations=3)
+        at = first.params if first.found else tuple(start)
+        bent = self._disagreeing(label_residuals(views, at))
+        joint = refine_joint(views, at, tilt=tilt, drop_labels=bent, iterations=6)
         if not joint.found:
             return joint
+        more = tuple(k for k in self._disagreeing(joint.per_label_px) if k not in bent)
+        if more:
+            again = refine_joint(views, joint.params, tilt=tilt, drop_labels=bent + more)
+            joint = again if again.found else joint
+        if tilt and joint.tilt_deg > TILT_CHECKED_ABOVE_DEG:
+            joint = self._tilt_or_bend(views, joint, bent + more)
+        return joint
+
+    def _tilt_or_bend(self, views, joint: JointPose, dropped: tuple) -> JointPose:
+        """A tilt is the whole part's: leaving any one pin out of the fit keeps it.  A tilt that one pin
+        carries (its bend leaning the weak turn about the leads' axis) shrinks by more than
+        ``TILT_CARRIED_DEG`` without that pin: the fit without it is the pose, the pin is judged there."""
+        best = joint
+        for pin in self.views[0].pins:
+            if pin.index in dropped:
+                continue
+            alone = refine_joint(views, joint.params, tilt=True, drop_labels=dropped + (pin.index,), iterations=6)
+            if alone.found and alone.tilt_deg < best.tilt_deg - TILT_CARRIED_DEG:
+                best = alone
+        return best
+
+    def _disagreeing(self, per_label: dict) -> tuple:
+        """Pins whose points sit far from their edges against the body's and the best pin's (``Refiner.refine``'s
+        rule and figures, ``MatchParameters.bent_pin_*``)."""
         p = self.views[0].model.params
-        per_label = dict(joint.per_label_px)
+        per_label = dict(per_label)
         body = per_label.pop(0, 0.0)
         reference = max(body, min(per_label.values(), default=0.0), 0.05)
-        bent = tuple(k for k, r in per_label.items() if r > max(p.bent_pin_ratio * reference, p.bent_pin_px))
-        if bent:
-            again = refine_joint(views, joint.params, tilt=tilt, drop_labels=bent)
-            joint = again if again.found else joint
-        return joint
+        return tuple(k for k, r in per_label.items() if r > max(p.bent_pin_ratio * reference, p.bent_pin_px))
 
     def _pins(self, measured: list[ViewMeasurement], joint: JointPose) -> list[PinVerdict]:
         """Each pin's deviation vector from every view's measurement at the joint pose (``pins.circle``)."""
