@@ -52,6 +52,10 @@ TILT_CHECKED_ABOVE_DEG = 0.3  # a tilt above this is checked against each pin le
 TILT_CARRIED_DEG = 0.3  # ... and put down to one pin's bend when leaving that pin out lowers it by more
 
 
+VIEWS_AGREE_MM = 0.3  # views' own poses this close (and VIEWS_AGREE_DEG) start the joint fit from their mean
+VIEWS_AGREE_DEG = 1.0
+
+
 class MultiViewInspector:
     """The inspection of one bundle with one or more views (prepared once; ``measure`` per view, then ``combine``)."""
 
@@ -143,7 +147,7 @@ class MultiViewInspector:
         tilt = self.view_count > 1
         # the body and the pins near their base first (a tilt moves them least), then the whole leads without
         # the pins that disagree with that pose (a bent lead would pull the weak tilt about the leads' axis)
-        first = refine_joint(views, start, tilt=tilt, whole=False, iterations=3)
+        first = self._first_fit(views, measured, tilt)
         at = first.params if first.found else tuple(start)
         bent = self._disagreeing(label_residuals(views, at))
         joint = refine_joint(views, at, tilt=tilt, drop_labels=bent, iterations=6)
@@ -156,6 +160,21 @@ class MultiViewInspector:
         if tilt and joint.tilt_deg > TILT_CHECKED_ABOVE_DEG:
             joint = self._tilt_or_bend(views, joint, bent + more)
         return joint
+
+    def _first_fit(self, views, measured: list[ViewMeasurement], tilt: bool) -> JointPose:
+        """The body-and-bases fit from the views' mean pose, or, where the views disagree (one view's match
+        landed on a wrong pose), from each view's pose: the fit that keeps the most points, then the
+        smallest residual, wins."""
+        poses = np.array([(v.match.dx_mm, v.match.dy_mm, np.radians(v.match.dtheta_deg)) for v in measured])
+        spread = poses.max(axis=0) - poses.min(axis=0)
+        starts = [poses.mean(axis=0)]
+        if spread[0] > VIEWS_AGREE_MM or spread[1] > VIEWS_AGREE_MM or spread[2] > np.radians(VIEWS_AGREE_DEG):
+            starts = list(poses)
+        fits = [f for f in (refine_joint(views, s, tilt=tilt, whole=False, iterations=3) for s in starts) if f.found]
+        if not fits:
+            return refine_joint(views, starts[0], tilt=tilt, whole=False, iterations=3)
+        most = max(sum(f.points) for f in fits)
+        return min((f for f in fits if sum(f.points) >= 0.9 * most), key=lambda f: f.residual_px)
 
     def _tilt_or_bend(self, views, joint: JointPose, dropped: tuple) -> JointPose:
         """A tilt is the whole part's: leaving any one pin out of the fit keeps it.  A tilt that one pin

@@ -6,7 +6,8 @@ pair is ranked by (1) its worst pin's visibility in the worse of its two views (
 seen whole in both: a pin one view cannot see is measured along one direction only), (2) the worst
 pin's separation of its two measuring directions (90 deg covers every bend direction equally; the
 vector's uncertainty grows as 1 / sin of it), (3) the smaller of the two pin images.  Ties within
-``TIE_SEPARATION_DEG`` fall to the next key, then the cell's order.  The chosen pair's pin models
+``TIE_VISIBLE`` and ``TIE_SEPARATION_DEG`` fall to the next key, then the cell's order (with every pose
+fully visible, 0.97 and up, the visibilities tie).  The chosen pair's pin models
 give the circle rule's guard band (``circle.vector_bound`` of the two views' guard bands); a pair
 leaving a pin under half its allowed deviation is passed over for the next, as a single pose is.
 """
@@ -26,6 +27,7 @@ from setup_tools.cell.description import Cell
 from setup_tools.cell.grasp import Grasp
 
 TIE_SEPARATION_DEG = 5.0
+TIE_VISIBLE = 0.05  # pairs whose worst pin visibility falls in the same 5 % step tie on it
 
 
 @dataclass(frozen=True)
@@ -74,7 +76,8 @@ def rank_pairs(candidates, part: PartMesh, cell: Cell, grasp: Grasp, *, fully_vi
     order = {c.name: i for i, c in enumerate(candidates)}
 
     def key(p: ViewPair):
-        return (-min(p.visible, fully_visible), -np.floor(p.separation_deg / TIE_SEPARATION_DEG), -p.pin_image_px,
+        return (-np.floor(min(p.visible, fully_visible) / TIE_VISIBLE + 1e-9), -np.floor(p.separation_deg / TIE_SEPARATION_DEG),
+                -p.pin_image_px,
                 order[p.names[0]], order[p.names[1]])
 
     return sorted(pairs, key=key)

@@ -8,6 +8,11 @@ component); then "insert": the robot moves by the correction it read from the re
 true pin tip is checked against its hole.  A component the device rejects is not inserted.
 Writes one overlay per component (frame, matched model edges, pins by verdict, holes from the
 insertion pose) and ``index.html`` linking them; exit status 0 only if every decision is correct.
+
+Then the same with two views (``views_demo``): bundles built with ``--views 2``, every component
+rendered in both views of the same in-hand state, its bent pin bent towards or away from the first
+camera (the direction one view cannot see), the daemon driven view by view (VIEW, VIEW_DONE); the
+table puts beside each part what the first view alone decides on the same frames.
 """
 
 from __future__ import annotations
@@ -35,8 +40,10 @@ from service.bundle.archive import read_bundle
 from service.daemon.config import load_config
 from service.errors import UserError
 from service.vision.matching import MatchModel
+from service.vision.pipeline import Inspector
 from service.modbus.plc_sim import run_plc_sim
 from setup_tools.build.bundle_builder import build_bundle
+from setup_tools.build.pin_models import across_sight_directions
 from setup_tools.cell.description import default_cell
 from setup_tools.sim.contact_sheet import GREEN, RED
 from setup_tools.cell.grasp import default_grasp
@@ -44,10 +51,13 @@ from setup_tools.parts import make_part
 from setup_tools.progress import progress
 from setup_tools.sim.render import Lighting
 from setup_tools.sim.sensor import DisturbanceRange
-from setup_tools.sim.simulate import BendRange, SimulationSpec, simulate_set
+from setup_tools.sim.simulate import BendRange, SimulationSpec, simulate_set, view_image_name
 
 # (part, hole diameter mm), as in the paper
 DEMO_PARTS = (("led5mm", 0.9), ("header_1x4", 1.2), ("dsub9", 1.1))
+# the two-view run: in the default cell only the LED has a pair of poses that sees every pin whole over the
+# slip range (the header's and the DE-9's end leads go behind a finger at a slip corner in every turned view)
+VIEWS_DEMO_PARTS = (("led5mm", 0.9),)
 # One view sees only the part of a bend across its line of sight.  The camera looks along the
 # grasp's z axis, which is obj +y for these parts (printed, computed from the pose), so bends are
 # drawn towards obj +x or -x (bend direction 0 or 180 deg): fully visible, as in a production
@@ -106,29 +116,34 @@ def line_of_sight_obj(manifest: dict) -> np.ndarray:
     return cam_T_obj[:3, :3].T @ np.array([0.0, 0.0, 1.0])
 
 
-def render_run(part, cell, grasp, folder: Path, *, components: int, bent: int, angles, seed: int) -> list[tuple[Path, dict]]:
-    """(frame, truth) in production order: straight and bent sub-sets (bends towards obj +x / -x), shuffled."""
+def render_run(part, cell, grasp, folder: Path, *, components: int, bent: int, angles, seed: int,
+               directions_deg=BEND_DIRECTIONS_DEG, views: tuple = ()) -> list[tuple[Path, dict]]:
+    """(frame, truth) in production order: straight and bent sub-sets (bends towards ``directions_deg``, by
+    default obj +x / -x), shuffled; ``views``: every frame rendered in each of these poses too."""
     rng = np.random.default_rng(seed)
-    directions = np.resize(BEND_DIRECTIONS_DEG, bent)  # both directions in every run; the order is shuffled below
+    directions = np.resize(directions_deg, bent)  # every direction in every run; the order is shuffled below
     subsets = [("straight", components - bent, BendRange(fraction=0.0))]
-    subsets += [(f"bent_{d:03.0f}deg", int(np.sum(directions == d)), BendRange(fraction=1.0, pins=1, angle_deg=angles, direction_deg=d))
-                for d in BEND_DIRECTIONS_DEG]
+    subsets += [(f"bent_{d % 360:03.0f}deg", int(np.sum(directions == d)), BendRange(fraction=1.0, pins=1, angle_deg=angles, direction_deg=d))
+                for d in directions_deg]
     frames = []
     for k, (name, n, bends) in enumerate(subsets):
         if n == 0:
             continue
-        spec = SimulationSpec(frames=n, seed=seed * 10 + k, bends=bends, disturbances=LIGHT)
+        spec = SimulationSpec(frames=n, seed=seed * 10 + k, bends=bends, disturbances=LIGHT, views=tuple(views))
         simulate_set(part, cell, grasp, spec, folder / name, overwrite=True)
         frames += [(p.with_suffix(".png"), json.loads(p.read_text())) for p in sorted((folder / name).glob("frame_*.json"))]
     return [frames[i] for i in rng.permutation(len(frames))]
 
 
 def replay_folder(components: list[Component], folder: Path) -> Path:
-    """One replay set in production order (hard links to the rendered frames, truth files alongside)."""
+    """One replay set in production order (hard links to the rendered frames and their further views,
+    truth files alongside)."""
     shutil.rmtree(folder, ignore_errors=True)
     folder.mkdir(parents=True)
     for i, c in enumerate(components):
         os.link(c.frame, folder / f"frame_{i:04d}.png")
+        for k, v in enumerate(c.truth.get("views", [])[1:], start=1):
+            os.link(c.frame.parent / v["image"], folder / view_image_name(i, k))
         (folder / f"frame_{i:04d}.json").write_text(json.dumps(c.truth))
     return folder
 
@@ -279,8 +294,9 @@ def write_index(out: Path, comps: list[Component], table: str) -> Path:
 
 
 def run_demo(out: Path, *, parts=DEMO_PARTS, components: int = 10, bent: int = 5, seed: int = 7,
-             lighting: str = "front", show_progress: bool = True) -> dict:
-    """The whole flow in the default cell (``lighting``: front or backlight); returns the report."""
+             lighting: str = "front", show_progress: bool = True, collect: list | None = None) -> dict:
+    """The whole flow in the default cell (``lighting``: front or backlight); returns the report (``collect``:
+    a list the components are appended to, for a page that shows another run beside them)."""
     out = Path(out)
     cell = replace(default_cell(), lighting=Lighting(mode=lighting))
     timings, conditions = {}, {}
@@ -352,7 +368,125 @@ def run_demo(out: Path, *, parts=DEMO_PARTS, components: int = 10, bent: int = 5
     table = format_table(report)
     report["index"] = str(write_index(out, comps, table))
     (out / "demo.json").write_text(json.dumps(report, indent=1))
+    if collect is not None:
+        collect.extend(comps)
     return report
+
+
+def run_views_demo(out: Path, *, parts=VIEWS_DEMO_PARTS, components: int = 10, bent: int = 5, seed: int = 7,
+                   lighting: str = "front", show_progress: bool = True, collect: list | None = None) -> dict:
+    """The same production run with two views per component (see the module docstring); returns the report."""
+    out = Path(out)
+    cell = replace(default_cell(), lighting=Lighting(mode=lighting))
+    timings, conditions = {}, {}
+    t0 = time.perf_counter()
+    bundles, held = {}, {}
+    for name, hole in progress(parts, desc="build two-view bundles", enabled=show_progress):
+        part = make_part(name)
+        grasp = default_grasp(part, cell.gripper)
+        held[name] = (part, grasp)
+        bundles[name] = build_bundle(part, cell, grasp, out / "bundles_views" / f"{name}.pinb", hole_diameter_mm=hole,
+                                     views=2).bundle
+    timings["build_s"] = time.perf_counter() - t0
+    t = time.perf_counter()
+    loaded = {name: read_bundle(path) for name, path in bundles.items()}
+    comps, schedule = [], []
+    for k, (name, hole) in enumerate(parts):
+        part, grasp = held[name]
+        m = loaded[name].manifest
+        names = (m["inspection_pose"]["name"], *(v["name"] for v in m["views"]))
+        across = across_sight_directions(part, cell, cell.pose(names[0]), grasp, part.pins[0])[0]
+        towards = ((across + 90.0) % 360.0, (across + 270.0) % 360.0)  # along the first camera's line of sight
+        angles = bend_angles(m["pins"])
+        conditions[name] = {"hole_mm": hole, "views": list(names), "bend_deg": list(angles),
+                            "bend_directions_deg": [round(d, 1) for d in towards]}
+        run = render_run(part, cell, grasp, out / "sets_views" / name, components=components, bent=bent, angles=angles,
+                         seed=seed + k, directions_deg=towards, views=names)
+        comps += [Component(name, i + 1, frame, truth) for i, (frame, truth) in enumerate(run)]
+        schedule.append((k + 1, len(run)))
+    replay = replay_folder(comps, out / "replay_views")
+    timings["render_s"] = time.perf_counter() - t
+
+    t = time.perf_counter()
+    state = out / "state_views"
+    shutil.rmtree(state, ignore_errors=True)
+    doc = {
+        "modbus": {"host": "127.0.0.1"},
+        "camera": {"source": "replay", "path": str(replay.resolve()), "loop": False},
+        "recipes": [{"number": k + 1, "bundle": str(bundles[name].resolve())} for k, (name, _) in enumerate(parts)],
+        "timeouts": {"grab_s": 2, "inspect_s": 5, "recipe_load_s": 60},
+        "state": {"dir": str(state.resolve())},
+        "bundles": {"allow_unsigned": True},
+    }
+    (out / "pinspect_views.yaml").write_text(yaml.safe_dump(doc))
+    config = load_config(out / "pinspect_views.yaml")
+    config["modbus"]["port"] = 0
+    runs = asyncio.run(drive_daemon(config, schedule))
+    for c, cycle in zip(comps, [c for r in runs for c in r["cycles"]], strict=True):
+        c.cycle = cycle
+    timings["daemon_s"] = time.perf_counter() - t
+
+    t = time.perf_counter()
+    first_view = {name: Inspector(b) for name, b in loaded.items()}  # the first view alone, on the same frames
+    models = {name: MatchModel(b.manifest, b.arrays) for name, b in loaded.items()}
+    pose_errors = {name: [] for name, _ in parts}
+    alone = {}
+    for c in progress(comps, desc="insert + overlays (two views)", enabled=show_progress):
+        m = loaded[c.part].manifest
+        c_g = correction_in_g(c.cycle, m)
+        c.insertion = insertion(c.truth, c_g, m)
+        if c.cycle["code_name"] in ("accept", "pin_defect"):
+            pose_errors[c.part].append(pose_error_mm(c.truth, T.invert(c_g) @ np.asarray(m["grasp"]["g_T_obj"]), m))
+        alone[(c.part, c.number)] = first_view[c.part].inspect(cv2.imread(str(c.frame), cv2.IMREAD_UNCHANGED)).accept
+        c.overlay = str(draw_overlay(c, models[c.part], m, c_g, out / "overlays_views" / f"{c.part}_{c.number:02d}.png")
+                        .relative_to(out))
+    rows = []
+    for name, _ in parts:
+        mine = [c for c in comps if c.part == name]
+        row = summarise(name, mine, pose_errors[name] or [float("nan")])
+        row["bent_rejected_first_view_alone"] = sum(not alone[(c.part, c.number)] for c in mine if c.bent)
+        row["tilt_deg_max"] = max(c.cycle["tilt_deg"] for c in mine)
+        rows.append(row)
+    timings["insert_overlays_s"] = time.perf_counter() - t
+    timings["total_s"] = time.perf_counter() - t0
+    if collect is not None:
+        collect.extend(comps)
+    return {
+        "ok": all(c.correct for c in comps),
+        "rows": rows,
+        "conditions": {"lighting": lighting, "parts": conditions},
+        "components": [{"part": c.part, "number": c.number, "frame": str(c.frame), "bent_pins": [p for p in c.truth["pins"] if p["bent"]],
+                        "cycle": c.cycle, "insertion": c.insertion, "correct": c.correct, "overlay": c.overlay,
+                        "first_view_alone_accepts": alone[(c.part, c.number)]} for c in comps],
+        "timings_s": {k: round(v, 2) for k, v in timings.items()},
+    }
+
+
+def format_views_table(report: dict) -> str:
+    """The two-view run's table: decisions with both views, and what the first view alone decides on the same frames."""
+    lines = ["two views per component (bends towards or away from the first camera, the direction one view cannot see):",
+             f"{'part':<11} {'views':<17} {'comp':>4} {'bent':>4} {'inserted':>8} {'rejected':>8} {'correct':>7} "
+             f"{'bent caught':>11} {'1st view alone':>14} {'pose err mm':>13} {'final view ms':>13}",
+             f"{'':<11} {'':<17} {'':>4} {'':>4} {'':>8} {'':>8} {'':>7} {'two views':>11} {'bent caught':>14} "
+             f"{'mean / max':>13} {'med / max':>13}"]
+    for r in report["rows"]:
+        views = " + ".join(report["conditions"]["parts"][r["part"]]["views"])
+        lines.append(f"{r['part']:<11} {views:<17} {r['components']:>4} {r['bent']:>4} {r['inserted']:>8} {r['rejected']:>8} "
+                     f"{r['correct']:>4}/{r['components']:<2} {r['bent_rejected']:>8}/{r['bent']:<2} "
+                     f"{r['bent_rejected_first_view_alone']:>11}/{r['bent']:<2} "
+                     f"{r['pose_error_mm'][0]:>6.3f} / {r['pose_error_mm'][1]:<5.3f} {r['cycle_ms'][0]:>6.0f} / {r['cycle_ms'][1]:<5.0f}")
+    total = sum(r["components"] for r in report["rows"])
+    lines.append(f"correct decisions: {sum(r['correct'] for r in report['rows'])}/{total}; bent rejected with two views: "
+                 f"{sum(r['bent_rejected'] for r in report['rows'])}/{sum(r['bent'] for r in report['rows'])}, by the first "
+                 f"view alone: {sum(r['bent_rejected_first_view_alone'] for r in report['rows'])}")
+    for c in report["components"]:
+        if not c["correct"]:
+            lines.append(f"WRONG: {c['part']} #{c['number']} {c['frame']}: code {c['cycle']['code_name']}, "
+                         f"insertion worst {c['insertion']['worst_mm']:.3f} mm")
+    t = report["timings_s"]
+    lines.append(f"time: {t['total_s']:.1f} s (build {t['build_s']:.1f}, render {t['render_s']:.1f}, daemon + PLC "
+                 f"{t['daemon_s']:.1f}, insertion + overlays {t['insert_overlays_s']:.1f})")
+    return "\n".join(lines)
 
 
 def format_table(report: dict) -> str:
@@ -411,22 +545,34 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seed", type=int, default=7)
     parser.add_argument("--lighting", choices=("front", "backlight"), default="front", help="the cell's lighting")
     parser.add_argument("--json", action="store_true", help="print one JSON object instead of the table")
+    parser.add_argument("--one-view", action="store_true", help="leave out the two-view run")
     args = parser.parse_args(argv)
     if not 0 <= args.bent <= args.components or args.components < 1:
         print(f"error: --bent must be in 0..--components (>= 1), got {args.bent} of {args.components}", file=sys.stderr)
         return 2
     try:
+        comps: list = []
         report = run_demo(args.out, components=args.components, bent=args.bent, seed=args.seed, lighting=args.lighting,
-                            show_progress=not args.json)
+                          show_progress=not args.json, collect=comps)
+        views = None if args.one_view else run_views_demo(args.out, components=args.components, bent=args.bent,
+                                                           seed=args.seed, lighting=args.lighting, show_progress=not args.json,
+                                                           collect=comps)
     except UserError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
+    if views is not None:  # one page and one demo.json for both runs
+        report["views"] = views
+        report["index"] = str(write_index(args.out, comps, format_table(report) + "\n\n" + format_views_table(views)))
+        (args.out / "demo.json").write_text(json.dumps(report, indent=1))
     if args.json:
         print(json.dumps(report))
     else:
         print(format_table(report))
+        if views is not None:
+            print()
+            print(format_views_table(views))
         print(f"pictures: {report['index']} (overlays under {args.out / 'overlays'}/)")
-    return 0 if report["ok"] else 1
+    return 0 if report["ok"] and (views is None or views["ok"]) else 1
 
 
 if __name__ == "__main__":
