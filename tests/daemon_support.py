@@ -126,7 +126,7 @@ async def wait_until(predicate, timeout_s: float = 5.0, interval_s: float = 0.01
 
 class ScriptedViews:
     """A two-view inspector (``measure`` per view, ``combine`` per part) answering from the frames' grey values:
-    dx = mean of the views' values / 100 mm, tilt = view 1's value / 100 deg; a view of grey 0 is not found.
+    dx = mean of the views' values / 100 mm, tilt = view 1's value / 100 deg; a view of grey 0 is a camera fault.
     ``calls`` records (view, grey value) per measured view."""
 
     view_count = 2
@@ -138,7 +138,7 @@ class ScriptedViews:
     def measure(self, view, image):
         v = float(image.mean())
         self.calls.append((view, v))
-        problem = InspectionResult(ResultCode.PART_NOT_FOUND, message=f"view {view}: nothing") if v == 0 else None
+        problem = InspectionResult(ResultCode.CAMERA_FAULT, message=f"view {view}: black frame") if v == 0 else None
         return SimpleNamespace(view=view, value=v, problem=problem)
 
     def combine(self, measured, *, reference_g_T_obj=None) -> InspectionResult:

@@ -6,7 +6,9 @@ the joint fit then refits the whole leads, so no per-view polish); once every vi
 part tilted beyond the bundle's ``max_tilt_deg`` (``TILTED``), measures every pin in every view at that
 pose and solves each tip's deviation vector in the plane across the pin (``pins.circle``): a pin passes
 when its length is at most the hole clearance minus the vector guard band.  A pin any view cannot
-observe fails; a view whose frame cannot be matched rejects the part with its own code, naming the view.
+observe fails.  A view whose own match missed the part (found nothing, or landed out of range) still
+takes part in the joint fit from the other views' pose; only when no view found it is the part
+rejected, with the first view's code.
 
 Bent pins are left out of the joint fit as in one view's fit: a pin whose points sit far from their
 edges against the body's and the best pin's is dropped and the fit repeated (the rule and its figures
@@ -45,7 +47,7 @@ class ViewMeasurement:
     frame: SearchFrame | None = field(default=None, repr=False)
     match: MatchResult | None = None
     timings_ms: dict = field(default_factory=dict)
-    problem: InspectionResult | None = None  # the reject this view alone decides (camera fault, not found)
+    problem: InspectionResult | None = None  # the reject this view alone decides (a camera fault)
 
 
 TILT_CHECKED_ABOVE_DEG = 0.3  # a tilt above this is checked against each pin left out (``_tilt_or_bend``)
@@ -82,12 +84,7 @@ class MultiViewInspector:
             return ViewMeasurement(view, image, problem=InspectionResult(
                 ResultCode.CAMERA_FAULT, message=f"{where}: frame {image.shape}, bundle expects {cam.height}x{cam.width}"))
         frame = insp.model.prepare(image)
-        m = insp.model.match(frame)
-        if not m.found:
-            code = ResultCode.POSE_OUT_OF_RANGE if m.failure is MatchFailure.OUT_OF_RANGE else ResultCode.PART_NOT_FOUND
-            return ViewMeasurement(view, image, frame, m, {"match": _ms(t0)}, InspectionResult(
-                code, match_score=m.score, message=f"{where}: {m.reason}", views=self.view_count))
-        return ViewMeasurement(view, image, frame, m, {"measure": _ms(t0)})
+        return ViewMeasurement(view, image, frame, insp.model.match(frame), {"measure": _ms(t0)})
 
     def inspect(self, images: list[np.ndarray], *, reference_g_T_obj: np.ndarray | None = None) -> InspectionResult:
         """Every view's frame at once (cameras on one trigger, or a replay): ``measure`` each, ``combine``."""
@@ -106,11 +103,17 @@ class MultiViewInspector:
         for v in measured:
             if v.problem is not None:
                 return replace(v.problem, views=self.view_count)
+        found = [v for v in measured if v.match.found]
+        if not found:  # no view found the part: the first view's reason
+            m = measured[0].match
+            code = ResultCode.POSE_OUT_OF_RANGE if m.failure is MatchFailure.OUT_OF_RANGE else ResultCode.PART_NOT_FOUND
+            return InspectionResult(code, match_score=m.score, views=self.view_count,
+                                    message=f"view 0 ({self.names[0]}): {m.reason}")
         timings = {f"view{v.view}_{k}": t for v in measured for k, t in v.timings_ms.items()}
         t = time.perf_counter()
-        joint = self._joint_pose(measured)
+        joint = self._joint_pose(measured, found)
         timings["joint_pose"] = _ms(t)
-        first = measured[0].match
+        first = found[0].match
         if not joint.found:
             return InspectionResult(ResultCode.PART_NOT_FOUND, match_score=first.score, views=self.view_count,
                                     timings_ms={**timings, "total": _ms(t0)}, message="joint fit lost the part")
@@ -118,7 +121,7 @@ class MultiViewInspector:
         dx, dy, dth = planar_correction(ref, joint.g_T_obj, self.tcp_T_g)
         c = self.tcp_T_g @ ref @ T.invert(joint.g_T_obj) @ T.invert(self.tcp_T_g)
         rx, ry = (float(np.degrees(a)) for a in _rotation_vector(c[:3, :3])[:2])
-        common = dict(dx_mm=dx, dy_mm=dy, dtheta_deg=dth, match_score=min(v.match.score for v in measured),
+        common = dict(dx_mm=dx, dy_mm=dy, dtheta_deg=dth, match_score=min(v.match.score for v in found),
                       g_T_obj=tuple(float(x) for x in joint.g_T_obj.ravel()), views=self.view_count,
                       tilt_deg=joint.tilt_deg, tilt_rx_deg=rx, tilt_ry_deg=ry)
         if self.view_count > 1 and self.max_tilt_deg is not None and joint.tilt_deg > self.max_tilt_deg:
@@ -140,15 +143,17 @@ class MultiViewInspector:
         return InspectionResult(ResultCode.PIN_DEFECT if failed else ResultCode.ACCEPT, worst_pin_score=float(worst),
                                 pins=tuple(pins), timings_ms=timings, message=message, **common)
 
-    def _joint_pose(self, measured: list[ViewMeasurement]) -> JointPose:
-        """The joint fit from the views' mean 3-DOF pose; pins that disagree with the rest left out and refitted."""
+    def _joint_pose(self, measured: list[ViewMeasurement], found: list[ViewMeasurement]) -> JointPose:
+        """The joint fit over every view from the poses of the views that found the part; pins that
+        disagree with the rest left out and refitted."""
         views = [(self.views[v.view].model, v.frame) for v in measured]
-        start = np.mean([(v.match.dx_mm, v.match.dy_mm, np.radians(v.match.dtheta_deg)) for v in measured], axis=0)
         tilt = self.view_count > 1
         # the body and the pins near their base first (a tilt moves them least), then the whole leads without
         # the pins that disagree with that pose (a bent lead would pull the weak tilt about the leads' axis)
-        first = self._first_fit(views, measured, tilt)
-        at = first.params if first.found else tuple(start)
+        first = self._first_fit(views, found, tilt)
+        if not first.found:  # a view without the part's edges: no pose from all views
+            return first
+        at = first.params
         bent = self._disagreeing(label_residuals(views, at))
         joint = refine_joint(views, at, tilt=tilt, drop_labels=bent, iterations=6)
         if not joint.found:

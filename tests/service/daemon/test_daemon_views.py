@@ -66,7 +66,7 @@ def test_a_view_out_of_order_or_missing_rejects_the_part_with_its_code(tmp_path,
     assert block["ERROR_CODE"] == ErrorCode.VIEW_SEQUENCE and Status(block["STATUS"]) & Status.ERROR
 
 
-def test_a_view_that_finds_nothing_ends_the_part_at_once(tmp_path):
+def test_a_view_the_inspector_cannot_use_ends_the_part_at_once(tmp_path):
     cfg = _cfg(tmp_path, (0, 20, 30, 40))
 
     async def main():
@@ -75,7 +75,7 @@ def test_a_view_that_finds_nothing_ends_the_part_at_once(tmp_path):
 
     out = asyncio.run(main())
     part = out["cycles"][0]
-    assert part["result_code"] == ResultCode.PART_NOT_FOUND and [v["view"] for v in part["views"]] == [0]
+    assert part["result_code"] == ResultCode.CAMERA_FAULT and [v["view"] for v in part["views"]] == [0]
 
 
 def _raw_part(port: int) -> dict:

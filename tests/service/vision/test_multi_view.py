@@ -106,3 +106,9 @@ def test_a_missing_view_is_a_clear_code_never_an_accept(bundle):
     assert r.code == ResultCode.VIEW_MISSING and "1 frame(s) for a bundle of 2 view(s)" in r.message
     r = inspector.combine([inspector.measure(1, frames[1]), inspector.measure(0, frames[0])])
     assert r.code == ResultCode.VIEW_MISSING and "in order" in r.message
+
+
+def test_a_blank_second_view_is_never_an_accept(bundle):
+    frames = _frames(bundle, InHandState(0.3, 0.2, 1.0))
+    r = MultiViewInspector(bundle).inspect([frames[0], np.full_like(frames[1], 30)])
+    assert not r.accept and r.code == ResultCode.PART_NOT_FOUND
