@@ -141,6 +141,10 @@ class ScriptedViews:
         problem = InspectionResult(ResultCode.CAMERA_FAULT, message=f"view {view}: black frame") if v == 0 else None
         return SimpleNamespace(view=view, value=v, problem=problem)
 
+    def inspect(self, images, *, reference_g_T_obj=None) -> InspectionResult:
+        """Both views at one trigger (two cameras)."""
+        return self.combine([self.measure(k, im) for k, im in enumerate(images)])
+
     def combine(self, measured, *, reference_g_T_obj=None) -> InspectionResult:
         assert [m.view for m in measured] == [0, 1]
         values = [m.value for m in measured]

@@ -82,6 +82,7 @@ class ActiveRecipe:
     part: str = ""  # from the bundle store: follows the part's active version
     pointer_mtime_ns: int | None = None  # the store's active pointer when this bundle was resolved
     views: int = 1  # views per part (VIEWS_EXPECTED)
+    cameras: tuple | None = None  # views of different cameras: each view's camera id, all grabbed at one trigger
     pending: list = field(default_factory=list)  # the current part's views measured so far (several views)
 
 
@@ -122,6 +123,10 @@ class Daemon:
             max_s=cam["reconnect_max_s"],
             on_change=self._camera_changed,
         )
+        # further cameras (two-camera views), by id; the main one is ``self.camera``
+        self.cameras = {cam["id"]: self.camera, **{
+            c["id"]: CameraRunner(make_camera(c), initial_s=c["reconnect_initial_s"], max_s=c["reconnect_max_s"],
+                                  on_change=self._camera_changed) for c in config["more_cameras"]}}
         self.recipes = {r["number"]: r for r in config["recipes"]}
         self.store = store_for(config)
         self.recipe: ActiveRecipe | None = None
@@ -153,7 +158,8 @@ class Daemon:
         # default 5 ms while a Modbus request waits: hand it over every 0.5 ms (restored at stop)
         self._switch_interval = sys.getswitchinterval()
         sys.setswitchinterval(_SWITCH_INTERVAL_S)
-        self.camera.start()
+        for c in self.cameras.values():
+            c.start()
         m = self.cfg["modbus"]
         rtu = RtuSettings(**m["rtu"]) if m["rtu"] else None
         self.endpoint = ModbusEndpoint(self.image, TcpSettings.from_config(m), rtu=rtu)
@@ -196,7 +202,7 @@ class Daemon:
         await asyncio.gather(*self._tasks, return_exceptions=True)
         if self.endpoint is not None:
             await self.endpoint.stop()
-        await self.camera.stop(timeout_s=1.0)
+        await asyncio.gather(*(c.stop(timeout_s=1.0) for c in self.cameras.values()))
         try:
             if self._latest_result is not self._saved_result:
                 await asyncio.wait_for(self._io.run(self.state.save_last_result, self._latest_result), 0.25)
@@ -253,7 +259,7 @@ class Daemon:
         return None
 
     def _camera_changed(self, ok: bool, message: str) -> None:
-        self.image.set_camera_ok(ok)
+        self.image.set_camera_ok(ok and all(c.ok for c in getattr(self, "cameras", {}).values()))
         if not ok:
             self.image.set_error(ErrorCode.CAMERA_FAULT)
         if self.started.is_set():
@@ -345,22 +351,27 @@ class Daemon:
             return _Outcome(InspectionResult(ResultCode.TIMEOUT, message=message), error=ErrorCode.INSPECTOR_BEHIND)
         t = self.cfg["timeouts"]
         t0 = time.perf_counter()
-        try:
-            frame = await self.camera.grab(after_ns=trigger_ns, timeout_s=t["grab_s"])
+        runners = [self.camera] if r.cameras is None else [self.cameras[c] for c in r.cameras]
+        try:  # several cameras (views at one trigger): one frame from each, grabbed together
+            frames = list(await asyncio.gather(*(c.grab(after_ns=trigger_ns, timeout_s=t["grab_s"]) for c in runners)))
         except GrabTimeout as e:
             return _Outcome(InspectionResult(ResultCode.TIMEOUT, message=str(e)), error=ErrorCode.GRAB_TIMEOUT)
         except CameraError as e:
-            code = ErrorCode.CAMERA_FAULT if e.lost or not self.camera.ok else ErrorCode.BAD_FRAME
+            code = ErrorCode.CAMERA_FAULT if e.lost or not all(c.ok for c in runners) else ErrorCode.BAD_FRAME
             return _Outcome(InspectionResult(ResultCode.CAMERA_FAULT, message=str(e)), error=code)
         self.image.frame_acquired()
+        frame = frames[0]
         cam = r.bundle.manifest["camera"]
-        if frame.shape != (cam["height"], cam["width"]):
-            message = f"frame {frame.shape[1]}x{frame.shape[0]} px, the bundle's camera is {cam['width']}x{cam['height']}"
-            return _Outcome(InspectionResult(ResultCode.CAMERA_FAULT, message=message), frame, ErrorCode.BAD_FRAME)
+        for f in frames:
+            if f.shape != (cam["height"], cam["width"]):
+                message = f"frame {f.shape[1]}x{f.shape[0]} px, the bundle's camera is {cam['width']}x{cam['height']}"
+                return _Outcome(InspectionResult(ResultCode.CAMERA_FAULT, message=message), f, ErrorCode.BAD_FRAME)
         t1 = time.perf_counter()
         timings = {"grab": 1000 * (t1 - t0)}
-        call = (functools.partial(r.inspector.inspect, frame, reference_g_T_obj=reference) if view is None
-                else functools.partial(_view_step, r.inspector, view, frame, list(r.pending), r.views, reference))
+        if view is not None:
+            call = functools.partial(_view_step, r.inspector, view, frame, list(r.pending), r.views, reference)
+        else:
+            call = functools.partial(r.inspector.inspect, frame if r.cameras is None else frames, reference_g_T_obj=reference)
         try:
             result = await self._inspect.run(call, timeout_s=t["inspect_s"])
         except asyncio.TimeoutError:
@@ -383,11 +394,11 @@ class Daemon:
         if self.recipe is None or self.recipe.views == 1:  # between a part's views the recipe stays as it is
             await self._follow_activation()
         r = self.recipe
-        if r is not None and r.views > 1:
+        if r is not None and r.views > 1 and r.cameras is None:
             await self._view_cycle(r, args)
             return
         out = await self._grab_and_inspect(args["trigger_ns"], r.reference_g_T_obj if r else None)
-        self._publish(args, out)
+        self._publish(args, out, view=0 if r is None else r.views - 1)
 
     async def _view_cycle(self, r: ActiveRecipe, args: dict) -> None:
         """One view of a part (VIEW, in order): a non-final one ends with VIEW_DONE, the final one (or any
@@ -521,9 +532,19 @@ class Daemon:
         except Exception as e:
             log.exception("recipe %d: the inspector could not be set up from %s", number, path)
             return ErrorCode.INSPECTION_ERROR if not isinstance(e, OSError) else ErrorCode.BUNDLE_INVALID
-        self.recipe = ActiveRecipe(number, bundle, inspector, reference, part, mtime, views=view_count(bundle.manifest))
+        views, cameras = view_count(bundle.manifest), None
+        ids = [bundle.manifest["inspection_pose"]["camera_id"]] + [v["camera_id"] for v in bundle.manifest["views"] or ()]
+        if len(set(ids)) > 1:
+            missing = [c for c in ids if c not in self.cameras]
+            if len(set(ids)) != len(ids) or missing:
+                why = (f"names camera(s) {', '.join(missing)} that the config lacks (camera.id, more_cameras)" if missing
+                       else f"mixes views of one camera with views of others ({ids})")
+                log.warning("recipe %d: %s %s", number, bundle.path, why)
+                return ErrorCode.BUNDLE_INVALID
+            cameras = tuple(ids)
+        self.recipe = ActiveRecipe(number, bundle, inspector, reference, part, mtime, views=views, cameras=cameras)
         self.image.set_active_recipe(number)
-        self.image.set_views_expected(self.recipe.views)
+        self.image.set_views_expected(1 if cameras else views)  # views the PLC presents, one trigger each
         if fallback:
             log.warning("recipe %d: %s; serving v%d, the last version that loaded", number, fallback[0], bundle.version)
             self.image.set_error(ErrorCode.BUNDLE_INVALID)
@@ -532,7 +553,8 @@ class Daemon:
             self.notifier.status(self._status_line())
             self._save_status()
         cam = bundle.manifest["camera"]
-        self.camera.camera.frame_size = (cam["width"], cam["height"])  # file sources check headers against it
+        for c in self.cameras.values():
+            c.camera.frame_size = (cam["width"], cam["height"])  # file sources check headers against it
         return None
 
     async def _recipe_command(self, args: dict) -> None:

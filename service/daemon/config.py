@@ -71,6 +71,33 @@ def _byte(v) -> str | None:
     return None if 0 <= v <= 255 else f"must be 0..255, got {v}"
 
 
+# one camera; the ``camera`` section and each of ``more_cameras``
+_CAMERA = Section(
+    {
+        "id": Value("str", "cam0", doc="the camera_id that a bundle's views name"),
+        "source": Value("str", choices=CAMERA_SOURCES),
+        "path": Value("str", "", doc="replay: a simulated set folder; folder: an image file or folder"),
+        "loop": Value("bool", True, doc="replay/folder: start again after the last frame"),
+        "reconnect_initial_s": Value("number", 1.0, check=positive, doc="first retry delay after a fault"),
+        "reconnect_max_s": Value("number", 30.0, check=positive, doc="retry delay cap (doubles up to it)"),
+        "depthai": Section(
+            {
+                "device": Value("str", "", doc="device id or IP; empty = first found"),
+                "socket": Value("str", "CAM_A", doc="dai.CameraBoardSocket name"),
+                "width": Value("int", 1920, check=positive, doc="px"),
+                "height": Value("int", 1080, check=positive, doc="px"),
+                "fps": Value("number", 10.0, check=positive),
+                "focus": Value("int", None, check=_byte, doc="manual lens position 0..255; null = auto"),
+                "exposure_us": Value("int", None, check=positive, doc="manual exposure (with iso); null = auto"),
+                "iso": Value("int", 400, check=positive, doc="sensor gain as ISO 100..1600"),
+                "search_timeout_ms": Value("int", 2000, check=positive, doc="how long one connect try looks"),
+            },
+            optional=True,
+        ),
+    }
+)
+
+
 SCHEMA = Section(
     {
         "modbus": Section(
@@ -100,29 +127,10 @@ SCHEMA = Section(
             },
             optional=True,
         ),
-        "camera": Section(
-            {
-                "source": Value("str", choices=CAMERA_SOURCES),
-                "path": Value("str", "", doc="replay: a simulated set folder; folder: an image file or folder"),
-                "loop": Value("bool", True, doc="replay/folder: start again after the last frame"),
-                "reconnect_initial_s": Value("number", 1.0, check=positive, doc="first retry delay after a fault"),
-                "reconnect_max_s": Value("number", 30.0, check=positive, doc="retry delay cap (doubles up to it)"),
-                "depthai": Section(
-                    {
-                        "device": Value("str", "", doc="device id or IP; empty = first found"),
-                        "socket": Value("str", "CAM_A", doc="dai.CameraBoardSocket name"),
-                        "width": Value("int", 1920, check=positive, doc="px"),
-                        "height": Value("int", 1080, check=positive, doc="px"),
-                        "fps": Value("number", 10.0, check=positive),
-                        "focus": Value("int", None, check=_byte, doc="manual lens position 0..255; null = auto"),
-                        "exposure_us": Value("int", None, check=positive, doc="manual exposure (with iso); null = auto"),
-                        "iso": Value("int", 400, check=positive, doc="sensor gain as ISO 100..1600"),
-                        "search_timeout_ms": Value("int", 2000, check=positive, doc="how long one connect try looks"),
-                    },
-                    optional=True,
-                ),
-            }
-        ),
+        "camera": _CAMERA,
+        "more_cameras": ListOf(_CAMERA, default=list,
+                               doc="further cameras (each with its id) that see the part at the same trigger: a bundle "
+                                   "whose views name different cameras grabs one frame from each"),
         "recipes": ListOf(
             Section(
                 {
@@ -185,10 +193,15 @@ def load_config(path: str | Path) -> dict:
     def resolve(p: str) -> str:
         return str((base / p)) if p and not Path(p).is_absolute() else p
 
+    ids = set()
+    for where, cam in [("camera", cfg["camera"])] + [(f"more_cameras[{i}]", c) for i, c in enumerate(cfg["more_cameras"])]:
+        if cam["source"] in ("replay", "folder") and not cam["path"]:
+            raise ConfigError(f"{path}: {where}.path: required for the {cam['source']} source")
+        if cam["id"] in ids:
+            raise ConfigError(f"{path}: {where}.id: camera '{cam['id']}' is listed twice")
+        ids.add(cam["id"])
+        cam["path"] = resolve(cam["path"])
     cam = cfg["camera"]
-    if cam["source"] in ("replay", "folder") and not cam["path"]:
-        raise ConfigError(f"{path}: camera.path: required for the {cam['source']} source")
-    cam["path"] = resolve(cam["path"])
     seen = set()
     for i, r in enumerate(cfg["recipes"]):
         if r["number"] in seen:

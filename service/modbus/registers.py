@@ -106,7 +106,8 @@ FIELDS: tuple[Field, ...] = (
                                       "6 no recipe, 8 view missing or out of order, 9 part tilted beyond its limit"),
     _F("FAILED_PIN_COUNT", 107, "u16"),
     _F("CYCLE_MS", 108, "u16", unit="ms", doc="trigger -> result, saturates at 65535"),
-    _F("VIEWS_EXPECTED", 109, "u16", doc="views the active recipe inspects per part (1: one trigger per part)"),
+    _F("VIEWS_EXPECTED", 109, "u16", doc="views the PLC presents per part, one TRIGGER each (1: one trigger per part, "
+                                         "also for views of several cameras seen at once)"),
     _F("DX_MM", 110, "f32", unit="mm", doc="correction in the TCP frame"),
     _F("DY_MM", 112, "f32", unit="mm"),
     _F("DTHETA_DEG", 114, "f32", unit="deg"),

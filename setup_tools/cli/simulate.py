@@ -70,6 +70,7 @@ def _simulate(args) -> Report:
         bit_depth=args.bit_depth,
         protocol=args.protocol,
         pose=args.pose,
+        views=tuple(n.strip() for n in args.views.split(",")) if args.views else (),
         jitter=1 if args.fast else 4,
         appearance=looks,
         shading=args.appearance_model,
@@ -97,6 +98,8 @@ def add_commands(sub) -> None:
     p.add_argument("--cell", help="cell description YAML (default: the paper-like cell)")
     p.add_argument("--grasp", help="grasp YAML with g_T_obj (default: automatic grasp on the body)")
     p.add_argument("--pose", help="inspection pose name from the cell (default: the first)")
+    p.add_argument("--views", help="several inspection poses 'a,b': every frame rendered in each, the same in-hand state "
+                                   "(frame_NNNN.png the first, frame_NNNN.viewK.png the others)")
     p.add_argument("--units", choices=["m", "mm", "in"], help="units of a CAD file that does not state them")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--dx-mm", type=float, help="in-hand slip +- along grasp x, mm (default: the cell's)")

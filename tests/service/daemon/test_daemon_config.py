@@ -48,6 +48,10 @@ def test_minimal_config_defaults_and_relative_paths(tmp_path):
         ("camera: {source: replay}\n", "camera.path: required for the replay source"),
         ("camera: {source: replay, path: x}\nrecipes: [{number: 1, bundle: a}, {number: 1, bundle: b}]\n", "recipes[1].number: recipe 1 is listed twice"),
         ("camera: {source: replay, path: x}\nstartup_recipe: 3\n", "startup_recipe: 3 is not in recipes"),
+        ("camera: {source: replay, path: x}\nmore_cameras: [{source: replay, path: y}]\n",
+         "more_cameras[0].id: camera 'cam0' is listed twice"),
+        ("camera: {source: replay, path: x}\nmore_cameras: [{id: cam1, source: folder}]\n",
+         "more_cameras[0].path: required for the folder source"),
     ],
 )
 def test_mistakes_name_file_line_and_key(tmp_path, text, message):

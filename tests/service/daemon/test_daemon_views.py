@@ -10,7 +10,7 @@ import struct
 import pytest
 
 from bundle_support import two_view_arrays, two_view_manifest
-from daemon_support import port_of, running, views_factory, write_config
+from daemon_support import port_of, running, views_factory, write_config, write_frames
 from modbus_support import RawModbusTcp
 from service.bundle.archive import write_bundle
 from service.modbus.client import PlcClient
@@ -24,15 +24,19 @@ def _cfg(tmp_path, frames):
     return write_config(tmp_path, {"recipes": [{"number": 1, "bundle": str(bundle)}], "startup_recipe": 1}, frames=frames)
 
 
+def _plc_sim(cfg, make, **kwargs) -> dict:
+    """plc-sim against the daemon of ``cfg`` with the inspectors ``make`` makes."""
+    async def main():
+        async with running(cfg, inspector_factory=make) as d:
+            return await run_plc_sim("127.0.0.1", port_of(d), **kwargs)
+
+    return asyncio.run(main())
+
+
 def test_two_views_per_part_through_plc_sim(tmp_path):
     cfg = _cfg(tmp_path, (10, 20, 30, 40))  # part 1: views 10, 20; part 2: views 30, 40
     make = views_factory()
-
-    async def main():
-        async with running(cfg, inspector_factory=make) as d:
-            return await run_plc_sim("127.0.0.1", port_of(d), cycles=2)
-
-    out = asyncio.run(main())
+    out = _plc_sim(cfg, make, cycles=2)
     assert out["ok"], out
     assert out["views_expected"] == 2
     first, second = out["cycles"]
@@ -67,13 +71,7 @@ def test_a_view_out_of_order_or_missing_rejects_the_part_with_its_code(tmp_path,
 
 
 def test_a_view_the_inspector_cannot_use_ends_the_part_at_once(tmp_path):
-    cfg = _cfg(tmp_path, (0, 20, 30, 40))
-
-    async def main():
-        async with running(cfg, inspector_factory=views_factory()) as d:
-            return await run_plc_sim("127.0.0.1", port_of(d), cycles=1)
-
-    out = asyncio.run(main())
+    out = _plc_sim(_cfg(tmp_path, (0, 20, 30, 40)), views_factory(), cycles=1)
     part = out["cycles"][0]
     assert part["result_code"] == ResultCode.CAMERA_FAULT and [v["view"] for v in part["views"]] == [0]
 
@@ -116,3 +114,28 @@ def test_an_independent_master_drives_two_views_at_the_documented_addresses(tmp_
     assert b[9] == 2  # VIEWS_EXPECTED at 109
     assert b[6] == 0 and b[5] == 1  # RESULT_CODE accept, RESULT_ID 1
     assert struct.unpack(">f", struct.pack(">HH", b[50], b[51]))[0] == pytest.approx(0.5)  # TILT_DEG at 150-151
+
+
+def test_two_cameras_see_both_views_at_one_trigger_one_handshake(tmp_path):
+    manifest = two_view_manifest()
+    manifest["views"][0]["camera_id"] = "cam1"
+    bundle = write_bundle(tmp_path / "two_cams.pinb", manifest, two_view_arrays())
+    write_frames(tmp_path / "frames1", (70, 90))
+    cfg = write_config(tmp_path, {"recipes": [{"number": 1, "bundle": str(bundle)}], "startup_recipe": 1,
+                                  "more_cameras": [{"id": "cam1", "source": "replay", "path": "frames1"}]}, frames=(10, 30))
+    make = views_factory()
+    out = _plc_sim(cfg, make, cycles=2)
+    assert out["ok"], out
+    assert out["views_expected"] == 1  # one trigger per part: the PLC's plain handshake
+    assert [c["dx_mm"] for c in out["cycles"]] == [pytest.approx(0.4), pytest.approx(0.6)]  # (10 + 70) / 200, (30 + 90) / 200
+    assert [c["result_id"] for c in out["cycles"]] == [1, 2]
+    assert make.made[-1].calls == [(0, 10.0), (1, 70.0), (0, 30.0), (1, 90.0)]
+
+
+def test_a_bundle_naming_a_camera_the_config_lacks_is_refused(tmp_path):
+    manifest = two_view_manifest()
+    manifest["views"][0]["camera_id"] = "cam7"
+    bundle = write_bundle(tmp_path / "two_cams.pinb", manifest, two_view_arrays())
+    cfg = write_config(tmp_path, {"recipes": [{"number": 1, "bundle": str(bundle)}]}, frames=(10, 30))
+    out = _plc_sim(cfg, views_factory(), cycles=0, recipe=1)
+    assert not out["ok"] and out["recipe_load"]["error_code"] == ErrorCode.BUNDLE_INVALID
