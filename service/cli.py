@@ -147,32 +147,58 @@ def _status(args) -> Report:
 
 
 def _inspect(args) -> Report:
-    """Offline inspection of image files with a bundle: the device's own pipeline, no daemon."""
+    """Offline inspection of image files with a bundle: the device's own pipeline, no daemon.  A bundle of
+    several views takes each part's views together: ``NAME.png`` and ``NAME.viewK.png`` (as simulate writes)."""
     from pathlib import Path
 
     from service.bundle.archive import read_bundle
+    from service.bundle.contract import view_count
+    from service.vision.multi_view import MultiViewInspector
     from service.vision.pipeline import Inspector
 
-    inspector = Inspector(read_bundle(args.bundle))
+    bundle = read_bundle(args.bundle)
+    views = view_count(bundle.manifest)
+    inspector = Inspector(bundle) if views == 1 else MultiViewInspector(bundle)
     path = Path(args.images)
     if not path.exists():
         raise UserError(f"{path}: no such image file or folder")
     files = sorted(p for p in path.iterdir() if p.suffix.lower() in (".png", ".tif", ".tiff", ".bmp", ".jpg")) if path.is_dir() else [path]
     if not files:
         raise UserError(f"{path}: no images (.png .tif .bmp .jpg)")
+    parts = [[f] for f in files] if views == 1 else _view_groups(files, views)
     rows, lines = [], []
-    for f in files:
-        image = cv2.imread(str(f), cv2.IMREAD_UNCHANGED)
-        if image is None or image.ndim != 2:
-            raise UserError(f"{f}: not a readable grey image")
-        r = inspector.inspect(image)
-        rows.append({"image": str(f), **r.to_dict()})
+    for group in parts:
+        images = []
+        for f in group:
+            image = cv2.imread(str(f), cv2.IMREAD_UNCHANGED)
+            if image is None or image.ndim != 2:
+                raise UserError(f"{f}: not a readable grey image")
+            images.append(image)
+        r = inspector.inspect(images[0] if views == 1 else images)
+        rows.append({"image": str(group[0]), **r.to_dict(), **({} if views == 1 else {"view_images": [str(f) for f in group]})})
         verdict = "ACCEPT" if r.accept else f"REJECT {r.code.name.lower()}"
-        lines.append(f"{f.name}: {verdict}  dx {r.dx_mm:+.3f} mm  dy {r.dy_mm:+.3f} mm  dtheta {r.dtheta_deg:+.3f} deg  "
+        tilt = f"  tilt {r.tilt_deg:.2f} deg" if views > 1 else ""
+        lines.append(f"{group[0].name}: {verdict}  dx {r.dx_mm:+.3f} mm  dy {r.dy_mm:+.3f} mm  dtheta {r.dtheta_deg:+.3f} deg{tilt}  "
                      f"score {r.match_score:.2f}  {r.timings_ms.get('total', 0):.0f} ms" + (f"  ({r.message})" if r.message else ""))
     accepted = sum(r["accept"] for r in rows)
     lines.append(f"{accepted}/{len(rows)} accepted")
     return Report({"results": rows, "accepted": accepted, "images": len(rows)}, "\n".join(lines))
+
+
+def _view_groups(files: list, views: int) -> list[list]:
+    """Files grouped per part: ``NAME.ext`` then ``NAME.view1.ext`` ...; a part missing a view is a user error."""
+    import re
+
+    named = {}
+    for f in files:
+        m = re.match(r"^(.*?)(?:\.view(\d+))?$", f.stem)
+        named.setdefault(m.group(1), {})[int(m.group(2) or 0)] = f
+    groups = []
+    for stem, by_view in sorted(named.items()):
+        if sorted(by_view) != list(range(views)):
+            raise UserError(f"{stem}: views {sorted(by_view)} found, the bundle has {views} (NAME.png, NAME.view1.png, ...)")
+        groups.append([by_view[k] for k in range(views)])
+    return groups
 
 
 def _store(args):

@@ -25,3 +25,22 @@ def test_inspect_a_folder_of_frames(tmp_path):
 def test_inspect_bad_paths_are_one_line_errors(tmp_path):
     p = run("inspect", tmp_path / "missing.pinb", tmp_path, module="service.cli")
     assert p.returncode == 2 and "missing.pinb" in p.stderr and len(p.stderr.strip().splitlines()) == 1
+
+
+def test_inspect_takes_each_parts_views_together_with_a_two_view_bundle(tmp_path):
+    b = run("build", "led5mm", "-o", tmp_path / "l.pinb", "--hole-diameter", "0.9", "--views", 2, "--pose", "left30,right60",
+            module="setup_tools.cli")
+    assert b.returncode == 0, b.stderr
+    sim = run("simulate", "led5mm", "--frames", 2, "--out", tmp_path / "set", "--noise", 2, "--views", "left30,right60",
+              module="setup_tools.cli")
+    assert sim.returncode == 0, sim.stderr
+    assert (tmp_path / "set" / "frame_0001.view1.png").is_file()
+    p = run("inspect", tmp_path / "l.pinb", tmp_path / "set", "--json", module="service.cli")
+    assert p.returncode == 0, p.stderr
+    out = json.loads(p.stdout)
+    assert out["images"] == 2 and out["accepted"] == 2
+    assert [r["views"] for r in out["results"]] == [2, 2]
+    assert [r["view_images"][1].rsplit("/", 1)[1] for r in out["results"]] == ["frame_0000.view1.png", "frame_0001.view1.png"]
+    (tmp_path / "set" / "frame_0001.view1.png").unlink()
+    p = run("inspect", tmp_path / "l.pinb", tmp_path / "set", module="service.cli")
+    assert p.returncode == 2 and "frame_0001: views [0] found, the bundle has 2" in p.stderr
