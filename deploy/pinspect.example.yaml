@@ -39,6 +39,11 @@ camera:
     exposure_us: 4000    # manual exposure (leave out for auto exposure)
     iso: 400             # sensor gain with manual exposure, 100..1600
     search_timeout_ms: 2000
+  # id: cam0             # the camera_id a bundle's views name (default cam0)
+# more_cameras:          # a second camera that sees the part at the same trigger (bundles built with --views 2
+#   - id: cam1           # from a cell whose second pose names camera_id: cam1); same keys as camera
+#     source: depthai
+#     depthai: {device: "", socket: CAM_B}   # e.g. the other sensor of a stereo OAK
 
 recipes:                 # the PLC's RECIPE number -> a part in the bundle store, or a bundle file
   - {number: 1, part: led5mm}        # its active version (pinspect bundle install / activate / rollback);
