@@ -6,7 +6,11 @@ insertion of the true part after the reported correction) at scale.  Prints the 
 (truth bent / straight vs device reject / accept), the insertion success rate and the cycle-time
 distribution (PLC trigger -> RESULT_VALID).
 
-Usage: python benchmarks/bench_system.py [--components 50] [--out .cache/bench_system]
+With ``--views`` the two-view run follows (``insertion_demo.run_views_demo``: the LED with two views,
+each bent pin bent along the first camera's line of sight, through the daemon view by view): its
+table beside the one-view one, and what the first view alone decides on the same frames.
+
+Usage: python benchmarks/bench_system.py [--components 50] [--out .cache/bench_system] [--views]
 """
 
 from __future__ import annotations
@@ -17,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from setup_tools.demo.insertion_demo import format_table, run_demo
+from setup_tools.demo.insertion_demo import format_table, format_views_table, run_demo, run_views_demo
 
 # two-row parts (header_2x5, dip8) need an oblique inspection pose, which the pose selection (issue 4)
 # will choose; in the front view one row hides the other
@@ -28,6 +32,7 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--components", type=int, default=50, help="per part (half get a bent pin)")
     ap.add_argument("--out", type=Path, default=Path(".cache/bench_system"))
+    ap.add_argument("--views", action="store_true", help="also the two-view run (the LED)")
     args = ap.parse_args()
     report = run_demo(args.out, parts=PARTS, components=args.components, bent=args.components // 2, seed=101,
                       show_progress=False)
@@ -48,6 +53,11 @@ def main() -> None:
     print(f"cycle time ms: p50 {np.percentile(cycle_ms, 50):.0f}, p90 {np.percentile(cycle_ms, 90):.0f}, "
           f"p99 {np.percentile(cycle_ms, 99):.0f}, max {cycle_ms.max():.0f}")
     print(f"timings s: {report['timings_s']}")
+    if args.views:
+        views = run_views_demo(args.out, components=args.components, bent=args.components // 2, seed=101,
+                               show_progress=False)
+        print()
+        print(format_views_table(views))
     (args.out / "summary.json").write_text(json.dumps({"confusion": {"bent_rejected": int((bent & rejected).sum()),
         "bent_accepted": int((bent & ~rejected).sum()), "straight_rejected": int((~bent & rejected).sum()),
         "straight_accepted": int((~bent & ~rejected).sum())}, "cycle_ms_p50": float(np.percentile(cycle_ms, 50)),
