@@ -382,6 +382,7 @@ def _selection_summary(selection: PoseSelection) -> dict:
         "turn_range_deg": float(max(abs(selection.angles_deg[0]), abs(selection.angles_deg[-1]))),
         "candidates": [{"name": c.name, "status": c.status, "score": round(c.score, 4), "complete": c.complete}
                        for c in selection.candidates],
+        **({"pair": selection.chosen_pair.to_dict()} if selection.chosen_pair is not None else {}),
     }
 
 

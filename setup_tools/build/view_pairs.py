@@ -15,7 +15,7 @@ leaving a pin under half its allowed deviation is passed over for the next, as a
 from __future__ import annotations
 
 import itertools
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -86,8 +86,6 @@ def rank_pairs(candidates, part: PartMesh, cell: Cell, grasp: Grasp, *, fully_vi
 def pair_quality(pair: ViewPair, qualities: dict, part: PartMesh, cell: Cell, grasp: Grasp) -> ViewPair:
     """``pair`` with the circle rule's guard band (worst pin) and accept share from its views' predicted
     pin qualities (``qualities``: {pose name: PoseQuality})."""
-    from dataclasses import replace
-
     qa, qb = (qualities[n] for n in pair.names)
     if not qa.pins or not qb.pins:
         return replace(pair, vector_guard_band_mm=None, accept_share=float("-inf"))

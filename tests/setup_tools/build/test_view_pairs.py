@@ -54,3 +54,29 @@ def test_views_are_checked_before_any_render():
         select_pose(part, cell, grasp, views=2)
     with pytest.raises(UserError, match="2 view\\(s\\) asked for, 1 pose\\(s\\) named"):
         select_pose(part, _cell(*POSES), grasp, views=2, pose_name="front")
+
+
+def test_build_with_two_views_picks_the_pair_90_deg_apart_and_shows_both(tmp_path):
+    import cv2
+
+    from service.bundle.archive import read_bundle
+    from setup_tools.build.bundle_builder import build_bundle
+    from setup_tools.cell.description import default_cell
+
+    cell = default_cell()
+    part = make_part("led5mm")
+    report = build_bundle(part, cell, default_grasp(part, cell.gripper), tmp_path / "led.pinb", views=2,
+                          hole_diameter_mm=0.9)
+    sel = report.selection
+    assert sel.views == ("left30", "right60") and report.pose == "left30 + right60"
+    pair = sel.chosen_pair
+    assert pair.separation_deg > 85 and pair.vector_guard_band_mm < 0.05 and not pair.poor
+    table = report.text()
+    assert "* left30 + right60" in table and "view pairs" in table
+    assert sum(line.startswith("* ") for line in table.splitlines()) == 3  # two poses starred, one pair
+    sheet = cv2.imread(str(report.sheet))
+    assert sheet is not None and sheet.shape[0] > 2 * 480  # two rows of poses and the pair's line
+    m = read_bundle(report.bundle).manifest
+    assert m["schema_version"] == 3 and [v["name"] for v in m["views"]] == ["right60"]
+    assert m["inspection"]["vector_guard_band_mm"] == pytest.approx(pair.vector_guard_band_mm)
+    assert m["inspection_pose"]["selection"]["pair"]["views"] == ["left30", "right60"]
