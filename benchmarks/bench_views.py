@@ -157,22 +157,27 @@ def bench_part(name: str, args) -> dict:
         # tilted parts: tip error of the measured pose
         two.max_tilt_deg = None  # the pose is what is measured here, not the reject
         tips = np.array([p.tip_mm for p in part.pins])
-        e1, e2, et = [], [], []
+        e1, e2, et, rejected = [], [], [], {"one_view": {}, "two_views": {}}
         for i in range(args.tilted):
             state = _state(rng, cell, tilt_max=args.max_tilt)
             frames = views.frames(part, state, rng)
             truth = T.apply(state.g_T_obj(grasp), tips)
             r1 = one.inspect(frames[0])
             r2 = _run_two(two, frames)[0]
-            for r, errs in ((r1, e1), (r2, e2)):
-                if r.g_T_obj is not None:
+            for r, errs, key in ((r1, e1, "one_view"), (r2, e2, "two_views")):
+                if r.g_T_obj is not None:  # every pose reported, accepted or not (the one view rejects most tilts)
                     errs.append(float(np.max(np.linalg.norm(T.apply(np.reshape(r.g_T_obj, (4, 4)), tips) - truth, axis=1))))
+                if not r.accept:
+                    rejected[key][r.code.name] = rejected[key].get(r.code.name, 0) + 1
+                    if key == "two_views" and args.verbose:
+                        print(f"  tilted {i}: two views {r.code.name} at tilt {state.tilt_deg:.2f} deg: {r.message}", flush=True)
             et.append(abs(r2.tilt_deg - state.tilt_deg))
-        out["tilted"] = {"parts": args.tilted, "max_tilt_deg": args.max_tilt,
+        out["tilted"] = {"parts": args.tilted, "max_tilt_deg": args.max_tilt, "rejected": rejected,
                          "tip_error_mm_one_view": _stats(e1), "tip_error_mm_two_views": _stats(e2),
                          "tilt_error_deg": _stats(et)}
         print(f"{name}: tilted 0..{args.max_tilt} deg ({args.tilted}): tip error one view {out['tilted']['tip_error_mm_one_view']}, "
-              f"two views {out['tilted']['tip_error_mm_two_views']}; tilt error {out['tilted']['tilt_error_deg']} deg", flush=True)
+              f"two views {out['tilted']['tip_error_mm_two_views']}; tilt error {out['tilted']['tilt_error_deg']} deg; "
+              f"rejected (straight, tilted parts) {rejected}", flush=True)
     out["time_ms"] = {k: round(float(np.median(v)), 1) for k, v in times.items() if v}
     if out["time_ms"]:
         t = out["time_ms"]

@@ -94,18 +94,17 @@ def _view_rows(model: MatchModel, frame: SearchFrame, params, search: float, dro
 
 
 def label_residuals(views: list[tuple[MatchModel, SearchFrame]], params, *, search_px: float = _WHOLE_SEARCH_PX[0]) -> dict:
-    """{label: median |point-to-edge distance| (px) over all views} of the whole model at ``params`` (5,):
-    who disagrees with the pose before a fit with the whole leads can lean towards a bent one."""
-    labels, res = [], []
+    """{label: its median |point-to-edge distance| (px) in the view where it is largest} of the whole model
+    at ``params`` (5,): who disagrees with the pose (a bend shows in the view it is across, and only there)."""
+    out: dict = {}
     for model, frame in views:
         got = _view_rows(model, frame, np.asarray(params, dtype=np.float64), search_px, (), True)
-        if got is not None:
-            labels.append(got[2])
-            res.append(np.abs(got[0]))
-    if not labels:
-        return {}
-    lab, r = np.concatenate(labels), np.concatenate(res)
-    return {int(k): float(np.median(r[lab == k])) for k in np.unique(lab)}
+        if got is None:
+            continue
+        r, lab = np.abs(got[0]), got[2]
+        for k in np.unique(lab):
+            out[int(k)] = max(out.get(int(k), 0.0), float(np.median(r[lab == k])))
+    return out
 
 
 def refine_joint(views: list[tuple[MatchModel, SearchFrame]], start, *, tilt: bool = True, whole: bool = True,

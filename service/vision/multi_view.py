@@ -175,8 +175,8 @@ class MultiViewInspector:
 
     def _first_fit(self, views, measured: list[ViewMeasurement], tilt: bool) -> JointPose:
         """The body-and-bases fit from the views' mean pose, or, where the views disagree (one view's match
-        landed on a wrong pose), from each view's pose: the fit that keeps the most points, then the
-        smallest residual, wins."""
+        landed on a wrong pose), from each view's pose: the fit whose whole model scores best over all
+        views wins."""
         poses = np.array([(v.match.dx_mm, v.match.dy_mm, np.radians(v.match.dtheta_deg)) for v in measured])
         spread = poses.max(axis=0) - poses.min(axis=0)
         starts = [poses.mean(axis=0)]
@@ -185,19 +185,27 @@ class MultiViewInspector:
         fits = [f for f in (refine_joint(views, s, tilt=tilt, whole=False, iterations=3) for s in starts) if f.found]
         if not fits:
             return refine_joint(views, starts[0], tilt=tilt, whole=False, iterations=3)
-        most = max(sum(f.points) for f in fits)
-        return min((f for f in fits if sum(f.points) >= 0.9 * most), key=lambda f: f.residual_px)
+        if len(fits) == 1:
+            return fits[0]
+        # the whole model's score in every view decides: slid along its leads a fit still finds edges
+        # on them, but the tips and the body no longer match
+        return max(fits, key=lambda f: sum(model.refiner.score(frame, f.params[:3]) for model, frame in views))
 
     def _tilt_or_bend(self, views, joint: JointPose, dropped: tuple) -> JointPose:
         """A tilt is the whole part's: leaving any one pin out of the fit keeps it.  A tilt that one pin
         carries (its bend leaning the weak turn about the leads' axis) shrinks by more than
-        ``TILT_CARRIED_DEG`` without that pin: the fit without it is the pose, the pin is judged there."""
+        ``TILT_CARRIED_DEG`` without that pin, and the pin then disagrees with the pose of the others:
+        the fit without it is the pose, the pin is judged there."""
         best = joint
         for pin in self.views[0].pins:
             if pin.index in dropped:
                 continue
             alone = refine_joint(views, joint.params, tilt=True, drop_labels=dropped + (pin.index,), iterations=6)
-            if alone.found and alone.tilt_deg < best.tilt_deg - TILT_CARRIED_DEG:
+            if not alone.found or alone.tilt_deg >= best.tilt_deg - TILT_CARRIED_DEG:
+                continue
+            # a bend only if the pin left out then disagrees with the others' pose; with one lead fewer a
+            # two-lead part's turn about its leads is looser, and a lower tilt alone proves nothing
+            if pin.index in self._disagreeing(label_residuals(views, alone.params)):
                 best = alone
         return best
 
