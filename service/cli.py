@@ -67,6 +67,18 @@ def _run(args) -> Report:
     return Report({"config": str(args.config), "stopped": True})
 
 
+def _view_order(text: str | None) -> list[int] | None:
+    if text is None:
+        return None
+    try:
+        order = [int(v) for v in text.split(",")]
+    except ValueError:
+        raise UserError(f"--view-order {text!r}: expected view numbers separated by commas, e.g. 0,1") from None
+    if not order or min(order) < 0 or max(order) > 0xFFFF:
+        raise UserError(f"--view-order {text!r}: view numbers must be 0..65535")
+    return order
+
+
 def _plc_sim(args) -> Report:
     from service.modbus.plc_sim import run_plc_sim
 
@@ -83,6 +95,7 @@ def _plc_sim(args) -> Report:
             word_order=args.word_order,
             timeout_s=args.timeout,
             poll_s=args.poll_ms / 1000,
+            view_order=_view_order(args.view_order),
         )
     )
     lines = []
@@ -90,10 +103,13 @@ def _plc_sim(args) -> Report:
         r = out["recipe_load"]
         lines.append(f"recipe {r['recipe']}: {'loaded' if r['loaded'] else 'FAILED (' + r['error_name'] + ')'}")
     for c in out["cycles"]:
+        views = "".join(f"  view {v['view']} {'VIEW_DONE' if v['view_done'] else 'result'} {v['trigger_to_step_ms']:.1f} ms"
+                        for v in c.get("views", ()))
+        tilt = f"  tilt {c['tilt_deg']:.2f}°" if "tilt_deg" in c else ""
         lines.append(
             f"#{c['tag']}: {c['code_name']:<17} dx {c['dx_mm']:+.3f} mm  dy {c['dy_mm']:+.3f} mm  "
-            f"dθ {c['dtheta_deg']:+.3f}°  score {c['match_score']:.3f}  failed pins {c['failed_pin_count']}  "
-            f"{c['trigger_to_valid_ms']:.1f} ms"
+            f"dθ {c['dtheta_deg']:+.3f}°{tilt}  score {c['match_score']:.3f}  failed pins {c['failed_pin_count']}  "
+            f"{c['trigger_to_valid_ms']:.1f} ms{views}"
         )
     t = out["summary"]["trigger_to_valid_ms"]
     if t:
@@ -132,15 +148,20 @@ def _status(args) -> Report:
 
 
 def _inspect(args) -> Report:
-    """Offline inspection of image files with a bundle: the device's own pipeline, no daemon."""
+    """Offline inspection of image files with a bundle: the device's own pipeline, no daemon.  A bundle of
+    several views takes each part's views together: ``NAME.png`` and ``NAME.viewK.png`` (as simulate writes)."""
     from pathlib import Path
 
     from service.atomic_file import atomic_write
     from service.bundle.archive import read_bundle
     from service.vision.overlay import draw_overlay, encode
+    from service.bundle.contract import view_count
+    from service.vision.multi_view import MultiViewInspector
     from service.vision.pipeline import Inspector
 
-    inspector = Inspector(read_bundle(args.bundle))
+    bundle = read_bundle(args.bundle)
+    views = view_count(bundle.manifest)
+    inspector = Inspector(bundle) if views == 1 else MultiViewInspector(bundle)
     path = Path(args.images)
     if not path.exists():
         raise UserError(f"{path}: no such image file or folder")
@@ -153,19 +174,24 @@ def _inspect(args) -> Report:
             overlays.mkdir(parents=True, exist_ok=True)
         except OSError as e:
             raise UserError(f"--overlay {overlays}: cannot create the folder ({e.strerror or e})") from None
+    parts = [[f] for f in files] if views == 1 else _view_groups(files, views)
     rows, lines = [], []
-    for f in files:
-        image = cv2.imread(str(f), cv2.IMREAD_UNCHANGED)
-        if image is None or image.ndim != 2:
-            raise UserError(f"{f}: not a readable grey image")
-        r = inspector.inspect(image)
-        rows.append({"image": str(f), **r.to_dict()})
-        if overlays is not None:
-            picture = overlays / f"{f.stem}.overlay.png"
-            atomic_write(picture, encode(draw_overlay(image, r, inspector)), durable=False)
+    for group in parts:
+        images = []
+        for f in group:
+            image = cv2.imread(str(f), cv2.IMREAD_UNCHANGED)
+            if image is None or image.ndim != 2:
+                raise UserError(f"{f}: not a readable grey image")
+            images.append(image)
+        r = inspector.inspect(images[0] if views == 1 else images)
+        rows.append({"image": str(group[0]), **r.to_dict(), **({} if views == 1 else {"view_images": [str(f) for f in group]})})
+        if overlays is not None:  # several views: the last view's frame with the combined result's band
+            picture = overlays / f"{group[0].stem}.overlay.png"
+            atomic_write(picture, encode(draw_overlay(images[-1], r, inspector)), durable=False)
             rows[-1]["overlay"] = str(picture)
         verdict = "ACCEPT" if r.accept else f"REJECT {r.code.name.lower()}"
-        lines.append(f"{f.name}: {verdict}  dx {r.dx_mm:+.3f} mm  dy {r.dy_mm:+.3f} mm  dtheta {r.dtheta_deg:+.3f} deg  "
+        tilt = f"  tilt {r.tilt_deg:.2f} deg" if views > 1 else ""
+        lines.append(f"{group[0].name}: {verdict}  dx {r.dx_mm:+.3f} mm  dy {r.dy_mm:+.3f} mm  dtheta {r.dtheta_deg:+.3f} deg{tilt}  "
                      f"score {r.match_score:.2f}  {r.timings_ms.get('total', 0):.0f} ms" + (f"  ({r.message})" if r.message else ""))
     accepted = sum(r["accept"] for r in rows)
     lines.append(f"{accepted}/{len(rows)} accepted")
@@ -226,6 +252,22 @@ def _teach_offline(cfg: dict, number: int, frame_file: str) -> Report:
     data.update(ok=True, path=str(path))
     return Report(data, f"recipe {number}: reference taught from {frame_file} into {path} "
                         "(a running daemon takes it at its next recipe load or restart)")
+
+
+def _view_groups(files: list, views: int) -> list[list]:
+    """Files grouped per part: ``NAME.ext`` then ``NAME.view1.ext`` ...; a part missing a view is a user error."""
+    import re
+
+    named = {}
+    for f in files:
+        m = re.match(r"^(.*?)(?:\.view(\d+))?$", f.stem)
+        named.setdefault(m.group(1), {})[int(m.group(2) or 0)] = f
+    groups = []
+    for stem, by_view in sorted(named.items()):
+        if sorted(by_view) != list(range(views)):
+            raise UserError(f"{stem}: views {sorted(by_view)} found, the bundle has {views} (NAME.png, NAME.view1.png, ...)")
+        groups.append([by_view[k] for k in range(views)])
+    return groups
 
 
 def _store(args):
@@ -348,6 +390,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--word-order", choices=("big", "little"), default="big", help="32-bit word order of the device")
     p.add_argument("--timeout", type=float, default=5.0, help="seconds to wait for each handshake step")
     p.add_argument("--poll-ms", type=float, default=2.0, help="ms between STATUS polls, like a PLC task's scan (default 2)")
+    p.add_argument("--view-order", help="VIEW values sent per part, e.g. '0,1' (default: 0 .. VIEWS_EXPECTED - 1; "
+                                        "another order commissions the PLC's VIEW_MISSING path)")
     add_json_flag(p)
     p.set_defaults(func=_plc_sim)
 

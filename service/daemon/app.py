@@ -40,6 +40,7 @@ import numpy as np
 
 from service import transforms as T
 from service.bundle.archive import Bundle, BundleError
+from service.bundle.contract import view_count
 from service.bundle.store import store_for
 from service.cameras import Camera, CameraError, GrabTimeout, make_camera
 from service.cameras.runner import CameraRunner
@@ -64,7 +65,12 @@ _IDLE_QUIET_S = 0.5  # the page's live view takes a frame only this long after t
 
 
 def default_inspector_factory(bundle: Bundle):
-    """``service.vision.pipeline.Inspector(bundle)``, imported only when a recipe loads."""
+    """``service.vision.pipeline.Inspector(bundle)`` (a bundle of several views: ``multi_view.MultiViewInspector``),
+    imported only when a recipe loads."""
+    if view_count(bundle.manifest) > 1:
+        from service.vision.multi_view import MultiViewInspector
+
+        return MultiViewInspector(bundle)
     from service.vision.pipeline import Inspector
 
     return Inspector(bundle)
@@ -78,6 +84,9 @@ class ActiveRecipe:
     reference_g_T_obj: np.ndarray | None  # taught 4x4 in-hand pose (mm), None = the bundle's nominal grasp
     part: str = ""  # from the bundle store: follows the part's active version
     pointer_mtime_ns: int | None = None  # the store's active pointer when this bundle was resolved
+    views: int = 1  # views per part (VIEWS_EXPECTED)
+    cameras: tuple | None = None  # views of different cameras: each view's camera id, all grabbed at one trigger
+    pending: list = field(default_factory=list)  # the current part's views measured so far (several views)
 
 
 @dataclass
@@ -88,6 +97,7 @@ class _Outcome:
     frame: np.ndarray | None = None
     error: ErrorCode | None = None
     timings_ms: dict = field(default_factory=dict)
+    measurement: Any = None  # a non-final view's ``ViewMeasurement`` (no result yet: VIEW_DONE)
 
 
 class Daemon:
@@ -116,6 +126,10 @@ class Daemon:
             max_s=cam["reconnect_max_s"],
             on_change=self._camera_changed,
         )
+        # further cameras (two-camera views), by id; the main one is ``self.camera``
+        self.cameras = {cam["id"]: self.camera, **{
+            c["id"]: CameraRunner(make_camera(c), initial_s=c["reconnect_initial_s"], max_s=c["reconnect_max_s"],
+                                  on_change=self._camera_changed) for c in config["more_cameras"]}}
         self.recipes = {r["number"]: r for r in config["recipes"]}
         self.store = store_for(config)
         self.recipe: ActiveRecipe | None = None
@@ -155,7 +169,8 @@ class Daemon:
         # default 5 ms while a Modbus request waits: hand it over every 0.5 ms (restored at stop)
         self._switch_interval = sys.getswitchinterval()
         sys.setswitchinterval(_SWITCH_INTERVAL_S)
-        self.camera.start()
+        for c in self.cameras.values():
+            c.start()
         m = self.cfg["modbus"]
         rtu = RtuSettings(**m["rtu"]) if m["rtu"] else None
         self.endpoint = ModbusEndpoint(self.image, TcpSettings.from_config(m), rtu=rtu)
@@ -216,7 +231,7 @@ class Daemon:
             await self.web.stop()
         if self.endpoint is not None:
             await self.endpoint.stop()
-        await self.camera.stop(timeout_s=1.0)
+        await asyncio.gather(*(c.stop(timeout_s=1.0) for c in self.cameras.values()))
         try:
             if self._latest_result is not self._saved_result:
                 await asyncio.wait_for(self._io.run(self.state.save_last_result, self._latest_result), 0.25)
@@ -292,7 +307,7 @@ class Daemon:
         return None
 
     def _camera_changed(self, ok: bool, message: str) -> None:
-        self.image.set_camera_ok(ok)
+        self.image.set_camera_ok(ok and all(c.ok for c in getattr(self, "cameras", {}).values()))
         if not ok:
             self.image.set_error(ErrorCode.CAMERA_FAULT)
         if self.started.is_set():
@@ -318,6 +333,8 @@ class Daemon:
 
     def _abort(self, command: Command, args: dict, message: str) -> None:
         if command is Command.TRIGGER:
+            if self.recipe is not None:
+                self.recipe.pending.clear()  # the part's earlier views go with it
             self.image.set_error(ErrorCode.INSPECTION_ERROR)
             result = InspectionResult(ResultCode.INTERNAL_ERROR, message=f"internal error: {message}")
             cycle_ms = (time.monotonic_ns() - args["trigger_ns"]) / 1e6
@@ -374,8 +391,11 @@ class Daemon:
             await asyncio.sleep(self.notifier.watchdog_interval_s)
 
     # --- commands ------------------------------------------------------------------------------
-    async def _grab_and_inspect(self, trigger_ns: int, reference) -> _Outcome:
-        """Grab a frame exposed after the trigger and inspect it; every failure becomes a reject."""
+    async def _grab_and_inspect(self, trigger_ns: int, reference, *, view: int | None = None) -> _Outcome:
+        """Grab a frame exposed after the trigger and inspect it; every failure becomes a reject.
+
+        ``view`` (a recipe of several views): measure that view; the final one is combined with the
+        part's earlier views into the result, a non-final one comes back as ``measurement``."""
         r = self.recipe
         if r is None:
             return _Outcome(InspectionResult(ResultCode.NO_RECIPE, message="no recipe loaded"), error=ErrorCode.NO_RECIPE)
@@ -384,21 +404,27 @@ class Daemon:
             return _Outcome(InspectionResult(ResultCode.TIMEOUT, message=message), error=ErrorCode.INSPECTOR_BEHIND)
         t = self.cfg["timeouts"]
         t0 = time.perf_counter()
-        try:
-            frame = await self.camera.grab(after_ns=trigger_ns, timeout_s=t["grab_s"])
+        runners = [self.camera] if r.cameras is None else [self.cameras[c] for c in r.cameras]
+        try:  # several cameras (views at one trigger): one frame from each, grabbed together
+            frames = list(await asyncio.gather(*(c.grab(after_ns=trigger_ns, timeout_s=t["grab_s"]) for c in runners)))
         except GrabTimeout as e:
             return _Outcome(InspectionResult(ResultCode.TIMEOUT, message=str(e)), error=ErrorCode.GRAB_TIMEOUT)
         except CameraError as e:
-            code = ErrorCode.CAMERA_FAULT if e.lost or not self.camera.ok else ErrorCode.BAD_FRAME
+            code = ErrorCode.CAMERA_FAULT if e.lost or not all(c.ok for c in runners) else ErrorCode.BAD_FRAME
             return _Outcome(InspectionResult(ResultCode.CAMERA_FAULT, message=str(e)), error=code)
         self.image.frame_acquired()
+        frame = frames[0]
         cam = r.bundle.manifest["camera"]
-        if frame.shape != (cam["height"], cam["width"]):
-            message = f"frame {frame.shape[1]}x{frame.shape[0]} px, the bundle's camera is {cam['width']}x{cam['height']}"
-            return _Outcome(InspectionResult(ResultCode.CAMERA_FAULT, message=message), frame, ErrorCode.BAD_FRAME)
+        for f in frames:
+            if f.shape != (cam["height"], cam["width"]):
+                message = f"frame {f.shape[1]}x{f.shape[0]} px, the bundle's camera is {cam['width']}x{cam['height']}"
+                return _Outcome(InspectionResult(ResultCode.CAMERA_FAULT, message=message), f, ErrorCode.BAD_FRAME)
         t1 = time.perf_counter()
         timings = {"grab": 1000 * (t1 - t0)}
-        call = functools.partial(r.inspector.inspect, frame, reference_g_T_obj=reference)
+        if view is not None:
+            call = functools.partial(_view_step, r.inspector, view, frame, list(r.pending), r.views, reference)
+        else:
+            call = functools.partial(r.inspector.inspect, frame if r.cameras is None else frames, reference_g_T_obj=reference)
         try:
             result = await self._inspect.run(call, timeout_s=t["inspect_s"])
         except asyncio.TimeoutError:
@@ -409,6 +435,8 @@ class Daemon:
             message = f"inspection error: {type(e).__name__}: {e}"
             return _Outcome(InspectionResult(ResultCode.INTERNAL_ERROR, message=message), frame, ErrorCode.INSPECTION_ERROR, timings)
         timings["inspect"] = 1000 * (time.perf_counter() - t1)
+        if view is not None and not isinstance(result, InspectionResult):  # a non-final view, measured
+            return _Outcome(InspectionResult(ResultCode.ACCEPT, views=r.views), frame, None, timings, measurement=result)
         problem = _implausible(result)
         if problem:
             log.error("inspector: %s", problem)
@@ -416,13 +444,44 @@ class Daemon:
         return _Outcome(result, frame, None, timings)
 
     async def _cycle(self, args: dict) -> None:
-        await self._follow_activation()
+        if self.recipe is None or self.recipe.views == 1:  # between a part's views the recipe stays as it is
+            await self._follow_activation()
         r = self.recipe
+        if r is not None and r.views > 1 and r.cameras is None:
+            await self._view_cycle(r, args)
+            return
         out = await self._grab_and_inspect(args["trigger_ns"], r.reference_g_T_obj if r else None)
+        self._publish(args, out, view=0 if r is None else r.views - 1)
+
+    async def _view_cycle(self, r: ActiveRecipe, args: dict) -> None:
+        """One view of a part (VIEW, in order): a non-final one ends with VIEW_DONE, the final one (or any
+        failure, or a view out of order) with the part's result; the next part starts at view 0."""
+        view, expected = args["view"], len(r.pending)
+        if view != expected:
+            r.pending.clear()
+            message = (f"view {view} presented, view {expected} expected (views 0..{r.views - 1} in order); "
+                       "the part is rejected, the next starts at view 0")
+            log.warning("cycle: %s", message)
+            out = _Outcome(InspectionResult(ResultCode.VIEW_MISSING, views=r.views, message=message),
+                           error=ErrorCode.VIEW_SEQUENCE)
+            self._publish(args, out, view=view)
+            return
+        out = await self._grab_and_inspect(args["trigger_ns"], r.reference_g_T_obj, view=view)
+        if out.measurement is not None:
+            r.pending.append(out.measurement)
+            self.image.view_done(view)
+            log.info("cycle: view %d of %d measured (%.0f ms), VIEW_DONE", view, r.views, out.timings_ms.get("inspect", 0))
+            return
+        r.pending.clear()
+        self._publish(args, out, view=view)
+
+    def _publish(self, args: dict, out: _Outcome, *, view: int = 0) -> None:
+        """The result block for the PLC, the cycle's log line, and its state files (in the background)."""
+        r = self.recipe
         if out.error is not None:
             self.image.set_error(out.error)
         cycle_ms = (time.monotonic_ns() - args["trigger_ns"]) / 1e6
-        result_id = self.image.publish_result(out.result, tag=args["tag"], cycle_ms=cycle_ms)
+        result_id = self.image.publish_result(out.result, tag=args["tag"], cycle_ms=cycle_ms, view=view)
         self.cycles += 1
         self.metrics.observe(out.result.code, cycle_ms)
         self._log_cycle(out, result_id=result_id, tag=args["tag"], cycle_ms=cycle_ms)
@@ -539,9 +598,20 @@ class Daemon:
         except Exception as e:
             log.exception("recipe %d: the inspector could not be set up from %s", number, path)
             return ErrorCode.INSPECTION_ERROR if not isinstance(e, OSError) else ErrorCode.BUNDLE_INVALID
-        self.recipe = ActiveRecipe(number, bundle, inspector, reference, part, mtime)
+        views, cameras = view_count(bundle.manifest), None
+        ids = [bundle.manifest["inspection_pose"]["camera_id"]] + [v["camera_id"] for v in bundle.manifest["views"] or ()]
+        if len(set(ids)) > 1:
+            missing = [c for c in ids if c not in self.cameras]
+            if len(set(ids)) != len(ids) or missing:
+                why = (f"names camera(s) {', '.join(missing)} that the config lacks (camera.id, more_cameras)" if missing
+                       else f"mixes views of one camera with views of others ({ids})")
+                log.warning("recipe %d: %s %s", number, bundle.path, why)
+                return ErrorCode.BUNDLE_INVALID
+            cameras = tuple(ids)
+        self.recipe = ActiveRecipe(number, bundle, inspector, reference, part, mtime, views=views, cameras=cameras)
         self.image.set_active_recipe(number)
         self.metrics.recipe_loaded(number, bundle.part_id, bundle.version)
+        self.image.set_views_expected(1 if cameras else views)  # views the PLC presents, one trigger each
         if fallback:
             log.warning("recipe %d: %s; serving v%d, the last version that loaded", number, fallback[0], bundle.version)
             self.image.set_error(ErrorCode.BUNDLE_INVALID)
@@ -550,7 +620,8 @@ class Daemon:
             self.notifier.status(self._status_line())
             self._save_status()
         cam = bundle.manifest["camera"]
-        self.camera.camera.frame_size = (cam["width"], cam["height"])  # file sources check headers against it
+        for c in self.cameras.values():
+            c.camera.frame_size = (cam["width"], cam["height"])  # file sources check headers against it
         return None
 
     async def _recipe_command(self, args: dict) -> None:
@@ -569,6 +640,11 @@ class Daemon:
         moves by the taught offset, so a stray or hostile teach would insert every part off.
         """
         log.info("teach: requested by %s", args["source"])
+        if self.recipe is not None and self.recipe.views > 1:
+            log.warning("teach: recipe %d inspects %d views; a reference is taught from one-view recipes only",
+                        self.recipe.number, self.recipe.views)
+            self.image.teach_failed(ErrorCode.TEACH_FAILED)
+            return
         out = await self._grab_and_inspect(args["trigger_ns"], None)
         r = self.recipe
         if out.error is not None or r is None:
@@ -612,6 +688,17 @@ def teach_refusal(bundle: Bundle, result: InspectionResult, limits: dict) -> tup
             f"the part lies {shift_mm:.3f} mm and {turn_deg:.2f} deg from the nominal grasp (teach.max_offset_mm "
             f"{limits['max_offset_mm']:g}, teach.max_offset_deg {limits['max_offset_deg']:g})")
     return None
+
+
+def _view_step(inspector, view: int, frame: np.ndarray, earlier: list, views: int, reference):
+    """On the inspection thread: measure ``view``; a failure or the final view gives the part's result
+    (``combine`` with the ``earlier`` views), a non-final view its measurement."""
+    m = inspector.measure(view, frame)
+    if m.problem is not None:
+        return m.problem
+    if view < views - 1:
+        return m
+    return inspector.combine(earlier + [m], reference_g_T_obj=reference)
 
 
 def _offset_from_nominal(bundle: Bundle, g_T_obj: np.ndarray) -> tuple[float, float]:
