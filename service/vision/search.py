@@ -20,6 +20,7 @@ import cv2
 import numpy as np
 
 from service.bundle.contract import COARSE_LEVEL, MID_LEVEL
+from service.vision.kernels import orientation_bins
 
 if TYPE_CHECKING:
     from service.vision.matching import MatchModel
@@ -74,6 +75,9 @@ class PyramidSearch:
         self._pad = {COARSE_LEVEL: int(np.ceil(np.abs(shifts_px).max() / 2**COARSE_LEVEL)) + 1,
                      MID_LEVEL: self.p.mid_pad_px}
         self._valid = {lv: self._validity(lv) for lv in self._pad}
+        self._unseen = {lv: np.flatnonzero(valid == 0) for lv, (valid, _) in self._valid.items()}
+        a = np.pi * np.arange(self.p.orientation_bins) / self.p.orientation_bins
+        self._bin_directions = [(np.float32(c), np.float32(s)) for c, s in zip(np.cos(a), np.sin(a))]
         self._coarse = {whole: self._coarse_plan(whole) for whole in (False, True)}
 
     def _validity(self, level: int) -> tuple[np.ndarray, int]:
@@ -103,7 +107,7 @@ class PyramidSearch:
         for k in ks:
             uv, grad = m.projected(m.search_rows(COARSE_LEVEL, k, whole_pins), (0.0, 0.0, m.angles[k]))
             pix.append(np.round((uv - (u0, v0)) / scale).astype(np.int64))  # pyrDown: level-L pixel i sits at 2^L i
-            bins.append(self._orientation_bin(grad))
+            bins.append(orientation_bins(grad, self.p.orientation_bins))
         sizes = np.array([len(p) for p in pix])
         starts = np.concatenate([[0], np.cumsum(sizes[:-1])])
         pix = np.concatenate(pix)
@@ -131,11 +135,10 @@ class PyramidSearch:
         n_bins = self.p.orientation_bins
         maps = np.zeros((n_bins, h + 2 * pad, w + 2 * pad), np.float32)
         kernel = np.ones((3, 3), np.uint8)
-        for b in range(n_bins):
-            a = np.pi * b / n_bins
-            maps[b, pad : pad + h, pad : pad + w] = cv2.dilate(np.abs(cu * np.cos(a) + cv_ * np.sin(a)), kernel)
+        for b, (c, s) in enumerate(self._bin_directions):  # float32 throughout: half the time of float64
+            maps[b, pad : pad + h, pad : pad + w] = cv2.dilate(np.abs(cu * c + cv_ * s), kernel)
         maps = maps.reshape(n_bins, -1)
-        maps[:, self._valid[level][0] == 0] = 0.0
+        maps[:, self._unseen[level]] = 0.0
         return maps
 
     def coarse(self, frame: SearchFrame, *, whole_pins: bool) -> list:
@@ -144,7 +147,7 @@ class PyramidSearch:
         m = self.model
         plan = self._coarse[whole_pins]
         maps = self._response_maps(frame, COARSE_LEVEL).ravel()
-        total = np.add.reduceat(maps[plan.flat[:, None] + plan.shift[None, :]], plan.starts, axis=0)
+        total = m.refiner.kernels.coarse_totals(maps, plan.flat, plan.shift, plan.starts)
         score = np.where(plan.seen >= self.p.min_points, self._ranking(total, plan.seen, plan.sizes[:, None]), 0.0)
         j = np.argmax(score, axis=1)
         best = sorted(((float(score[t, j[t]]), k, int(plan.du[j[t]]), int(plan.dv[j[t]])) for t, k in enumerate(plan.ks)),
@@ -167,27 +170,22 @@ class PyramidSearch:
         maps = self._response_maps(frame, MID_LEVEL)
         valid, stride = self._valid[MID_LEVEL]
         h, w = frame.level(MID_LEVEL).shape
-        u0, v0 = m.window[:2]
         reach = self.p.mid_shift_px
         du, dv = np.meshgrid(np.arange(-reach, reach + 1), np.arange(-reach, reach + 1))
         shift_flat = (dv * stride + du).ravel()
         inv_j = np.linalg.inv(m.shift_jacobian)
         out = []
+        kernels = m.refiner.kernels
         for _, dx, dy, dth in candidates:
             best = (-1.0, (dx, dy, dth))
             for a in (dth - m.angle_step / 2, dth, dth + m.angle_step / 2):
-                k = m.template_of(a)
-                rows = m.search_rows(MID_LEVEL, k, whole_pins)
-                uv, grad = m.projected(rows, (dx, dy, a))
-                pix = np.round((uv - (u0, v0)) / scale).astype(np.int64)  # pyrDown: level-L pixel i sits at 2^L i
-                inside = (pix[:, 0] >= 0) & (pix[:, 1] >= 0) & (pix[:, 0] < w) & (pix[:, 1] < h)
-                if inside.sum() < self.p.min_points:
+                rows = m.search_rows(MID_LEVEL, m.template_of(a), whole_pins)
+                fit = m.refiner.fit_points(rows, np.array([dx, dy, a]), margin=-np.inf)  # every row, projected
+                total, seen, inside = kernels.shift_totals(fit.uv, fit.grad, maps, valid, np.asarray(m.window[:2], np.float64),
+                                                           float(scale), (w, h), pad, stride, shift_flat, self.p.orientation_bins)
+                if inside < self.p.min_points:
                     continue
-                pix, bins = pix[inside], self._orientation_bin(grad[inside])
-                base = (pix[:, 1] + pad) * stride + pix[:, 0] + pad
-                idx = base[:, None] + shift_flat[None, :]
-                seen = valid[idx].sum(axis=0)
-                score = self._ranking(maps[bins[:, None], idx].sum(axis=0), seen, len(rows))
+                score = self._ranking(total, seen, len(rows))
                 score[seen < self.p.min_points] = 0
                 j = int(np.argmax(score))
                 if score[j] > best[0]:
@@ -204,12 +202,6 @@ class PyramidSearch:
         explains more of the model wins (else a part could hide in the fingers).
         """
         return total / np.maximum(seen, 1) + self.p.hidden_tiebreak * seen / n
-
-    def _orientation_bin(self, grad: np.ndarray) -> np.ndarray:
-        """Polarity-free orientation of unit gradients in bins over 180 degrees."""
-        n_bins = self.p.orientation_bins
-        a = np.mod(np.arctan2(grad[:, 1], grad[:, 0]), np.pi)
-        return (np.round(a / (np.pi / n_bins)).astype(np.int64)) % n_bins
 
 
 def sobel(image: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

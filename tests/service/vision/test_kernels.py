@@ -1,0 +1,99 @@
+"""The matcher's compiled kernels (numba) against their numpy form: the same poses, scores and verdicts."""
+
+import json
+
+import cv2
+import numpy as np
+import pytest
+
+pytest.importorskip("numba")
+
+from service.bundle.archive import read_bundle  # noqa: E402
+from service.camera_model import CameraModel  # noqa: E402
+from service.vision import kernels, kernels_numba  # noqa: E402
+from service.vision.pipeline import Inspector  # noqa: E402
+from setup_tools.build.bundle_builder import build_bundle  # noqa: E402
+from setup_tools.cell.description import default_cell  # noqa: E402
+from setup_tools.cell.grasp import default_grasp  # noqa: E402
+from setup_tools.parts import make_part  # noqa: E402
+from setup_tools.sim.sensor import DisturbanceRange  # noqa: E402
+from setup_tools.sim.simulate import BendRange, SimulationSpec, simulate_set  # noqa: E402
+
+CELL = default_cell()
+NOISY = DisturbanceRange(noise_sigma=3.0, blur_sigma_px=1.0, exposure=0.3)
+
+
+@pytest.fixture(scope="module")
+def led(tmp_path_factory):
+    """An LED bundle (long leads: the whole-pin refit runs on every frame) and noisy frames, half with a
+    bent lead."""
+    root = tmp_path_factory.mktemp("led")
+    part = make_part("led5mm")
+    grasp = default_grasp(part, CELL.gripper)
+    build_bundle(part, CELL, grasp, root / "b.pinb", hole_diameter_mm=0.9)
+    spec = SimulationSpec(frames=8, seed=31, disturbances=NOISY, bends=BendRange(fraction=0.5, angle_deg=(4.0, 12.0)))
+    simulate_set(part, CELL, grasp, spec, root / "set", show_progress=False)
+    images = [cv2.imread(str(root / "set" / json.loads(t.read_text())["image"]), cv2.IMREAD_UNCHANGED)
+              for t in sorted((root / "set").glob("frame_*.json"))]
+    return read_bundle(root / "b.pinb"), images
+
+
+def _inspector(bundle, form):
+    inspector = Inspector(bundle)
+    inspector.model.refiner.kernels = form
+    return inspector
+
+
+def test_the_device_uses_the_compiled_kernels(led):
+    assert Inspector(led[0]).model.refiner.kernels is kernels_numba
+
+
+def test_compiled_and_numpy_kernels_give_the_same_pose_and_verdicts(led):
+    bundle, images = led
+    compiled, reference = _inspector(bundle, kernels_numba), _inspector(bundle, kernels)
+    codes = set()
+    for image in images:
+        a, b = compiled.inspect(image), reference.inspect(image)
+        assert a.code == b.code
+        codes.add(a.code.name)
+        assert [p.ok for p in a.pins] == [p.ok for p in b.pins]
+        np.testing.assert_allclose(np.reshape(a.g_T_obj, (4, 4))[:3, 3], np.reshape(b.g_T_obj, (4, 4))[:3, 3], atol=1e-6)
+        np.testing.assert_allclose((a.dx_mm, a.dy_mm), (b.dx_mm, b.dy_mm), atol=1e-6)
+        assert abs(a.dtheta_deg - b.dtheta_deg) < 1e-6
+        assert abs(a.match_score - b.match_score) < 1e-9
+        # the whole-pin search directly (the second opinion's path)
+        wa, wb = compiled.model.match(image, whole_pins=True), reference.model.match(image, whole_pins=True)
+        np.testing.assert_allclose((wa.dx_mm, wa.dy_mm), (wb.dx_mm, wb.dy_mm), atol=1e-6)
+    assert codes == {"ACCEPT", "PIN_DEFECT"}  # both kinds of frame were compared
+
+
+def test_compiled_projection_is_opencvs_camera_model():
+    rng = np.random.default_rng(3)
+    points = np.column_stack([rng.uniform(-20, 20, 50), rng.uniform(-15, 15, 50), rng.uniform(120, 180, 50)])
+    eye = np.eye(4)
+    rows = np.arange(50)
+    tangents = np.tile([1.0, 0.0, 0.0], (50, 1))
+    nan = np.full((50, 3), np.nan)
+    finger = np.full((1080, 1920), 100.0, np.float32)
+    for dist in ([], [0.15, -0.05, 0.001, -0.002, 0.01], [-0.1, 0.02, 0.0, 0.001, 0.0, 0.05, -0.01, 0.002, 1e-3, -2e-3, 5e-4, 1e-4]):
+        camera = CameraModel(K=CameraModel.default().K, dist=np.asarray(dist, dtype=np.float64), width=1920, height=1080)
+        assert kernels_numba.supports(camera.dist)
+        fit = kernels_numba.fit_points(np.zeros(3), eye, eye, rows, points, tangents, nan, nan,
+                                       np.zeros(50, bool), camera.K, camera.dist, (0, 0, 1920, 1080), finger, -np.inf,
+                                       np.zeros(0), False)
+        assert len(fit.keep) == 50
+        np.testing.assert_allclose(fit.uv, camera.project(points), atol=1e-9)
+    assert not kernels_numba.supports(np.r_[np.zeros(12), 0.01, 0.0])  # a tilted sensor: the numpy form
+
+
+def test_warm_up_compiles_every_signature_an_inspection_uses(led):
+    bundle, images = led
+    kernels_numba.warm_up()
+    compiled = [kernels_numba._fit_points, kernels_numba._edge_step, kernels_numba._coarse_totals,
+                kernels_numba._shift_totals]
+    before = [len(k.signatures) for k in compiled]
+    inspector = Inspector(bundle)
+    for image in images[:2]:
+        inspector.inspect(image)
+        inspector.model.match(image, whole_pins=True)
+    assert [len(k.signatures) for k in compiled] == before
