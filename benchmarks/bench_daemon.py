@@ -11,12 +11,19 @@ is a constant-time stand-in (measures the daemon, not the matcher); with
 
 Usage: python benchmarks/bench_daemon.py [--cycles 2000] [--bundle led5mm.pinb --set sets/led]
 Prints one JSON object.
+
+       python benchmarks/bench_daemon.py --parts led5mm ... [--from .cache/bench_matching] [--baseline REV]
+                                         [--cycles 200] [--runs 2] [--cpus 0 0,1]
+runs the above per part on the bundle and noisy set a ``bench_matching.py`` run left, each run a fresh
+process pinned with ``taskset -c``; with ``--baseline`` that commit's own ``bench_daemon.py`` and code
+(a temporary worktree) take turns with this tree's, and the ratio of the cycle medians is taken per pair.
 """
 
 from __future__ import annotations
 
 import argparse
 import asyncio
+import contextlib
 import json
 import multiprocessing
 import statistics
@@ -28,6 +35,7 @@ import cv2
 import numpy as np
 import yaml
 
+from baseline import REPO, commit_of, pair_ratio, run_json, worktree
 from service.daemon.app import Daemon, default_inspector_factory
 from service.bundle.archive import write_bundle
 from service.daemon.config import load_config
@@ -83,7 +91,16 @@ def main() -> None:
     ap.add_argument("--bundle", help="a real part bundle (uses service.vision.pipeline.Inspector)")
     ap.add_argument("--set", help="replay folder (a simulated set); default: generated frames")
     ap.add_argument("--frame-size", default="1920x1080", help="generated frames WxH (default 1920x1080)")
+    ap.add_argument("--parts", nargs="+", help="per part: its bundle and noisy set from --from, one row each")
+    ap.add_argument("--from", dest="source", type=Path, default=Path(".cache/bench_matching"))
+    ap.add_argument("--baseline", metavar="REV", help="with --parts: this commit's code and bench_daemon.py in turns")
+    ap.add_argument("--runs", type=int, default=2, help="with --parts: runs per part and code")
+    ap.add_argument("--cpus", nargs="+", default=["0", "0,1"], help="with --parts: taskset -c lists, one table each")
     args = ap.parse_args()
+    if args.parts:
+        compare(args)
+        return
+    started = time.perf_counter()
 
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
@@ -112,6 +129,7 @@ def main() -> None:
         child = ctx.Process(target=_child, args=(str(tmp / "pinspect.yaml"), args.bundle is not None, ports), daemon=True)
         child.start()
         port = ports.get(timeout=120)
+        start_s = time.perf_counter() - started  # fork to an open Modbus port: config, bundle load, warm-up
         try:
             warm = asyncio.run(run_plc_sim("127.0.0.1", port, cycles=50, timeout_s=10))
             rss = [_rss_kib(child.pid)]
@@ -136,6 +154,7 @@ def main() -> None:
         json.dumps(
             {
                 "cycles": len(cyc),
+                "start_s": start_s,
                 "inspector": "service.vision.pipeline.Inspector" if args.bundle else "constant stand-in",
                 "frames": args.set or f"generated {args.frame_size}",
                 "cycles_per_s": len(cyc) / wall,
@@ -148,6 +167,49 @@ def main() -> None:
             }
         )
     )
+
+
+def compare(args) -> None:
+    """The per-part table (see the module docstring)."""
+    with contextlib.ExitStack() as stack:
+        trees = {"current": REPO}
+        if args.baseline:
+            trees["baseline"] = stack.enter_context(worktree(args.baseline))
+        print(f"trigger -> RESULT_VALID ms, PLC polling every 2 ms; {', '.join(f'{k} {commit_of(t)}' for k, t in trees.items())}; "
+              f"{args.runs} runs of {args.cycles} cycles per part, each a fresh process; medians over runs")
+        rows = []
+        for cpu in args.cpus:
+            print(f"\n`taskset -c {cpu}`\n")
+            head = "| part | cycle p50 / p99 (ms) | device cycle p50 (ms) | daemon start (s) | codes |"
+            if args.baseline:
+                head = ("| part | cycle p50 / p99 (ms) | baseline p50 / p99 (ms) | speed-up p50 / p99 | device cycle p50 (ms) | "
+                        "baseline | daemon start (s) | codes | baseline codes |")
+            print(head + "\n" + "|---" * (head.count("|") - 1) + "|")
+            for name in args.parts:
+                bundle, frames = (args.source / name / f"{name}.pinb").resolve(), (args.source / name / "noisy").resolve()
+                per = {k: [] for k in trees}
+                for _ in range(args.runs):
+                    for k, tree in trees.items():
+                        per[k].append(run_json(tree, [str(tree / "benchmarks" / "bench_daemon.py"), "--bundle", str(bundle),
+                                                      "--set", str(frames), "--cycles", str(args.cycles)], cpu))
+                stat = {k: {q: [r["trigger_to_valid_ms"][q] for r in v] for q in ("median", "p99")} for k, v in per.items()}
+                med = {k: {q: float(statistics.median(x)) for q, x in v.items()} for k, v in stat.items()}
+                c, runs = med["current"], per["current"]
+                cells = [f"{c['median']:.1f} / {c['p99']:.1f}"]
+                if args.baseline:
+                    b = med["baseline"]
+                    ratio = [pair_ratio(stat["baseline"][q], stat["current"][q]) for q in ("median", "p99")]
+                    cells += [f"{b['median']:.1f} / {b['p99']:.1f}", f"{ratio[0]:.2f}x / {ratio[1]:.2f}x"]
+                cells.append(f"{statistics.median(r['device_cycle_ms_median'] for r in runs):.1f}")
+                if args.baseline:
+                    cells.append(f"{statistics.median(r['device_cycle_ms_median'] for r in per['baseline']):.1f}")
+                cells += [f"{statistics.median(r['start_s'] for r in runs):.2f}", json.dumps(runs[0]["codes"])]
+                if args.baseline:
+                    cells.append(json.dumps(per["baseline"][0]["codes"]))
+                print(f"| {name} | " + " | ".join(cells) + " |", flush=True)
+                rows.append({"part": name, "cpus": cpu, **per})
+        args.source.mkdir(parents=True, exist_ok=True)
+        (args.source / "daemon.json").write_text(json.dumps(rows, indent=1))
 
 
 if __name__ == "__main__":

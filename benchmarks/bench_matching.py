@@ -24,6 +24,7 @@ re-times only the pose (search, second opinion, whole-pin refit) on the noisy se
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import time
 import tracemalloc
@@ -31,6 +32,7 @@ from pathlib import Path
 
 import numpy as np
 
+from baseline import REPO, commit_of, pair_ratio, run_inspector, worktree
 from service.bundle.archive import read_bundle
 from service.vision.pipeline import Inspector
 from service.vision.result import ResultCode
@@ -89,20 +91,60 @@ def not_found_rate(bundle, part, other, cell, frames: int, seed: int) -> dict:
     return {k: {"found": v, "frames": frames, "max_score": float(np.max(scores[k]))} for k, v in found.items()}
 
 
-def speed(parts: list[str], out: Path, runs: int) -> None:
-    """Pose time per frame (search + second opinion + whole-pin refit) on the noisy sets a full run
-    left in ``out``: p50 / p99 per run, and the median over runs (time on a shared machine is noisy)."""
-    print("| part | pose ms p50 (median of runs) | p99 (median of runs) | runs p50 | runs p99 |")
-    print("|---|---|---|---|---|")
-    for name in parts:
-        bundle = read_bundle(out / name / f"{name}.pinb")
-        p50, p99 = [], []
-        for _ in range(runs):
-            s = evaluate_set(bundle, out / name / "noisy", show_progress=False)["summary"]
-            p50.append(s["match_ms_p50"])
-            p99.append(s["match_ms_p99"])
-        print(f"| {name} | {np.median(p50):.1f} | {np.median(p99):.1f} | {' '.join(f'{x:.1f}' for x in p50)} | "
-              f"{' '.join(f'{x:.1f}' for x in p99)} |", flush=True)
+def speed(parts: list[str], out: Path, runs: int, baseline: str | None, cpus: list[str], frames: int) -> None:
+    """Pose time per frame (search + second opinion + whole-pin refit) on the noisy sets a full run left
+    in ``out``, each run a fresh process pinned to ``cpus`` (``benchmarks/run_inspector.py``): p50 / p99
+    per run and their median over runs; with ``baseline`` the commit's code from a temporary worktree
+    takes turns with this tree's, run by run, on the same frames, and the ratio is taken per pair."""
+    results = []
+    with contextlib.ExitStack() as stack:
+        trees = {"current": REPO}
+        if baseline:
+            trees["baseline"] = stack.enter_context(worktree(baseline))
+        names = {k: commit_of(t) for k, t in trees.items()}
+        print(f"pose ms per frame; {', '.join(f'{k} {v}' for k, v in names.items())}; {runs} runs of {frames} frames, "
+              "each a fresh process; medians over runs")
+        for cpu in cpus:
+            print(f"\n`taskset -c {cpu}`\n")
+            head = "| part | pose p50 / p99 (ms) | start (s) | loaded inspector (MB) |"
+            if baseline:
+                head = ("| part | pose p50 / p99 (ms) | baseline p50 / p99 (ms) | speed-up p50 / p99 | inspect p50 (ms) | "
+                        "baseline inspect p50 | start (s) | baseline start | loaded inspector (MB) | baseline (MB) |")
+            print(head)
+            print("|---" * (head.count("|") - 1) + "|")
+            for name in parts:
+                bundle, set_dir = out / name / f"{name}.pinb", out / name / "noisy"
+                per = {k: [] for k in trees}
+                for _ in range(runs):
+                    for k, tree in trees.items():
+                        per[k].append(run_inspector(tree, "time", bundle, set_dir, cpu, "--frames", str(frames)))
+                row = {"part": name, "cpus": cpu, **{k: _speed_summary(v) for k, v in per.items()}}
+                results.append(row)
+                c = row["current"]
+                cells = [f"{c['p50']:.1f} / {c['p99']:.1f}"]
+                if baseline:
+                    b = row["baseline"]
+                    ratio = [pair_ratio(b[f"runs_{q}"], c[f"runs_{q}"]) for q in ("p50", "p99")]
+                    row["speedup"] = ratio
+                    cells += [f"{b['p50']:.1f} / {b['p99']:.1f}", f"{ratio[0]:.2f}x / {ratio[1]:.2f}x",
+                              f"{c['inspect_p50']:.1f}", f"{b['inspect_p50']:.1f}", f"{c['start_s']:.2f}", f"{b['start_s']:.2f}",
+                              f"{c['loaded_mb']:.1f}", f"{b['loaded_mb']:.1f}"]
+                else:
+                    cells += [f"{c['start_s']:.2f}", f"{c['loaded_mb']:.1f}"]
+                print(f"| {name} | " + " | ".join(cells) + " |", flush=True)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "speed.json").write_text(json.dumps(results, indent=1))
+
+
+def _speed_summary(runs: list[dict]) -> dict:
+    """Medians over runs of each run's p50 / p99 (pose and whole inspection), start and memory."""
+    p50 = [float(np.percentile(r["pose_ms"], 50)) for r in runs]
+    p99 = [float(np.percentile(r["pose_ms"], 99)) for r in runs]
+    return {"p50": float(np.median(p50)), "p99": float(np.median(p99)), "runs_p50": p50, "runs_p99": p99,
+            "inspect_p50": float(np.median([np.percentile(r["inspect_ms"], 50) for r in runs])),
+            "start_s": float(np.median([r["start_s"] for r in runs])),
+            "loaded_mb": float(np.median([r["loaded_mb"] for r in runs])),
+            "rss_loaded_mb": float(np.median([r["rss_loaded_mb"] for r in runs])), "codes": runs[0]["codes"]}
 
 
 def sweep_conditions(views: int, seed: int) -> list[dict]:
@@ -168,6 +210,9 @@ def main() -> None:
     ap.add_argument("--parts", nargs="+", default=["led5mm", "header_1x4", "dsub9", "to220", "cap_radial", "to92"])
     ap.add_argument("--out", type=Path, default=Path(".cache/bench_matching"))
     ap.add_argument("--speed", type=int, metavar="RUNS", help="only time the pose on the noisy sets of an earlier run")
+    ap.add_argument("--baseline", metavar="REV", help="with --speed: time this commit's code beside the tree's, in turns")
+    ap.add_argument("--cpus", nargs="+", default=["0", "0,1"], help="with --speed: taskset -c lists, one table each")
+    ap.add_argument("--speed-frames", type=int, default=200, help="with --speed: frames of each noisy set")
     ap.add_argument("--reuse", action="store_true", help="keep the bundles and sets of an earlier run")
     ap.add_argument("--sweep", action="store_true", help="the real-cell grid: poses, views, distortion, looks")
     ap.add_argument("--views", type=int, default=4, help="random camera views in the sweep (default 4)")
@@ -176,7 +221,7 @@ def main() -> None:
         sweep(args.parts, args.out, args.frames, args.views)
         return
     if args.speed:
-        speed(args.parts, args.out, args.speed)
+        speed(args.parts, args.out, args.speed, args.baseline, args.cpus, args.speed_frames)
         return
     cell = default_cell()
     results = {}

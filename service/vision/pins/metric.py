@@ -194,7 +194,8 @@ def _stations(crop: Crop, camera: CameraModel, cam_T_obj: np.ndarray, pins: list
     prof = cv2.remap(crop.image, pts[..., 0].astype(np.float32), pts[..., 1].astype(np.float32), cv2.INTER_CUBIC,
                      borderMode=cv2.BORDER_CONSTANT, borderValue=np.nan)
     h, w = crop.image.shape
-    valid = np.all((pts >= 1) & (pts < (w - 2, h - 2)), axis=(1, 2))
+    ends = pts[:, [0, -1]]  # a profile is a segment: inside the (convex) crop when both its ends are
+    valid = np.all((ends >= 1) & (ends < (w - 2, h - 2)), axis=(1, 2))
     if crop.unseen is not None:
         c = np.clip(np.round(uv - (crop.u0, crop.v0)).astype(int), 0, (w - 1, h - 1))
         valid &= ~crop.unseen[c[:, 1], c[:, 0]]
@@ -372,20 +373,25 @@ def _matched(st: _Stations, rows: np.ndarray, templates: np.ndarray) -> np.ndarr
     windows = np.lib.stride_tricks.sliding_window_view(q, hi - lo, axis=1)  # (R, len(lags), hi - lo)
     energy = (f * f).sum(axis=1)
     c = np.einsum("rls,rs->rl", windows, f) / np.maximum(energy, 1e-9)[:, None]  # amplitude at each lag
-    similarity = c * np.sqrt(energy)[:, None] / np.maximum(np.sqrt((windows**2).sum(axis=2)), 1e-9)
+    # each window's energy from running sums (float64: differences of sums of squares)
+    run = np.concatenate([np.zeros((len(q), 1)), np.cumsum(q.astype(np.float64) ** 2, axis=1)], axis=1)
+    window_energy = np.maximum(run[:, hi - lo:] - run[:, : len(lags)], 0.0)
+    similarity = c * np.sqrt(energy)[:, None] / np.maximum(np.sqrt(window_energy), 1e-9)
     # the template's contrast and polarity are the set-up render's: this frame's light and materials
     # may show the bar dimmer, brighter or inverted.  Each pin takes the sign under which more of its
     # stations show a bar like the template, and its bars must reach a share of its own median
-    # contrast in this frame (a neighbour's or a glint's weaker echo stays out)
-    floor = np.full(len(rows), _MIN_FRAME_AMPLITUDE)
-    for pin in np.unique(st.pin_row[rows]):
-        r = st.pin_row[rows] == pin
-        same, other = (_peaks(sign * c[r], sign * similarity[r], _MIN_FRAME_AMPLITUDE) for sign in (1.0, -1.0))
-        if other.any(axis=1).sum() > same.any(axis=1).sum():
-            c[r], similarity[r], same = -c[r], -similarity[r], other
-        heights = np.where(same, c[r], -np.inf).max(axis=1)  # each station's strongest bar like the template
-        if np.isfinite(heights).any():
-            floor[r] = max(_MIN_FRAME_AMPLITUDE, _MIN_AMPLITUDE * float(np.median(heights[np.isfinite(heights)])))
+    # contrast in this frame (a neighbour's or a glint's weaker echo stays out).  Rows come pin by pin,
+    # every pin with its len(FRACTIONS) stations: (pins, stations) views do each pin's part at once
+    stations = len(FRACTIONS)
+    same, other = (_peaks(sign * c, sign * similarity, _MIN_FRAME_AMPLITUDE) for sign in (1.0, -1.0))
+    shown = same.any(axis=1).reshape(-1, stations).sum(axis=1), other.any(axis=1).reshape(-1, stations).sum(axis=1)
+    flip = np.repeat(shown[1] > shown[0], stations)
+    c, similarity = np.where(flip[:, None], -c, c), np.where(flip[:, None], -similarity, similarity)
+    heights = np.where(np.where(flip[:, None], other, same), c, -np.inf).max(axis=1).reshape(-1, stations)
+    seen = np.isfinite(heights)  # each station's strongest bar like the template
+    median = _row_medians(heights, seen)[:, 0]
+    floor = np.repeat(np.where(seen.any(axis=1), np.maximum(_MIN_FRAME_AMPLITUDE, _MIN_AMPLITUDE * median),
+                               _MIN_FRAME_AMPLITUDE), stations)
     peak = _peaks(c, similarity, floor[:, None])
     far = np.where(peak, np.abs(lags)[None, :], np.inf)
     j = np.argmin(far, axis=1)
