@@ -5,7 +5,8 @@ compiles to machine code: a Gauss-Newton iteration on ~800 points is a few dozen
 few microseconds each, most of its time; compiled it is the arithmetic.  Importing this module
 needs numba; ``service.vision.refine`` falls back to the numpy form without it.  ``cache=True``
 keeps the machine code on disk (``NUMBA_CACHE_DIR``, else ``__pycache__``); ``warm_up`` compiles or
-loads every kernel with the types the device uses, so that the first trigger is not slow.
+loads every kernel with the types the device uses, so that the first trigger is not slow.  The kernels
+release the GIL (``nogil``): the daemon's event loop answers the PLC while one runs.
 
 The camera model is OpenCV's up to the rational and thin-prism terms (12 coefficients); a tilted
 sensor (14) is left to the numpy form (``supports``).
@@ -25,11 +26,17 @@ def supports(dist: np.ndarray) -> bool:
     return len(dist) <= 12 or not np.any(dist[12:])
 
 
-def distortion12(dist: np.ndarray) -> np.ndarray:
-    """(12,) OpenCV's k1 k2 p1 p2 k3 k4 k5 k6 s1 s2 s3 s4, zeros where ``dist`` has fewer."""
-    out = np.zeros(12)
-    out[: min(len(dist), 12)] = dist[:12]
-    return out
+_last_distortion: list = [None, None]  # (the camera's dist array, what _distortion_of made of it)
+
+
+def _distortion_of(dist: np.ndarray) -> tuple[np.ndarray, bool]:
+    """((12,) OpenCV's k1 k2 p1 p2 k3 k4 k5 k6 s1 s2 s3 s4, zeros where ``dist`` has fewer; any non-zero),
+    kept for the last camera's array: a model has one camera, so no work per call."""
+    if _last_distortion[0] is not dist:
+        d = np.zeros(12)
+        d[: min(len(dist), 12)] = dist[:12]
+        _last_distortion[:] = [dist, (d, bool(np.any(d)))]
+    return _last_distortion[1]
 
 
 @njit(cache=True, inline="always")
@@ -52,7 +59,7 @@ def _project(m, x, y, z, K, d, has_dist):
     return K[0, 0] * xd + K[0, 2], K[1, 1] * yd + K[1, 2]
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _pose_matrices(pose, cam_T_g, g_T_nominal, with_jac, steps):
     """``kernels.pose_matrices`` (4x4 products written out: numba's ``@`` needs SciPy's BLAS)."""
     mats = np.empty((4, 4, 4))
@@ -79,7 +86,7 @@ def _pose_matrices(pose, cam_T_g, g_T_nominal, with_jac, steps):
     return mats
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _fit_points(pose, cam_T_g, g_T_nominal, rows, points, tangents, far_points, flip_normals, flippable, K, d, has_dist,
                 window, finger_distance, margin, offsets, with_jac, steps):
     mats = _pose_matrices(pose, cam_T_g, g_T_nominal, with_jac, steps)
@@ -132,35 +139,42 @@ def _fit_points(pose, cam_T_g, g_T_nominal, rows, points, tangents, far_points, 
 
 
 @njit(cache=True, inline="always")
-def _strongest(prof, i, offsets, sign, min_strength):
-    """(offset px or NaN, |peak|) of row i's strongest edge of polarity ``sign`` (see edges._strongest)."""
+def _derivative(prof, i, k):
+    """dI/dt of row i's profile at sample k + 1 (float64, as the numpy form)."""
+    return (np.float64(prof[i, k + 2]) - np.float64(prof[i, k])) / (2 * PROFILE_STEP_PX)
+
+
+@njit(cache=True, inline="always")
+def _peak_offset(prof, i, offsets, k, peak, sign, min_strength):
+    """(offset px or NaN, |peak|) of the edge of polarity ``sign`` peaking at derivative k (edges._strongest)."""
     n = prof.shape[1] - 2
-    best_k, peak = 0, -np.inf
-    inv = 2 * PROFILE_STEP_PX
-    for k in range(n):
-        dk = sign * (np.float64(prof[i, k + 2]) - np.float64(prof[i, k])) / inv
-        if dk > peak:
-            best_k, peak = k, dk
-    kc = min(max(best_k, 1), n - 2)
-    a = np.log(max(sign * (np.float64(prof[i, kc + 1]) - np.float64(prof[i, kc - 1])) / inv, 1e-6))
-    b = np.log(max(sign * (np.float64(prof[i, kc + 2]) - np.float64(prof[i, kc])) / inv, 1e-6))
-    c = np.log(max(sign * (np.float64(prof[i, kc + 3]) - np.float64(prof[i, kc + 1])) / inv, 1e-6))
+    kc = min(max(k, 1), n - 2)
+    a = np.log(max(sign * _derivative(prof, i, kc - 1), 1e-6))
+    b = np.log(max(sign * _derivative(prof, i, kc), 1e-6))
+    c = np.log(max(sign * _derivative(prof, i, kc + 1), 1e-6))
     denom = a - 2 * b + c
     frac = 0.5 * (a - c) / denom if abs(denom) > 1e-12 else 0.0
     frac = min(max(frac, -0.5), 0.5)
-    if best_k > 0 and best_k < n - 1 and peak > min_strength:
+    if k > 0 and k < n - 1 and peak > min_strength:
         return offsets[1 + kc] + frac * PROFILE_STEP_PX, abs(peak)
     return np.nan, abs(peak)
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _edge_step(prof, offsets, jac, min_strength, reach_px, dominance, tukey_sigmas, floor_px, min_points):
     n = prof.shape[0]
     r_all = np.empty(n)
     found = 0
     for i in range(n):
-        t_same, s_same = _strongest(prof, i, offsets, 1.0, min_strength)
-        t_other, s_other = _strongest(prof, i, offsets, -1.0, min_strength)
+        k_max, k_min, d_max, d_min = 0, 0, -np.inf, np.inf  # both polarities' strongest edge in one pass
+        for k in range(prof.shape[1] - 2):
+            d = _derivative(prof, i, k)
+            if d > d_max:
+                k_max, d_max = k, d
+            if d < d_min:
+                k_min, d_min = k, d
+        t_same, s_same = _peak_offset(prof, i, offsets, k_max, d_max, 1.0, min_strength)
+        t_other, s_other = _peak_offset(prof, i, offsets, k_min, -d_min, -1.0, min_strength)
         w_same = s_same * np.exp(-0.5 * (t_same / reach_px) ** 2) if np.isfinite(t_same) else 0.0
         w_other = s_other * np.exp(-0.5 * (t_other / reach_px) ** 2) if np.isfinite(t_other) else 0.0
         t = t_other if w_other > dominance * w_same else t_same
@@ -217,7 +231,7 @@ def _solve3(a, b):
     return x
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _coarse_totals(maps, flat, shift, starts):
     n_t, n_s = len(starts), len(shift)
     out = np.zeros((n_t, n_s))
@@ -230,7 +244,7 @@ def _coarse_totals(maps, flat, shift, starts):
     return out
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _shift_totals(uv, grad, maps, valid, u0, v0, scale, w, h, pad, stride, shift, n_bins):
     n_s = len(shift)
     total = np.zeros(n_s)
@@ -265,9 +279,9 @@ def shift_totals(uv, grad, maps, valid, origin, scale, size, pad, stride, shift,
 def fit_points(pose, cam_T_g, g_T_nominal, rows, points, tangents, far_points, flip_normals, flippable, K, dist,
                window, finger_distance, margin, offsets, with_jac, project=None) -> FitPoints:
     """``kernels.fit_points`` compiled (``project`` unused: the camera model is built in)."""
-    d = distortion12(dist)
+    d, has_dist = _distortion_of(dist)
     return FitPoints(*_fit_points(pose, cam_T_g, g_T_nominal, np.asarray(rows, np.int64), points, tangents, far_points, flip_normals,
-                                  flippable, K, d, bool(np.any(d)), np.asarray(window, np.int64), finger_distance,
+                                  flippable, K, d, has_dist, np.asarray(window, np.int64), finger_distance,
                                   float(margin), offsets, with_jac, STEPS))
 
 

@@ -34,6 +34,7 @@ checked; a pin this frame cannot observe fails.  The paper's four scores come fr
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import cv2
 import numpy as np
@@ -103,8 +104,8 @@ class PinModel:
             inspect=bool(d.get("inspect", True)),
         )
 
-    @property
-    def length_mm(self) -> float:
+    @cached_property
+    def length_mm(self) -> float:  # cached: the check asks for it dozens of times per frame
         return float(np.linalg.norm(self.tip_mm - self.base_mm))
 
     @property
@@ -345,7 +346,10 @@ def bar_centres(crop: Crop, camera: CameraModel, cam_T_obj: np.ndarray, pins: li
     having = [k for k, p in enumerate(pins) if p.bar_profile is not None]
     if having:
         half = max(len(pins[k].bar_profile) // 2 for k in having)
-        templates = np.stack([np.pad(pins[k].bar_profile, half - len(pins[k].bar_profile) // 2) for k in having])
+        templates = np.zeros((len(having), 2 * half + 1))  # each pin's template, centred
+        for row, k in enumerate(having):
+            profile = pins[k].bar_profile
+            templates[row, half - len(profile) // 2 : half - len(profile) // 2 + len(profile)] = profile
         rows = np.flatnonzero(np.isin(st.pin_row, having))
         centre[rows] = _matched(st, rows, templates[np.searchsorted(having, st.pin_row[rows])])
     return st, centre * st.mm_per_px
@@ -533,12 +537,26 @@ def _relative_tilts(pins: list[PinModel], metric: list[dict]) -> dict:
     if len(seen) < 2:
         return {}
     tilt = np.array([m["tilt"] for _, m in seen])
-    rel = [abs(tilt[k] - np.median(np.delete(tilt, k))) * p.length_mm for k, (p, _) in enumerate(seen)]
+    rel = np.abs(tilt - _medians_of_the_others(tilt)) * [p.length_mm for p, _ in seen]
     if len(seen) == 2:
         worse = int(abs(seen[1][1]["deviation_mm"]) > abs(seen[0][1]["deviation_mm"]))
         r = abs(tilt[1] - tilt[0]) * max(p.length_mm for p, _ in seen)
         return {p.index: (r, k == worse) for k, (p, _) in enumerate(seen)}
-    return {p.index: (r, True) for (p, _), r in zip(seen, rel)}
+    return {p.index: (float(r), True) for (p, _), r in zip(seen, rel)}
+
+
+def _medians_of_the_others(x: np.ndarray) -> np.ndarray:
+    """(n,) the median of ``x`` without its k-th entry, for every k (n >= 2): one sort, not n medians."""
+    n = len(x)
+    order = np.argsort(x, kind="stable")
+    s = x[order]
+    pos = np.empty(n, dtype=int)
+    pos[order] = np.arange(n)  # where each entry sits in the sorted array
+
+    def others(i):  # the i-th smallest of the n - 1 others of each entry
+        return s[np.where(i < pos, i, i + 1)]
+
+    return 0.5 * (others((n - 2) // 2) + others((n - 1) // 2))
 
 
 def pins_agree(verdicts: list[PinVerdict], pins: list[PinModel], *, guard_band_mm: float = 0.0) -> bool:
