@@ -11,6 +11,7 @@ from __future__ import annotations
 import contextlib
 import json
 import os
+import signal
 import subprocess
 import sys
 import tempfile
@@ -27,9 +28,11 @@ def worktree(rev: str):
     tmp = Path(tempfile.mkdtemp(prefix="pinspect-baseline-"))
     tree = tmp / "tree"
     subprocess.run(["git", "-C", str(REPO), "worktree", "add", "--detach", "--quiet", str(tree), rev], check=True)
+    previous = signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))  # a kill still removes the worktree
     try:
         yield tree
     finally:
+        signal.signal(signal.SIGTERM, previous)
         subprocess.run(["git", "-C", str(REPO), "worktree", "remove", "--force", str(tree)], check=False)
         with contextlib.suppress(OSError):
             tmp.rmdir()

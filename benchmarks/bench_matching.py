@@ -106,32 +106,37 @@ def speed(parts: list[str], out: Path, runs: int, baseline: str | None, cpus: li
               "each a fresh process; medians over runs")
         for cpu in cpus:
             print(f"\n`taskset -c {cpu}`\n")
-            head = "| part | pose p50 / p99 (ms) | start (s) | loaded inspector (MB) |"
-            if baseline:
-                head = ("| part | pose p50 / p99 (ms) | baseline p50 / p99 (ms) | speed-up p50 / p99 | inspect p50 (ms) | "
-                        "baseline inspect p50 | start (s) | baseline start | loaded inspector (MB) | baseline (MB) |")
-            print(head)
-            print("|---" * (head.count("|") - 1) + "|")
+            cols = ["pose p50 / p99 (ms)", "inspection p50 / p99 (ms)", "inspection CPU p50 (ms)", "pins p50 (ms)"]
+            head = "| part | " + " | ".join(f"{c} | baseline" if baseline else c for c in cols)
+            head += " | speed-up pose p50 / p99 | speed-up inspection p50 |" if baseline else " |"
+            print(head + "\n" + "|---" * (head.count("|") - 1) + "|")
             for name in parts:
                 bundle, set_dir = out / name / f"{name}.pinb", out / name / "noisy"
                 per = {k: [] for k in trees}
                 for _ in range(runs):
                     for k, tree in trees.items():
-                        per[k].append(run_inspector(tree, "time", bundle, set_dir, cpu, "--frames", str(frames)))
+                        per[k].append(run_inspector(tree, "time", bundle, set_dir, cpu, "--frames", str(frames),
+                                                    "--hide", "scipy"))
                 row = {"part": name, "cpus": cpu, **{k: _speed_summary(v) for k, v in per.items()}}
                 results.append(row)
-                c = row["current"]
-                cells = [f"{c['p50']:.1f} / {c['p99']:.1f}"]
+                figures = [("{p50:.1f} / {p99:.1f}"), "{inspect_p50:.1f} / {inspect_p99:.1f}", "{inspect_cpu_p50:.1f}",
+                           "{pins_p50:.1f}"]
+                cells = [f.format(**row[k]) for f in figures for k in trees]
                 if baseline:
-                    b = row["baseline"]
-                    ratio = [pair_ratio(b[f"runs_{q}"], c[f"runs_{q}"]) for q in ("p50", "p99")]
-                    row["speedup"] = ratio
-                    cells += [f"{b['p50']:.1f} / {b['p99']:.1f}", f"{ratio[0]:.2f}x / {ratio[1]:.2f}x",
-                              f"{c['inspect_p50']:.1f}", f"{b['inspect_p50']:.1f}", f"{c['start_s']:.2f}", f"{b['start_s']:.2f}",
-                              f"{c['loaded_mb']:.1f}", f"{b['loaded_mb']:.1f}"]
-                else:
-                    cells += [f"{c['start_s']:.2f}", f"{c['loaded_mb']:.1f}"]
+                    c, b = row["current"], row["baseline"]
+                    row["speedup"] = {q: pair_ratio(b[f"runs_{q}"], c[f"runs_{q}"]) for q in ("p50", "p99", "inspect")}
+                    cells += [f"{row['speedup']['p50']:.2f}x / {row['speedup']['p99']:.2f}x", f"{row['speedup']['inspect']:.2f}x"]
                 print(f"| {name} | " + " | ".join(cells) + " |", flush=True)
+        print("\nstart (fresh process, no scipy as on the device: imports, bundle load, the inspector; then until the "
+              "compiled kernels are warm, in the background), memory: loaded inspector per bundle (tracemalloc, a "
+              f"second bundle's inspector) and the process' RSS with one bundle loaded (`taskset -c {cpus[0]}` runs)\n")
+        head = "| part | " + " | ".join(f"{c} | baseline" if baseline else c
+                                        for c in ("start (s)", "kernels warm (s)", "loaded inspector (MB)", "process RSS (MB)")) + " |"
+        print(head + "\n" + "|---" * (head.count("|") - 1) + "|")
+        for row in results[: len(parts)]:
+            cells = [f.format(**row[k]) for f in ("{start_s:.2f}", "{warm_s:.2f}", "{loaded_mb:.1f}", "{rss_loaded_mb:.0f}")
+                     for k in trees]
+            print(f"| {row['part']} | " + " | ".join(cells) + " |")
     out.mkdir(parents=True, exist_ok=True)
     (out / "speed.json").write_text(json.dumps(results, indent=1))
 
@@ -140,9 +145,15 @@ def _speed_summary(runs: list[dict]) -> dict:
     """Medians over runs of each run's p50 / p99 (pose and whole inspection), start and memory."""
     p50 = [float(np.percentile(r["pose_ms"], 50)) for r in runs]
     p99 = [float(np.percentile(r["pose_ms"], 99)) for r in runs]
+    inspect = [float(np.percentile(r["inspect_ms"], 50)) for r in runs]
     return {"p50": float(np.median(p50)), "p99": float(np.median(p99)), "runs_p50": p50, "runs_p99": p99,
-            "inspect_p50": float(np.median([np.percentile(r["inspect_ms"], 50) for r in runs])),
+            "runs_inspect": inspect,
+            "inspect_p50": float(np.median(inspect)),
+            "inspect_p99": float(np.median([np.percentile(r["inspect_ms"], 99) for r in runs])),
+            "inspect_cpu_p50": float(np.median([np.percentile(r["inspect_cpu_ms"], 50) for r in runs])),
+            "pins_p50": float(np.median([np.percentile(r["pins_ms"], 50) for r in runs])),
             "start_s": float(np.median([r["start_s"] for r in runs])),
+            "warm_s": float(np.median([r.get("warm_s", 0.0) for r in runs])),
             "loaded_mb": float(np.median([r["loaded_mb"] for r in runs])),
             "rss_loaded_mb": float(np.median([r["rss_loaded_mb"] for r in runs])), "codes": runs[0]["codes"]}
 

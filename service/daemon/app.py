@@ -61,9 +61,12 @@ _LAST_RESULT_PERIOD_S = 1.0  # last_result.json is rewritten at most this often 
 
 
 def default_inspector_factory(bundle: Bundle):
-    """``service.vision.pipeline.Inspector(bundle)``, imported only when a recipe loads."""
+    """``service.vision.pipeline.Inspector(bundle)``, imported only when a recipe loads; the matcher's
+    compiled kernels warm up in the background meanwhile (triggers before are served by their numpy form)."""
+    from service.vision import kernels
     from service.vision.pipeline import Inspector
 
+    kernels.start_warm_up()
     return Inspector(bundle)
 
 

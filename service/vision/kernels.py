@@ -15,12 +15,15 @@ responses at every shift; ``shift_totals`` one projected hypothesis' responses a
 shifts.
 
 ``service.vision.kernels_numba`` is the same arithmetic compiled; both take and return the same
-arrays and agree to rounding (tests/vision/test_kernels.py).  ``select`` picks the form.
+arrays and agree to rounding (tests/service/vision/test_kernels.py).  ``current`` picks the form:
+the compiled one once a background thread has compiled or loaded it (``start_warm_up``).
 """
 
 from __future__ import annotations
 
+import logging
 import sys
+import threading
 from typing import NamedTuple
 
 import numpy as np
@@ -28,17 +31,50 @@ import numpy as np
 from service.vision.edges import PROFILE_STEP_PX, _strongest
 
 
-def select(dist: np.ndarray):
-    """The compiled kernels where numba (the ``device`` extra) is installed and models the camera's
-    distortion, else this module."""
+log = logging.getLogger("pinspect.vision")
+_compiled = None  # service.vision.kernels_numba once compiled or loaded from its cache
+_warming: threading.Thread | None = None
+
+
+def start_warm_up() -> None:
+    """Compile (or load from numba's cache) the compiled kernels in a background thread, once per process.
+
+    Importing numba and loading its kernels takes seconds on a small box (compiling them, the first
+    start after an install, a minute); a daemon should not wait for it to be READY, and a trigger
+    meanwhile is served by the numpy form (``current``): the same results to rounding, at numpy speed.
+    The daemon starts it when a recipe loads, ``evaluate_set`` before its frames; a one-shot
+    ``pinspect inspect`` does not (one frame runs the numpy form)."""
+    global _warming
+    if _warming is None:
+        _warming = threading.Thread(target=_warm_up, name="kernels-warm-up", daemon=True)
+        _warming.start()
+
+
+def _warm_up() -> None:
+    global _compiled
     try:
         from service.vision import kernels_numba
     except ImportError:  # pragma: no cover - where numba is not installed
-        return sys.modules[__name__]
-    if not kernels_numba.supports(dist):
-        return sys.modules[__name__]
-    kernels_numba.warm_up()  # once per process: the first frame must not wait for the compiler
-    return kernels_numba
+        return
+    try:
+        kernels_numba.warm_up()
+    except Exception as e:  # pragma: no cover - a broken numba install: the numpy form serves
+        log.warning("compiled kernels unavailable, the numpy form serves: %s: %s", type(e).__name__, e)
+        return
+    _compiled = kernels_numba
+
+
+def wait_for_compiled(timeout_s: float | None = None) -> bool:
+    """Wait for the background warm-up (``start_warm_up``); True when the compiled kernels are in use."""
+    start_warm_up()
+    _warming.join(timeout_s)
+    return _compiled is not None
+
+
+def current(dist: np.ndarray):
+    """The compiled kernels once warm and where they model the camera's distortion, else this module."""
+    c = _compiled
+    return c if c is not None and c.supports(dist) else sys.modules[__name__]
 
 
 class FitPoints(NamedTuple):

@@ -297,8 +297,7 @@ _warm = False
 
 def warm_up() -> None:
     """Compile (first run) or load from the cache every kernel with the argument types the matcher passes,
-    once per process: ``kernels.select`` calls it, so a daemon pays it when its recipe loads at start,
-    not at the first trigger."""
+    once per process (``kernels.start_warm_up`` runs it in the background when the first recipe loads)."""
     global _warm
     if _warm:
         return

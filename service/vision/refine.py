@@ -35,7 +35,16 @@ class Refiner:
     def __init__(self, model: "MatchModel"):
         self.model = model
         self.p = model.params
-        self.kernels = kernels.select(model.camera.dist)  # compiled, or the same arithmetic in numpy
+        self._kernels = None  # set: these kernels; else the compiled ones once warm (kernels.start_warm_up)
+
+    @property
+    def kernels(self):
+        """The kernels' module in use: compiled once warm (``kernels.current``), or the one set here."""
+        return self._kernels or kernels.current(self.model.camera.dist)
+
+    @kernels.setter
+    def kernels(self, module) -> None:
+        self._kernels = module
 
     def refine(self, level0: np.ndarray, pose, *, whole_pins: bool = False,
                first_search_px: float | None = None) -> tuple[tuple, float, int, tuple]:

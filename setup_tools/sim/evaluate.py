@@ -28,6 +28,7 @@ import numpy as np
 from service import transforms as T
 from service.bundle.archive import Bundle
 from service.errors import UserError
+from service.vision import kernels
 from service.vision.pipeline import Inspector
 from service.vision.pins.scores import METHODS
 from service.vision.result import ResultCode
@@ -42,6 +43,7 @@ def evaluate_set(bundle: Bundle, set_dir: str | Path, *, show_progress: bool = T
     truths = sorted(set_dir.glob("frame_*.json"))
     if not truths:
         raise UserError(f"{set_dir}: no frame_*.json truth files (is this a simulated set?)")
+    kernels.start_warm_up()  # the matcher's compiled kernels for the frames after the first few
     inspector = Inspector(bundle)
     pins = {p["index"]: p for p in bundle.manifest["pins"]}
     rows = []

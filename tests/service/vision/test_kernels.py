@@ -44,8 +44,10 @@ def _inspector(bundle, form):
     return inspector
 
 
-def test_the_device_uses_the_compiled_kernels(led):
-    assert Inspector(led[0]).model.refiner.kernels is kernels_numba
+def test_the_device_uses_the_compiled_kernels_once_warm(led):
+    inspector = Inspector(led[0])
+    assert kernels.wait_for_compiled(300)
+    assert inspector.model.refiner.kernels is kernels_numba
 
 
 def test_compiled_and_numpy_kernels_give_the_same_pose_and_verdicts(led):
