@@ -14,9 +14,10 @@ Prints one JSON object.
 
        python benchmarks/bench_daemon.py --parts led5mm ... [--from .cache/bench_matching] [--baseline REV]
                                          [--cycles 200] [--runs 2] [--cpus 0 0,1]
-runs the above per part on the bundle and noisy set a ``bench_matching.py`` run left, each run a fresh
-process pinned with ``taskset -c``; with ``--baseline`` that commit's own ``bench_daemon.py`` and code
-(a temporary worktree) take turns with this tree's, and the ratio of the cycle medians is taken per pair.
+runs the above per part on the bundle and noisy set a ``bench_matching.py`` run left (as BMP files from a
+folder camera, as a camera hands over raw frames; ``--png`` replays the PNGs), each run a fresh process
+pinned with ``taskset -c``; with ``--baseline`` that commit's code (a temporary worktree) takes turns with
+this tree's under this script, and the ratio of the cycle medians is taken per pair.
 """
 
 from __future__ import annotations
@@ -64,7 +65,15 @@ def _child(config_path: str, real: bool, port_queue) -> None:
         d = Daemon(cfg, inspector_factory=factory)
         task = asyncio.create_task(d.run(stop))
         await d.started.wait()
-        port_queue.put(d.endpoint.tcp_address[1])
+        ready = time.perf_counter()
+        try:  # the steady state: the matcher's compiled kernels (issue 19 on) warm up in the background
+            from service.vision.kernels import wait_for_compiled
+        except ImportError:
+            pass
+        else:
+            if real:
+                await asyncio.to_thread(wait_for_compiled, 600)
+        port_queue.put((d.endpoint.tcp_address[1], ready, time.perf_counter()))
         await task
 
     asyncio.run(main())
@@ -91,6 +100,10 @@ def main() -> None:
     ap.add_argument("--bundle", help="a real part bundle (uses service.vision.pipeline.Inspector)")
     ap.add_argument("--set", help="replay folder (a simulated set); default: generated frames")
     ap.add_argument("--frame-size", default="1920x1080", help="generated frames WxH (default 1920x1080)")
+    ap.add_argument("--camera", choices=("replay", "folder"), default="replay", help="replay: frame_NNNN.png of a set; "
+                    "folder: every image file of a folder")
+    ap.add_argument("--png", action="store_true", help="with --parts: replay the sets' PNGs (decoding one costs "
+                    "~25 ms CPU here) instead of the same frames as BMP, as a camera hands over raw frames")
     ap.add_argument("--parts", nargs="+", help="per part: its bundle and noisy set from --from, one row each")
     ap.add_argument("--from", dest="source", type=Path, default=Path(".cache/bench_matching"))
     ap.add_argument("--baseline", metavar="REV", help="with --parts: this commit's code and bench_daemon.py in turns")
@@ -117,7 +130,7 @@ def main() -> None:
             frames = str(tmp / "frames")
         config = {
             "modbus": {"host": "127.0.0.1"},
-            "camera": {"source": "replay", "path": frames},
+            "camera": {"source": args.camera, "path": frames},
             "recipes": [{"number": 1, "bundle": bundle}],
             "startup_recipe": 1,
             "state": {"dir": str(tmp / "state")},
@@ -128,8 +141,8 @@ def main() -> None:
         ports = ctx.Queue()
         child = ctx.Process(target=_child, args=(str(tmp / "pinspect.yaml"), args.bundle is not None, ports), daemon=True)
         child.start()
-        port = ports.get(timeout=120)
-        start_s = time.perf_counter() - started  # fork to an open Modbus port: config, bundle load, warm-up
+        port, ready, warm = ports.get(timeout=900)
+        start_s, warm_s = ready - started, warm - started  # fork to an open Modbus port (config, bundle load); kernels warm
         try:
             warm = asyncio.run(run_plc_sim("127.0.0.1", port, cycles=50, timeout_s=10))
             rss = [_rss_kib(child.pid)]
@@ -155,6 +168,7 @@ def main() -> None:
             {
                 "cycles": len(cyc),
                 "start_s": start_s,
+                "kernels_warm_s": warm_s,
                 "inspector": "service.vision.pipeline.Inspector" if args.bundle else "constant stand-in",
                 "frames": args.set or f"generated {args.frame_size}",
                 "cycles_per_s": len(cyc) / wall,
@@ -169,6 +183,13 @@ def main() -> None:
     )
 
 
+def _as_bmp(set_dir: Path, out: str) -> Path:
+    """The set's frames as uncompressed BMP files in ``out``, in frame order."""
+    for png in sorted(set_dir.glob("frame_*.png")):
+        cv2.imwrite(str(Path(out) / f"{png.stem}.bmp"), cv2.imread(str(png), cv2.IMREAD_UNCHANGED))
+    return Path(out)
+
+
 def compare(args) -> None:
     """The per-part table (see the module docstring)."""
     with contextlib.ExitStack() as stack:
@@ -176,22 +197,26 @@ def compare(args) -> None:
         if args.baseline:
             trees["baseline"] = stack.enter_context(worktree(args.baseline))
         print(f"trigger -> RESULT_VALID ms, PLC polling every 2 ms; {', '.join(f'{k} {commit_of(t)}' for k, t in trees.items())}; "
-              f"{args.runs} runs of {args.cycles} cycles per part, each a fresh process; medians over runs")
+              f"{args.runs} runs of {args.cycles} cycles per part, each a fresh process; medians over runs; frames: "
+              f"{'the sets PNGs (replay)' if args.png else 'BMP (folder camera)'}")
         rows = []
         for cpu in args.cpus:
             print(f"\n`taskset -c {cpu}`\n")
-            head = "| part | cycle p50 / p99 (ms) | device cycle p50 (ms) | daemon start (s) | codes |"
+            head = "| part | cycle p50 / p99 (ms) | device cycle p50 (ms) | daemon start / kernels warm (s) | codes |"
             if args.baseline:
                 head = ("| part | cycle p50 / p99 (ms) | baseline p50 / p99 (ms) | speed-up p50 / p99 | device cycle p50 (ms) | "
-                        "baseline | daemon start (s) | codes | baseline codes |")
+                        "baseline | daemon start / kernels warm (s) | codes | baseline codes |")
             print(head + "\n" + "|---" * (head.count("|") - 1) + "|")
             for name in args.parts:
-                bundle, frames = (args.source / name / f"{name}.pinb").resolve(), (args.source / name / "noisy").resolve()
+                bundle = (args.source / name / f"{name}.pinb").resolve()
+                frames, camera = (args.source / name / "noisy").resolve(), "replay"
+                if not args.png:
+                    frames, camera = _as_bmp(frames, stack.enter_context(tempfile.TemporaryDirectory())), "folder"
                 per = {k: [] for k in trees}
                 for _ in range(args.runs):
-                    for k, tree in trees.items():
-                        per[k].append(run_json(tree, [str(tree / "benchmarks" / "bench_daemon.py"), "--bundle", str(bundle),
-                                                      "--set", str(frames), "--cycles", str(args.cycles)], cpu))
+                    for k, tree in trees.items():  # this script on either tree's code
+                        per[k].append(run_json(tree, [str(Path(__file__).resolve()), "--bundle", str(bundle), "--set",
+                                                      str(frames), "--camera", camera, "--cycles", str(args.cycles)], cpu))
                 stat = {k: {q: [r["trigger_to_valid_ms"][q] for r in v] for q in ("median", "p99")} for k, v in per.items()}
                 med = {k: {q: float(statistics.median(x)) for q, x in v.items()} for k, v in stat.items()}
                 c, runs = med["current"], per["current"]
@@ -203,7 +228,8 @@ def compare(args) -> None:
                 cells.append(f"{statistics.median(r['device_cycle_ms_median'] for r in runs):.1f}")
                 if args.baseline:
                     cells.append(f"{statistics.median(r['device_cycle_ms_median'] for r in per['baseline']):.1f}")
-                cells += [f"{statistics.median(r['start_s'] for r in runs):.2f}", json.dumps(runs[0]["codes"])]
+                cells += [f"{statistics.median(r['start_s'] for r in runs):.2f} / {statistics.median(r['kernels_warm_s'] for r in runs):.2f}",
+                          json.dumps(runs[0]["codes"])]
                 if args.baseline:
                     cells.append(json.dumps(per["baseline"][0]["codes"]))
                 print(f"| {name} | " + " | ".join(cells) + " |", flush=True)
