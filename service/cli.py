@@ -20,7 +20,7 @@ from service.errors import UserError
 # The device extras of pyproject.toml: extra -> {distribution: top-level module}. `pinspect version`
 # reports them; a command that imports a missing one is refused naming its extra.
 EXTRAS = {
-    "device": {"pymodbus": "pymodbus", "pyserial": "serial", "cryptography": "cryptography"},
+    "device": {"pymodbus": "pymodbus", "pyserial": "serial", "cryptography": "cryptography", "numba": "numba"},
     "oak": {"depthai": "depthai"},
     "journald": {"systemd-python": "systemd"},
 }
