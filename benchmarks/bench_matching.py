@@ -106,9 +106,10 @@ def speed(parts: list[str], out: Path, runs: int, baseline: str | None, cpus: li
               "each a fresh process; medians over runs")
         for cpu in cpus:
             print(f"\n`taskset -c {cpu}`\n")
-            cols = ["pose p50 / p99 (ms)", "inspection p50 / p99 (ms)", "inspection CPU p50 (ms)", "pins p50 (ms)"]
+            cols = ["pose p50 / p99 (ms)", "pose CPU p50 / p99 (ms)", "inspection p50 / p99 (ms)", "inspection CPU p50 (ms)",
+                    "pins p50 (ms)"]
             head = "| part | " + " | ".join(f"{c} | baseline" if baseline else c for c in cols)
-            head += " | speed-up pose p50 / p99 | speed-up inspection p50 |" if baseline else " |"
+            head += " | speed-up pose p50 / p99 | pose CPU | inspection |" if baseline else " |"
             print(head + "\n" + "|---" * (head.count("|") - 1) + "|")
             for name in parts:
                 bundle, set_dir = out / name / f"{name}.pinb", out / name / "noisy"
@@ -119,13 +120,14 @@ def speed(parts: list[str], out: Path, runs: int, baseline: str | None, cpus: li
                                                     "--hide", "scipy"))
                 row = {"part": name, "cpus": cpu, **{k: _speed_summary(v) for k, v in per.items()}}
                 results.append(row)
-                figures = [("{p50:.1f} / {p99:.1f}"), "{inspect_p50:.1f} / {inspect_p99:.1f}", "{inspect_cpu_p50:.1f}",
-                           "{pins_p50:.1f}"]
+                figures = ["{p50:.1f} / {p99:.1f}", "{pose_cpu_p50:.1f} / {pose_cpu_p99:.1f}", "{inspect_p50:.1f} / {inspect_p99:.1f}",
+                           "{inspect_cpu_p50:.1f}", "{pins_p50:.1f}"]
                 cells = [f.format(**row[k]) for f in figures for k in trees]
                 if baseline:
                     c, b = row["current"], row["baseline"]
-                    row["speedup"] = {q: pair_ratio(b[f"runs_{q}"], c[f"runs_{q}"]) for q in ("p50", "p99", "inspect")}
-                    cells += [f"{row['speedup']['p50']:.2f}x / {row['speedup']['p99']:.2f}x", f"{row['speedup']['inspect']:.2f}x"]
+                    row["speedup"] = {q: pair_ratio(b[f"runs_{q}"], c[f"runs_{q}"]) for q in ("p50", "p99", "pose_cpu", "inspect")}
+                    cells += [f"{row['speedup']['p50']:.2f}x / {row['speedup']['p99']:.2f}x", f"{row['speedup']['pose_cpu']:.2f}x",
+                              f"{row['speedup']['inspect']:.2f}x"]
                 print(f"| {name} | " + " | ".join(cells) + " |", flush=True)
         print("\nstart (fresh process, no scipy as on the device: imports, bundle load, the inspector; then until the "
               "compiled kernels are warm, in the background), memory: loaded inspector per bundle (tracemalloc, a "
@@ -146,8 +148,10 @@ def _speed_summary(runs: list[dict]) -> dict:
     p50 = [float(np.percentile(r["pose_ms"], 50)) for r in runs]
     p99 = [float(np.percentile(r["pose_ms"], 99)) for r in runs]
     inspect = [float(np.percentile(r["inspect_ms"], 50)) for r in runs]
+    pose_cpu = [float(np.percentile(r["pose_cpu_ms"], 50)) for r in runs]
     return {"p50": float(np.median(p50)), "p99": float(np.median(p99)), "runs_p50": p50, "runs_p99": p99,
-            "runs_inspect": inspect,
+            "runs_inspect": inspect, "runs_pose_cpu": pose_cpu, "pose_cpu_p50": float(np.median(pose_cpu)),
+            "pose_cpu_p99": float(np.median([np.percentile(r["pose_cpu_ms"], 99) for r in runs])),
             "inspect_p50": float(np.median(inspect)),
             "inspect_p99": float(np.median([np.percentile(r["inspect_ms"], 99) for r in runs])),
             "inspect_cpu_p50": float(np.median([np.percentile(r["inspect_cpu_ms"], 50) for r in runs])),

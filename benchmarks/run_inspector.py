@@ -8,8 +8,8 @@ commit's tree (``PYTHONPATH=TREE``), it uses only what every recent commit has (
         (a second inspector of the bundle, tracemalloc: what each further bundle costs), the process'
         RSS, and per frame the pose time (search, second opinion, whole-pin refit: ``match`` +
         ``second_opinion`` + ``polish``), the pin check's, the whole inspection's and its CPU time
-        (the thread's: what the neighbours' load on a shared machine does not add), frames decoded
-        beforehand.
+        (the thread's: what the neighbours' load on a shared machine does not add), then the pose alone
+        (search and whole-lead refit) in CPU time, frames decoded beforehand.
     python benchmarks/run_inspector.py evaluate BUNDLE SET
         ``evaluate_set``'s summary and per frame the code and pin verdicts.
 """
@@ -70,7 +70,14 @@ def time_inspections(bundle_path: str, set_dir: str, frames: int) -> dict:
         pins.append(r.timings_ms.get("pins", 0.0))
         total.append(r.timings_ms["total"])
         codes[r.code.name] = codes.get(r.code.name, 0) + 1
-    return {"start_s": start_s, "compiled": compiled, "warm_s": warm_s, "loaded_mb": loaded_mb, "rss_loaded_mb": rss_loaded,
+    pose_cpu = []  # the pose alone once more, in the thread's CPU time: search and whole-lead refit
+    model = inspector.model
+    for image in images:
+        t = time.thread_time()
+        frame = model.prepare(image)
+        model.polish(frame, model.match(frame))
+        pose_cpu.append(1000 * (time.thread_time() - t))
+    return {"start_s": start_s, "pose_cpu_ms": pose_cpu, "compiled": compiled, "warm_s": warm_s, "loaded_mb": loaded_mb, "rss_loaded_mb": rss_loaded,
             "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, "pose_ms": pose,
             "pins_ms": pins, "inspect_ms": total, "inspect_cpu_ms": cpu, "codes": codes}
 
