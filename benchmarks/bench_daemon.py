@@ -19,12 +19,20 @@ RESULT_VALID (seen by the PLC's 2 ms poll) to the viewer holding that result's J
 
 Usage: python benchmarks/bench_daemon.py [--cycles 2000] [--bundle led5mm.pinb --set sets/led] [--page]
 Prints one JSON object.
+
+       python benchmarks/bench_daemon.py --parts led5mm ... [--from .cache/bench_matching] [--baseline REV]
+                                         [--cycles 200] [--runs 2] [--cpus 0 0,1]
+runs the above per part on the bundle and noisy set a ``bench_matching.py`` run left (as BMP files from a
+folder camera, as a camera hands over raw frames; ``--png`` replays the PNGs), each run a fresh process
+pinned with ``taskset -c``; with ``--baseline`` that commit's code (a temporary worktree) takes turns with
+this tree's under this script, and the ratio of the cycle medians is taken per pair.
 """
 
 from __future__ import annotations
 
 import argparse
 import asyncio
+import contextlib
 import json
 import multiprocessing
 import os
@@ -40,6 +48,7 @@ import yaml
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 
+from baseline import REPO, commit_of, pair_ratio, run_json, worktree  # noqa: E402
 from bundle_support import arrays, manifest  # noqa: E402
 from service.daemon.app import Daemon, default_inspector_factory  # noqa: E402
 from service.bundle.archive import write_bundle  # noqa: E402
@@ -70,7 +79,16 @@ def _child(config_path: str, real: bool, port_queue) -> None:
         d = Daemon(cfg, inspector_factory=factory)
         task = asyncio.create_task(d.run(stop))
         await d.started.wait()
-        port_queue.put((d.endpoint.tcp_address[1], d.web.address[1]))
+        ready = time.perf_counter()
+        try:  # the steady state: the matcher's compiled kernels (issue 19 on) warm up in the background
+            from service.vision.kernels import wait_for_compiled
+        except ImportError:
+            pass
+        else:
+            if real:
+                await asyncio.to_thread(wait_for_compiled, 600)
+        port_queue.put((d.endpoint.tcp_address[1], d.web.address[1] if d.web is not None else None, ready,
+                        time.perf_counter()))
         await task
 
     asyncio.run(main())
@@ -215,7 +233,20 @@ def main() -> None:
     ap.add_argument("--viewer-nice", type=int, default=0,
                     help="--page: the viewer's nice value (19: a viewer that takes only CPU the device leaves, as a "
                          "browser on another machine would)")
+    ap.add_argument("--camera", choices=("replay", "folder"), default="replay", help="replay: frame_NNNN.png of a set; "
+                    "folder: every image file of a folder")
+    ap.add_argument("--png", action="store_true", help="with --parts: replay the sets' PNGs (decoding one costs "
+                    "~25 ms CPU here) instead of the same frames as BMP, as a camera hands over raw frames")
+    ap.add_argument("--parts", nargs="+", help="per part: its bundle and noisy set from --from, one row each")
+    ap.add_argument("--from", dest="source", type=Path, default=Path(".cache/bench_matching"))
+    ap.add_argument("--baseline", metavar="REV", help="with --parts: this commit's code and bench_daemon.py in turns")
+    ap.add_argument("--runs", type=int, default=2, help="with --parts: runs per part and code")
+    ap.add_argument("--cpus", nargs="+", default=["0", "0,1"], help="with --parts: taskset -c lists, one table each")
     args = ap.parse_args()
+    if args.parts:
+        compare(args)
+        return
+    started = time.perf_counter()
 
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
@@ -236,7 +267,7 @@ def main() -> None:
             frames = str(tmp / "frames")
         config = {
             "modbus": {"host": "127.0.0.1"},
-            "camera": {"source": "replay", "path": frames},
+            "camera": {"source": args.camera, "path": frames},
             "recipes": [{"number": 1, "bundle": bundle}],
             "startup_recipe": 1,
             "state": {"dir": str(tmp / "state")},
@@ -247,7 +278,8 @@ def main() -> None:
         ports = ctx.Queue()
         child = ctx.Process(target=_child, args=(str(tmp / "pinspect.yaml"), args.bundle is not None, ports), daemon=True)
         child.start()
-        port, web_port = ports.get(timeout=120)
+        port, web_port, ready, warm = ports.get(timeout=900)
+        start_s, warm_s = ready - started, warm - started  # fork to an open Modbus port (config, bundle load); kernels warm
         if args.page:
             try:
                 asyncio.run(run_plc_sim("127.0.0.1", port, cycles=20, timeout_s=10))  # warm-up
@@ -283,6 +315,8 @@ def main() -> None:
         json.dumps(
             {
                 "cycles": len(cyc),
+                "start_s": start_s,
+                "kernels_warm_s": warm_s,
                 "inspector": "service.vision.pipeline.Inspector" if args.bundle else "constant stand-in",
                 "frames": args.set or f"generated {args.frame_size}",
                 "cycles_per_s": len(cyc) / wall,
@@ -295,6 +329,61 @@ def main() -> None:
             }
         )
     )
+
+
+def _as_bmp(set_dir: Path, out: str) -> Path:
+    """The set's frames as uncompressed BMP files in ``out``, in frame order."""
+    for png in sorted(set_dir.glob("frame_*.png")):
+        cv2.imwrite(str(Path(out) / f"{png.stem}.bmp"), cv2.imread(str(png), cv2.IMREAD_UNCHANGED))
+    return Path(out)
+
+
+def compare(args) -> None:
+    """The per-part table (see the module docstring)."""
+    with contextlib.ExitStack() as stack:
+        trees = {"current": REPO}
+        if args.baseline:
+            trees["baseline"] = stack.enter_context(worktree(args.baseline))
+        print(f"trigger -> RESULT_VALID ms, PLC polling every 2 ms; {', '.join(f'{k} {commit_of(t)}' for k, t in trees.items())}; "
+              f"{args.runs} runs of {args.cycles} cycles per part, each a fresh process; medians over runs; frames: "
+              f"{'the sets PNGs (replay)' if args.png else 'BMP (folder camera)'}")
+        rows = []
+        for cpu in args.cpus:
+            print(f"\n`taskset -c {cpu}`\n")
+            head = "| part | cycle p50 / p99 (ms) | device cycle p50 (ms) | daemon start / kernels warm (s) | codes |"
+            if args.baseline:
+                head = ("| part | cycle p50 / p99 (ms) | baseline p50 / p99 (ms) | speed-up p50 / p99 | device cycle p50 (ms) | "
+                        "baseline | daemon start / kernels warm (s) | codes | baseline codes |")
+            print(head + "\n" + "|---" * (head.count("|") - 1) + "|")
+            for name in args.parts:
+                bundle = (args.source / name / f"{name}.pinb").resolve()
+                frames, camera = (args.source / name / "noisy").resolve(), "replay"
+                if not args.png:
+                    frames, camera = _as_bmp(frames, stack.enter_context(tempfile.TemporaryDirectory())), "folder"
+                per = {k: [] for k in trees}
+                for _ in range(args.runs):
+                    for k, tree in trees.items():  # this script on either tree's code
+                        per[k].append(run_json(tree, [str(Path(__file__).resolve()), "--bundle", str(bundle), "--set",
+                                                      str(frames), "--camera", camera, "--cycles", str(args.cycles)], cpu))
+                stat = {k: {q: [r["trigger_to_valid_ms"][q] for r in v] for q in ("median", "p99")} for k, v in per.items()}
+                med = {k: {q: float(statistics.median(x)) for q, x in v.items()} for k, v in stat.items()}
+                c, runs = med["current"], per["current"]
+                cells = [f"{c['median']:.1f} / {c['p99']:.1f}"]
+                if args.baseline:
+                    b = med["baseline"]
+                    ratio = [pair_ratio(stat["baseline"][q], stat["current"][q]) for q in ("median", "p99")]
+                    cells += [f"{b['median']:.1f} / {b['p99']:.1f}", f"{ratio[0]:.2f}x / {ratio[1]:.2f}x"]
+                cells.append(f"{statistics.median(r['device_cycle_ms_median'] for r in runs):.1f}")
+                if args.baseline:
+                    cells.append(f"{statistics.median(r['device_cycle_ms_median'] for r in per['baseline']):.1f}")
+                cells += [f"{statistics.median(r['start_s'] for r in runs):.2f} / {statistics.median(r['kernels_warm_s'] for r in runs):.2f}",
+                          json.dumps(runs[0]["codes"])]
+                if args.baseline:
+                    cells.append(json.dumps(per["baseline"][0]["codes"]))
+                print(f"| {name} | " + " | ".join(cells) + " |", flush=True)
+                rows.append({"part": name, "cpus": cpu, **per})
+        args.source.mkdir(parents=True, exist_ok=True)
+        (args.source / "daemon.json").write_text(json.dumps(rows, indent=1))
 
 
 if __name__ == "__main__":

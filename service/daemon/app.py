@@ -66,7 +66,11 @@ _IDLE_QUIET_S = 0.5  # the page's live view takes a frame only this long after t
 
 def default_inspector_factory(bundle: Bundle):
     """``service.vision.pipeline.Inspector(bundle)`` (a bundle of several views: ``multi_view.MultiViewInspector``),
-    imported only when a recipe loads."""
+    imported only when a recipe loads; the matcher's compiled kernels warm up in the background meanwhile
+    (triggers before are served by their numpy form)."""
+    from service.vision import kernels
+
+    kernels.start_warm_up()
     if view_count(bundle.manifest) > 1:
         from service.vision.multi_view import MultiViewInspector
 

@@ -34,6 +34,7 @@ checked; a pin this frame cannot observe fails.  The paper's four scores come fr
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import cv2
 import numpy as np
@@ -103,8 +104,8 @@ class PinModel:
             inspect=bool(d.get("inspect", True)),
         )
 
-    @property
-    def length_mm(self) -> float:
+    @cached_property
+    def length_mm(self) -> float:  # cached: the check asks for it dozens of times per frame
         return float(np.linalg.norm(self.tip_mm - self.base_mm))
 
     @property
@@ -185,7 +186,8 @@ def _stations(crop: Crop, camera: CameraModel, cam_T_obj: np.ndarray, pins: list
     prof = cv2.remap(crop.image, pts[..., 0].astype(np.float32), pts[..., 1].astype(np.float32), cv2.INTER_CUBIC,
                      borderMode=cv2.BORDER_CONSTANT, borderValue=np.nan)
     h, w = crop.image.shape
-    valid = np.all((pts >= 1) & (pts < (w - 2, h - 2)), axis=(1, 2))
+    ends = pts[:, [0, -1]]  # a profile is a segment: inside the (convex) crop when both its ends are
+    valid = np.all((ends >= 1) & (ends < (w - 2, h - 2)), axis=(1, 2))
     if crop.unseen is not None:
         c = np.clip(np.round(uv - (crop.u0, crop.v0)).astype(int), 0, (w - 1, h - 1))
         valid &= ~crop.unseen[c[:, 1], c[:, 0]]
@@ -362,7 +364,10 @@ def bar_centres(crop: Crop, camera: CameraModel, cam_T_obj: np.ndarray, pins: li
     having = [k for k, p in enumerate(pins) if p.bar_profile is not None]
     if having:
         half = max(len(pins[k].bar_profile) // 2 for k in having)
-        templates = np.stack([np.pad(pins[k].bar_profile, half - len(pins[k].bar_profile) // 2) for k in having])
+        templates = np.zeros((len(having), 2 * half + 1))  # each pin's template, centred
+        for row, k in enumerate(having):
+            profile = pins[k].bar_profile
+            templates[row, half - len(profile) // 2 : half - len(profile) // 2 + len(profile)] = profile
         rows = np.flatnonzero(np.isin(st.pin_row, having))
         centre[rows] = _matched(st, rows, templates[np.searchsorted(having, st.pin_row[rows])])
     return st, centre * st.mm_per_px
@@ -390,20 +395,25 @@ def _matched(st: _Stations, rows: np.ndarray, templates: np.ndarray) -> np.ndarr
     windows = np.lib.stride_tricks.sliding_window_view(q, hi - lo, axis=1)  # (R, len(lags), hi - lo)
     energy = (f * f).sum(axis=1)
     c = np.einsum("rls,rs->rl", windows, f) / np.maximum(energy, 1e-9)[:, None]  # amplitude at each lag
-    similarity = c * np.sqrt(energy)[:, None] / np.maximum(np.sqrt((windows**2).sum(axis=2)), 1e-9)
+    # each window's energy from running sums (float64: differences of sums of squares)
+    run = np.concatenate([np.zeros((len(q), 1)), np.cumsum(q.astype(np.float64) ** 2, axis=1)], axis=1)
+    window_energy = np.maximum(run[:, hi - lo:] - run[:, : len(lags)], 0.0)
+    similarity = c * np.sqrt(energy)[:, None] / np.maximum(np.sqrt(window_energy), 1e-9)
     # the template's contrast and polarity are the set-up render's: this frame's light and materials
     # may show the bar dimmer, brighter or inverted.  Each pin takes the sign under which more of its
     # stations show a bar like the template, and its bars must reach a share of its own median
-    # contrast in this frame (a neighbour's or a glint's weaker echo stays out)
-    floor = np.full(len(rows), _MIN_FRAME_AMPLITUDE)
-    for pin in np.unique(st.pin_row[rows]):
-        r = st.pin_row[rows] == pin
-        same, other = (_peaks(sign * c[r], sign * similarity[r], _MIN_FRAME_AMPLITUDE) for sign in (1.0, -1.0))
-        if other.any(axis=1).sum() > same.any(axis=1).sum():
-            c[r], similarity[r], same = -c[r], -similarity[r], other
-        heights = np.where(same, c[r], -np.inf).max(axis=1)  # each station's strongest bar like the template
-        if np.isfinite(heights).any():
-            floor[r] = max(_MIN_FRAME_AMPLITUDE, _MIN_AMPLITUDE * float(np.median(heights[np.isfinite(heights)])))
+    # contrast in this frame (a neighbour's or a glint's weaker echo stays out).  Rows come pin by pin,
+    # every pin with its len(FRACTIONS) stations: (pins, stations) views do each pin's part at once
+    stations = len(FRACTIONS)
+    same, other = (_peaks(sign * c, sign * similarity, _MIN_FRAME_AMPLITUDE) for sign in (1.0, -1.0))
+    shown = same.any(axis=1).reshape(-1, stations).sum(axis=1), other.any(axis=1).reshape(-1, stations).sum(axis=1)
+    flip = np.repeat(shown[1] > shown[0], stations)
+    c, similarity = np.where(flip[:, None], -c, c), np.where(flip[:, None], -similarity, similarity)
+    heights = np.where(np.where(flip[:, None], other, same), c, -np.inf).max(axis=1).reshape(-1, stations)
+    seen = np.isfinite(heights)  # each station's strongest bar like the template
+    median = _row_medians(heights, seen)[:, 0]
+    floor = np.repeat(np.where(seen.any(axis=1), np.maximum(_MIN_FRAME_AMPLITUDE, _MIN_AMPLITUDE * median),
+                               _MIN_FRAME_AMPLITUDE), stations)
     peak = _peaks(c, similarity, floor[:, None])
     far = np.where(peak, np.abs(lags)[None, :], np.inf)
     j = np.argmin(far, axis=1)
@@ -545,12 +555,26 @@ def _relative_tilts(pins: list[PinModel], metric: list[dict]) -> dict:
     if len(seen) < 2:
         return {}
     tilt = np.array([m["tilt"] for _, m in seen])
-    rel = [abs(tilt[k] - np.median(np.delete(tilt, k))) * p.length_mm for k, (p, _) in enumerate(seen)]
+    rel = np.abs(tilt - _medians_of_the_others(tilt)) * [p.length_mm for p, _ in seen]
     if len(seen) == 2:
         worse = int(abs(seen[1][1]["deviation_mm"]) > abs(seen[0][1]["deviation_mm"]))
         r = abs(tilt[1] - tilt[0]) * max(p.length_mm for p, _ in seen)
         return {p.index: (r, k == worse) for k, (p, _) in enumerate(seen)}
-    return {p.index: (r, True) for (p, _), r in zip(seen, rel)}
+    return {p.index: (float(r), True) for (p, _), r in zip(seen, rel)}
+
+
+def _medians_of_the_others(x: np.ndarray) -> np.ndarray:
+    """(n,) the median of ``x`` without its k-th entry, for every k (n >= 2): one sort, not n medians."""
+    n = len(x)
+    order = np.argsort(x, kind="stable")
+    s = x[order]
+    pos = np.empty(n, dtype=int)
+    pos[order] = np.arange(n)  # where each entry sits in the sorted array
+
+    def others(i):  # the i-th smallest of the n - 1 others of each entry
+        return s[np.where(i < pos, i, i + 1)]
+
+    return 0.5 * (others((n - 2) // 2) + others((n - 1) // 2))
 
 
 def pins_agree(verdicts: list[PinVerdict], pins: list[PinModel], *, guard_band_mm: float = 0.0) -> bool:
