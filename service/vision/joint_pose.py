@@ -76,12 +76,12 @@ def _view_rows(model: MatchModel, frame: SearchFrame, params, search: float, dro
     t = tip - uv
     grad = np.stack([t[:, 1], -t[:, 0]], 1)
     grad /= np.maximum(np.linalg.norm(grad, axis=1, keepdims=True), 1e-12)
-    ok = model.refiner.valid_points(uv, search + 2)
+    ok = model.in_view(uv, search + 2)
     uv, grad, pts, rows = uv[ok], grad[ok], pts[ok], rows[ok]
     if len(pts) < model.params.min_points:
         return None
     u0, v0 = model.window[:2]
-    offset = model.refiner._edges(frame.level0, uv - (u0, v0), grad, search)
+    offset = model.refiner.edge_offsets(frame.level0, uv - (u0, v0), grad, search)
     found = np.isfinite(offset)
     if found.sum() < model.params.min_points:
         return None

@@ -138,12 +138,8 @@ def fit_points(pose, cam_T_g, g_T_nominal, rows, points, tangents, far_points, f
     t = tip - uv
     grad = np.stack([t[:, 1], -t[:, 0]], 1)
     grad /= np.maximum(np.linalg.norm(grad, axis=1, keepdims=True), 1e-12)
-    u0, v0, u1, v1 = window
-    ok = (uv[:, 0] >= u0 + margin) & (uv[:, 1] >= v0 + margin) & (uv[:, 0] < u1 - 1 - margin) & (uv[:, 1] < v1 - 1 - margin)
-    h, w = finger_distance.shape
-    iu = np.clip(np.round(uv[:, 0]).astype(np.int64), 0, w - 1)
-    iv = np.clip(np.round(uv[:, 1]).astype(np.int64), 0, h - 1)
-    keep = np.flatnonzero(ok & (finger_distance[iv, iu] > margin))
+    u0, v0 = window[:2]
+    keep = np.flatnonzero(in_view(uv, window, finger_distance, margin))
     uv, grad, p = uv[keep], grad[keep], p[keep]
     if with_jac:
         moved = np.concatenate([p @ c[:3, :3].T + c[:3, 3] for c in mats[1:]])
@@ -156,16 +152,32 @@ def fit_points(pose, cam_T_g, g_T_nominal, rows, points, tangents, far_points, f
     return FitPoints(keep, uv, grad, jac, pts[..., 0].astype(np.float32), pts[..., 1].astype(np.float32))
 
 
-def edge_step(prof, offsets, jac, min_strength, reach_px, dominance, tukey_sigmas, floor_px, min_points) -> EdgeStep:
-    """See the module docstring.  prof (n, S) float32: the profiles sampled at ``offsets``; each point takes
-    the edge of the polarity that responds more strongly near its start (the set-up's counting
-    ``dominance`` times); the Tukey cut-off is ``tukey_sigmas`` robust sigmas, at least ``floor_px``."""
+def in_view(uv: np.ndarray, window, finger_distance: np.ndarray, margin: float) -> np.ndarray:
+    """(N,) bool: pixels at least ``margin`` px inside the window and from the fingers."""
+    u0, v0, u1, v1 = window
+    ok = (uv[:, 0] >= u0 + margin) & (uv[:, 1] >= v0 + margin) & (uv[:, 0] < u1 - 1 - margin) & (uv[:, 1] < v1 - 1 - margin)
+    h, w = finger_distance.shape
+    iu = np.clip(np.round(uv[:, 0]).astype(np.int64), 0, w - 1)
+    iv = np.clip(np.round(uv[:, 1]).astype(np.int64), 0, h - 1)
+    return ok & (finger_distance[iv, iu] > margin)
+
+
+def edge_offsets(prof, offsets, min_strength, reach_px, dominance) -> np.ndarray:
+    """(n,) offset (px, NaN: none) of each profile's edge: the polarity that responds more strongly near
+    the profile's start, the set-up's counting ``dominance`` times (see ``edge_step``)."""
     # in float64, so that the compiled form's logarithms agree to the last bits (float32 ones differ by an ulp)
     deriv = np.subtract(prof[:, 2:], prof[:, :-2], dtype=np.float64) / (2 * PROFILE_STEP_PX)
     (t_same, s_same), (t_other, s_other) = _strongest(offsets, deriv, min_strength), _strongest(offsets, -deriv, min_strength)
     w_same, w_other = (np.where(np.isfinite(t), s * np.exp(-0.5 * (t / reach_px) ** 2), 0.0)
                        for t, s in ((t_same, s_same), (t_other, s_other)))
-    t = np.where(w_other > dominance * w_same, t_other, t_same)
+    return np.where(w_other > dominance * w_same, t_other, t_same)
+
+
+def edge_step(prof, offsets, jac, min_strength, reach_px, dominance, tukey_sigmas, floor_px, min_points) -> EdgeStep:
+    """See the module docstring.  prof (n, S) float32: the profiles sampled at ``offsets``; each point takes
+    the edge of the polarity that responds more strongly near its start (the set-up's counting
+    ``dominance`` times); the Tukey cut-off is ``tukey_sigmas`` robust sigmas, at least ``floor_px``."""
+    t = edge_offsets(prof, offsets, min_strength, reach_px, dominance)
     found = np.isfinite(t)
     n_found = int(found.sum())
     r_all = -t

@@ -18,6 +18,7 @@ import numpy as np
 
 from service.bundle.contract import COARSE_LEVEL, MID_LEVEL, search_rows_arrays
 from service.camera_model import CameraModel
+from service.vision import kernels
 from service.vision.edges import smoothed
 from service.vision.match_parameters import DEFAULT, MatchParameters
 from service.vision.refine import Refiner
@@ -163,12 +164,16 @@ class MatchModel:
         grad /= np.maximum(np.linalg.norm(grad, axis=1, keepdims=True), 1e-12)
         return uv, grad, p
 
+    def in_view(self, uv: np.ndarray, margin: float) -> np.ndarray:
+        """(N,) bool: pixels at least ``margin`` px inside the search window and from the fingers."""
+        return kernels.in_view(uv, self.window, self.finger_distance, margin)
+
     def _body_hidden(self) -> bool:
         """Whether the fingers hide most of the body: at the nominal pose fewer of the first fit's body
         points are in view than of its pin bases (a radial LED's dome, a TO-92; not a header, a DE-9)."""
         k = self.template_of(0.0)
         rows = self.refine_rows[k]
-        seen = self.refiner.valid_points(self.project((0.0, 0.0, 0.0), self.model_points(rows, (0.0, 0.0, 0.0))), 2.0)
+        seen = self.in_view(self.project((0.0, 0.0, 0.0), self.model_points(rows, (0.0, 0.0, 0.0))), 2.0)
         body = self.labels[rows] == 0
         return int(np.count_nonzero(seen & body)) < int(np.count_nonzero(seen & ~body))
 
@@ -205,28 +210,42 @@ class MatchModel:
         (a wrong angle makes straight leads look bent); a pin that disagrees with the rest is left out
         of the fit.  A part whose body the fingers hide (``whole_pins_first``) is searched with its
         whole pins at once: the pin stubs and a sliver of body cannot fix its angle, and the second
-        search ran on 63-87 % of an LED's random-look frames (one search instead: same accuracy).
+        search ran on 63-87 % of an LED's random-look frames (one search instead: same accuracy); its
+        pin bases are searched only when the whole model finds nothing (a lead bent far off it).
         """
-        p = self.params
         t0 = time.perf_counter()
         timings, frame = {}, image
         if not isinstance(frame, SearchFrame):
             frame = self.prepare(image)
             timings["pyramid"] = frame.prepare_ms
-        whole_pins = whole_pins or self.whole_pins_first
-        result = self._search(frame, whole_pins, timings)
-        if (not whole_pins and result.failure is not MatchFailure.NO_EDGES
-                and (not result.found or result.score < p.second_search_below)):
-            second = self._search(frame, True, {})
-            timings["second_search"] = sum(second.timings_ms.values())
-            # the whole model decides (tips included), but a point the two fits share lost costs five
-            # gained elsewhere: a whole-pin fit that leans towards a bent lead gains a little on that
-            # lead and loses on the body and the pin bases
-            lost = max(result.fit_score - second.fit_score, 0.0)
-            if second.found and (not result.found or second.score > result.score + p.second_search_gain
-                                 + p.second_search_loss_weight * lost):
-                result = second
+        result = self._search(frame, whole_pins or self.whole_pins_first, timings)
+        if not whole_pins and result.failure is not MatchFailure.NO_EDGES:
+            result = self._second_search(frame, result, timings)
         return replace(result, timings_ms={**timings, "total": _ms(t0)})
+
+    def _second_search(self, frame: SearchFrame, result: MatchResult, timings: dict) -> MatchResult:
+        """The other kind of search where the first may have gone wrong, and the better of the two."""
+        p = self.params
+        if self.whole_pins_first:
+            # a lead bent far enough fails the whole model: the pin bases still find the part, and the
+            # pin check then names the lead (a reject for a pin defect, not a missing part)
+            if result.found:
+                return result
+            second = self._search(frame, False, {})
+            timings["second_search"] = sum(second.timings_ms.values())
+            return second if second.found else result
+        if result.found and result.score >= p.second_search_below:
+            return result
+        second = self._search(frame, True, {})
+        timings["second_search"] = sum(second.timings_ms.values())
+        # the whole model decides (tips included), but a point the two fits share lost costs five
+        # gained elsewhere: a whole-pin fit that leans towards a bent lead gains a little on that
+        # lead and loses on the body and the pin bases
+        lost = max(result.fit_score - second.fit_score, 0.0)
+        if second.found and (not result.found or second.score > result.score + p.second_search_gain
+                             + p.second_search_loss_weight * lost):
+            return second
+        return result
 
     def _search(self, frame: SearchFrame, whole_pins: bool, timings: dict) -> MatchResult:
         """Coarse, mid and fine stages on one prepared frame; ``timings`` (ms) filled per stage."""

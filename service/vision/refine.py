@@ -111,6 +111,17 @@ class Refiner:
                                        m.flip_normals, m.flippable, m.camera.K, m.camera.dist, m.window,
                                        m.finger_distance, margin, offsets, with_jac, m.camera.project)
 
+    def edge_offsets(self, level0: np.ndarray, uv: np.ndarray, grad: np.ndarray, search: float) -> np.ndarray:
+        """Offset (px, NaN: none) along each normal to the edge the fit takes (either polarity, ``kernels.
+        edge_offsets``) within +-``search`` of window pixels ``uv``: for fits other than this one's (the
+        joint pose of several views)."""
+        offsets = profile_offsets(search)
+        pts = uv[:, None, :] + offsets[None, :, None] * grad[:, None, :]
+        prof = cv2.remap(level0, pts[..., 0].astype(np.float32), pts[..., 1].astype(np.float32), cv2.INTER_CUBIC,
+                         borderMode=cv2.BORDER_REPLICATE)
+        return kernels.edge_offsets(prof, offsets, self.p.min_edge_strength, self.p.polarity_reach_px,
+                                    self.p.polarity_dominance)
+
     def score(self, frame: "SearchFrame", pose, *, drop_labels: tuple = (), whole: bool = True) -> float:
         """Steger's polarity-invariant similarity of the level-0 model at ``pose`` (unseen points
         excluded): the whole model, or (``whole`` False) the points the first fit uses.  The whole
