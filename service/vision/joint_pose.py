@@ -108,7 +108,7 @@ def label_residuals(views: list[tuple[MatchModel, SearchFrame]], params, *, sear
 
 
 def refine_joint(views: list[tuple[MatchModel, SearchFrame]], start, *, tilt: bool = True, whole: bool = True,
-                 drop_labels: tuple = (), iterations: int = 8, debug: list | None = None) -> JointPose:
+                 drop_labels: tuple = (), iterations: int = 8) -> JointPose:
     """Gauss-Newton over every view's residuals from ``start`` ((dx mm, dy mm, dtheta rad) or the 5 params).
 
     views : one (model, prepared frame) per view, the models of one bundle (one grasp)
@@ -150,8 +150,6 @@ def refine_joint(views: list[tuple[MatchModel, SearchFrame]], start, *, tilt: bo
         delta = np.zeros(5)
         delta[free] = np.linalg.solve(h[np.ix_(free, free)] + 1e-9 * np.eye(len(free)), -g[free])
         params = params + delta
-        if debug is not None:
-            debug.append(delta.copy())
         residual = float(np.sqrt(sq / max(wsum, 1e-9)))
         if np.all(np.abs(delta) < _CONVERGED):
             break
