@@ -41,6 +41,8 @@ def worktree(rev: str):
 def run_json(tree: Path, args: list[str], cpus: str, timeout_s: float = 3600) -> dict:
     """Run ``python ARGS`` (absolute paths) with ``tree`` first on PYTHONPATH, pinned to ``cpus``; its last
     stdout line as JSON."""
+    if not (tree / "service").is_dir():  # else Python skips the path and imports the editable install's code
+        raise RuntimeError(f"{tree}: no service package there (worktree removed?)")
     env = {**os.environ, "PYTHONPATH": str(tree)}
     out = subprocess.run(["taskset", "-c", cpus, sys.executable, *args], env=env, capture_output=True, text=True,
                          timeout=timeout_s)
