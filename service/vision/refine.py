@@ -132,6 +132,16 @@ class Refiner:
         cos = np.abs(iu * grad[:, 0] + iv * grad[:, 1]) / np.maximum(mag, 1e-6)
         return float(np.mean(np.where(mag > self.p.min_gradient, cos, 0.0)))
 
+    def valid_points(self, uv: np.ndarray, margin: float) -> np.ndarray:
+        """Points at least ``margin`` px inside the window and away from the fingers (the test the kernels'
+        ``fit_points`` applies, for callers that project themselves)."""
+        m = self.model
+        u0, v0, u1, v1 = m.window
+        ok = (uv[:, 0] >= u0 + margin) & (uv[:, 1] >= v0 + margin) & (uv[:, 0] < u1 - 1 - margin) & (uv[:, 1] < v1 - 1 - margin)
+        iu = np.clip(np.round(uv[:, 0]).astype(int), 0, m.camera.width - 1)
+        iv = np.clip(np.round(uv[:, 1]).astype(int), 0, m.camera.height - 1)
+        return ok & (m.finger_distance[iv, iu] > margin)
+
 
 def _label_medians(labels: np.ndarray, values: np.ndarray) -> dict:
     """{label: median of its ``values``}: one sort for every label (np.median per label costs ~0.1 ms each)."""

@@ -99,3 +99,14 @@ def test_warm_up_compiles_every_signature_an_inspection_uses(led):
         inspector.inspect(image)
         inspector.model.match(image, whole_pins=True)
     assert [len(k.signatures) for k in compiled] == before
+
+
+def test_valid_points_is_the_kernels_test_of_the_window_and_fingers(led):
+    model = Inspector(led[0]).model
+    rows = np.arange(model.offsets[0], model.offsets[1])
+    pose = np.array([0.4, -0.3, 0.02])
+    uv = model.project(pose, model.model_points(rows, pose))
+    for form in (kernels, kernels_numba):
+        model.refiner.kernels = form
+        fit = model.refiner.fit_points(rows, pose, margin=4.0)
+        np.testing.assert_array_equal(np.flatnonzero(model.refiner.valid_points(uv, 4.0)), fit.keep)
