@@ -36,6 +36,7 @@ import contextlib
 import json
 import multiprocessing
 import os
+import queue
 import statistics
 import sys
 import tempfile
@@ -68,7 +69,8 @@ class _ConstantInspector:
 def _child(config_path: str, real: bool, port_queue) -> None:
     cfg = load_config(config_path)
     cfg["modbus"]["port"] = 0  # an ephemeral port (a file may not say 0: no PLC could find it), reported to the parent
-    cfg["web"]["port"] = 0
+    if "web" in cfg:  # the page (issue 17 on): an ephemeral port too
+        cfg["web"]["port"] = 0
     factory = default_inspector_factory if real else _ConstantInspector
 
     async def main():
@@ -92,6 +94,18 @@ def _child(config_path: str, real: bool, port_queue) -> None:
 
 
 _CHUNK = 500
+
+
+def _started(ports, child, timeout_s: float = 900.0):
+    """The child's (Modbus port, page port, ready, kernels warm) message; an error at once if it died first."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        try:
+            return ports.get(timeout=1.0)
+        except queue.Empty:
+            if not child.is_alive():
+                raise RuntimeError(f"the daemon process exited with code {child.exitcode} before it started") from None
+    raise RuntimeError(f"the daemon did not start within {timeout_s:.0f} s")
 
 
 def _rss_kib(pid: int) -> int:
@@ -278,7 +292,7 @@ def main() -> None:
         ports = ctx.Queue()
         child = ctx.Process(target=_child, args=(str(tmp / "pinspect.yaml"), args.bundle is not None, ports), daemon=True)
         child.start()
-        port, web_port, ready, warm = ports.get(timeout=900)
+        port, web_port, ready, warm = _started(ports, child)
         start_s, warm_s = ready - started, warm - started  # fork to an open Modbus port (config, bundle load); kernels warm
         if args.page:
             try:
