@@ -59,14 +59,16 @@ def test_compiled_and_numpy_kernels_give_the_same_pose_and_verdicts(led):
         assert a.code == b.code
         codes.add(a.code.name)
         assert [p.ok for p in a.pins] == [p.ok for p in b.pins]
-        np.testing.assert_allclose(np.reshape(a.g_T_obj, (4, 4))[:3, 3], np.reshape(b.g_T_obj, (4, 4))[:3, 3], atol=1e-6)
+        assert bool(a.g_T_obj) == bool(b.g_T_obj)
+        if a.g_T_obj:  # found: the pose in the grasp frame
+            np.testing.assert_allclose(np.reshape(a.g_T_obj, (4, 4))[:3, 3], np.reshape(b.g_T_obj, (4, 4))[:3, 3], atol=1e-6)
         np.testing.assert_allclose((a.dx_mm, a.dy_mm), (b.dx_mm, b.dy_mm), atol=1e-6)
         assert abs(a.dtheta_deg - b.dtheta_deg) < 1e-6
         assert abs(a.match_score - b.match_score) < 1e-9
         # the whole-pin search directly (the second opinion's path)
         wa, wb = compiled.model.match(image, whole_pins=True), reference.model.match(image, whole_pins=True)
         np.testing.assert_allclose((wa.dx_mm, wa.dy_mm), (wb.dx_mm, wb.dy_mm), atol=1e-6)
-    assert codes == {"ACCEPT", "PIN_DEFECT"}  # both kinds of frame were compared
+    assert {"ACCEPT", "PIN_DEFECT"} <= codes  # both kinds of frame were compared
 
 
 def test_compiled_projection_is_opencvs_camera_model():
