@@ -36,6 +36,7 @@ import contextlib
 import json
 import multiprocessing
 import os
+import queue
 import statistics
 import sys
 import tempfile
@@ -46,12 +47,9 @@ import cv2
 import numpy as np
 import yaml
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
-
-from baseline import REPO, commit_of, pair_ratio, run_json, worktree  # noqa: E402
-from bundle_support import arrays, manifest  # noqa: E402
-from service.daemon.app import Daemon, default_inspector_factory  # noqa: E402
-from service.bundle.archive import write_bundle  # noqa: E402
+from baseline import REPO, commit_of, pair_ratio, run_json, worktree
+from service.daemon.app import Daemon, default_inspector_factory
+from service.bundle.archive import write_bundle
 from service.daemon.config import load_config
 from service.modbus.plc_sim import run_plc_sim
 from service.vision.result import InspectionResult, PinVerdict, ResultCode
@@ -71,7 +69,8 @@ class _ConstantInspector:
 def _child(config_path: str, real: bool, port_queue) -> None:
     cfg = load_config(config_path)
     cfg["modbus"]["port"] = 0  # an ephemeral port (a file may not say 0: no PLC could find it), reported to the parent
-    cfg["web"]["port"] = 0
+    if "web" in cfg:  # the page (issue 17 on): an ephemeral port too
+        cfg["web"]["port"] = 0
     factory = default_inspector_factory if real else _ConstantInspector
 
     async def main():
@@ -87,14 +86,26 @@ def _child(config_path: str, real: bool, port_queue) -> None:
         else:
             if real:
                 await asyncio.to_thread(wait_for_compiled, 600)
-        port_queue.put((d.endpoint.tcp_address[1], d.web.address[1] if d.web is not None else None, ready,
-                        time.perf_counter()))
+        web = getattr(d, "web", None)  # the page (issue 17 on)
+        port_queue.put((d.endpoint.tcp_address[1], web.address[1] if web else None, ready, time.perf_counter()))
         await task
 
     asyncio.run(main())
 
 
 _CHUNK = 500
+
+
+def _started(ports, child, timeout_s: float = 900.0):
+    """The child's (Modbus port, page port, ready, kernels warm) message; an error at once if it died first."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        try:
+            return ports.get(timeout=1.0)
+        except queue.Empty:
+            if not child.is_alive():
+                raise RuntimeError(f"the daemon process exited with code {child.exitcode} before it started") from None
+    raise RuntimeError(f"the daemon did not start within {timeout_s:.0f} s")
 
 
 def _rss_kib(pid: int) -> int:
@@ -228,11 +239,6 @@ def main() -> None:
     ap.add_argument("--bundle", help="a real part bundle (uses service.vision.pipeline.Inspector)")
     ap.add_argument("--set", help="replay folder (a simulated set); default: generated frames")
     ap.add_argument("--frame-size", default="1920x1080", help="generated frames WxH (default 1920x1080)")
-    ap.add_argument("--page", action="store_true", help="with and without a page viewer, interleaved (issue 17)")
-    ap.add_argument("--block", type=int, default=20, help="--page: cycles per block (default 20)")
-    ap.add_argument("--viewer-nice", type=int, default=0,
-                    help="--page: the viewer's nice value (19: a viewer that takes only CPU the device leaves, as a "
-                         "browser on another machine would)")
     ap.add_argument("--camera", choices=("replay", "folder"), default="replay", help="replay: frame_NNNN.png of a set; "
                     "folder: every image file of a folder")
     ap.add_argument("--png", action="store_true", help="with --parts: replay the sets' PNGs (decoding one costs "
@@ -242,6 +248,11 @@ def main() -> None:
     ap.add_argument("--baseline", metavar="REV", help="with --parts: this commit's code and bench_daemon.py in turns")
     ap.add_argument("--runs", type=int, default=2, help="with --parts: runs per part and code")
     ap.add_argument("--cpus", nargs="+", default=["0", "0,1"], help="with --parts: taskset -c lists, one table each")
+    ap.add_argument("--page", action="store_true", help="with and without a page viewer, interleaved (issue 17)")
+    ap.add_argument("--block", type=int, default=20, help="--page: cycles per block (default 20)")
+    ap.add_argument("--viewer-nice", type=int, default=0,
+                    help="--page: the viewer's nice value (19: a viewer that takes only CPU the device leaves, as a "
+                         "browser on another machine would)")
     args = ap.parse_args()
     if args.parts:
         compare(args)
@@ -253,6 +264,9 @@ def main() -> None:
         bundle = args.bundle
         w, h = (int(x) for x in args.frame_size.split("x"))
         if bundle is None:  # a contract-valid bundle whose camera is the generated frames' (the stand-in ignores the rest)
+            sys.path.insert(0, str(REPO / "tests"))
+            from bundle_support import arrays, manifest
+
             m, a = manifest("bench"), arrays()
             m["camera"].update(width=w, height=h, cx=(w - 1) / 2, cy=(h - 1) / 2)
             m["search"]["window"] = [8, 8, w - 8, h - 8]
@@ -278,7 +292,7 @@ def main() -> None:
         ports = ctx.Queue()
         child = ctx.Process(target=_child, args=(str(tmp / "pinspect.yaml"), args.bundle is not None, ports), daemon=True)
         child.start()
-        port, web_port, ready, warm = ports.get(timeout=900)
+        port, web_port, ready, warm = _started(ports, child)
         start_s, warm_s = ready - started, warm - started  # fork to an open Modbus port (config, bundle load); kernels warm
         if args.page:
             try:
