@@ -22,32 +22,35 @@ CAMERA_SOURCES = ("replay", "folder", "depthai")
 MIN_TOKEN_CHARS = 16
 
 
-def _port(v) -> str | None:  # 0 would be a random port no PLC can find
-    return None if 1 <= v <= 65535 else f"must be a TCP port 1..65535, got {v}"
+def _within(lo: int, hi: int, what: str):
+    """A check that an integer lies in lo..hi; ``what`` names it in the error ("must be WHAT, got V")."""
+    def check(v) -> str | None:
+        return None if lo <= v <= hi else f"must be {what}, got {v}"
+    return check
 
 
-def _unit(v) -> str | None:  # 0 is the broadcast address; 255 is the spec's "unit id not used" for TCP end devices
-    return None if 1 <= v <= 255 else f"must be a Modbus unit id 1..255, got {v}"
+def _parses(parse, what: str):
+    """A check that ``parse`` accepts the text (raises ValueError otherwise)."""
+    def check(v) -> str | None:
+        try:
+            parse(v)
+        except ValueError:
+            return f"must be {what}, got {v!r}"
+        return None
+    return check
 
 
-def _network(v) -> str | None:
-    try:
-        ipaddress.ip_network(v, strict=False)
-    except ValueError:
-        return f"must be an IP address or network such as 10.0.0.5 or 10.0.1.0/24, got {v!r}"
-    return None
-
-
-def _rtu_unit(v) -> str | None:
-    return None if 1 <= v <= 247 else f"must be a Modbus RTU address 1..247, got {v}"
-
-
-def _connections(v) -> str | None:
-    return None if 1 <= v <= 1024 else f"must be 1..1024 connections, got {v}"
-
-
-def _recipe_number(v) -> str | None:
-    return None if 1 <= v <= 65535 else f"must be a recipe number 1..65535, got {v}"
+_port = _within(1, 65535, "a TCP port 1..65535")  # 0 would be a random port no PLC can find
+# 0 is the broadcast address; 255 is the spec's "unit id not used" for TCP end devices
+_unit = _within(1, 255, "a Modbus unit id 1..255")
+_rtu_unit = _within(1, 247, "a Modbus RTU address 1..247")
+_connections = _within(1, 1024, "1..1024 connections")
+_recipe_number = _within(1, 65535, "a recipe number 1..65535")
+_history = _within(1, 500, "1..500 results")
+_byte = _within(0, 255, "0..255")
+_network = _parses(lambda v: ipaddress.ip_network(v, strict=False),
+                   "an IP address or network such as 10.0.0.5 or 10.0.1.0/24")
+_address = _parses(ipaddress.ip_address, "an IP address such as 127.0.0.1 or 0.0.0.0")
 
 
 def _public_key(v) -> str | None:
@@ -72,24 +75,8 @@ def _score(v) -> str | None:
     return None if v is None or 0.0 < v <= 1.0 else f"must be a match score in (0, 1], got {v}"
 
 
-def _address(v) -> str | None:
-    try:
-        ipaddress.ip_address(v)
-    except ValueError:
-        return f"must be an IP address such as 127.0.0.1 or 0.0.0.0, got {v!r}"
-    return None
-
-
-def _history(v) -> str | None:
-    return None if 1 <= v <= 500 else f"must be 1..500 results, got {v}"
-
-
 def _live_rate(v) -> str | None:
     return None if 0 < v <= 10 else f"must be 0 < live_hz <= 10, got {v}"
-
-
-def _byte(v) -> str | None:
-    return None if 0 <= v <= 255 else f"must be 0..255, got {v}"
 
 
 # one camera; the ``camera`` section and each of ``more_cameras``
