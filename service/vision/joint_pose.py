@@ -24,6 +24,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from service import transforms as T
+from service.vision import kernels
 from service.vision.matching import MatchModel
 from service.vision.search import SearchFrame
 
@@ -135,10 +136,8 @@ def refine_joint(views: list[tuple[MatchModel, SearchFrame]], start, *, tilt: bo
             r, jac, lab = got
             labels.append(lab)
             res.append(np.abs(r))
-            scale = 1.4826 * np.median(np.abs(r - np.median(r)))
             p = model.params
-            c = max(p.tukey_sigmas * scale, p.tukey_min_px if it >= 2 else search)
-            w = np.where(np.abs(r) < c, (1 - (r / c) ** 2) ** 2, 0.0)
+            w = kernels.tukey_weights(r, p.tukey_sigmas, p.tukey_min_px if it >= 2 else search)
             # each view weighs by its points: a view with more edges fixes more, as in one view's fit
             h += (jac * w[:, None]).T @ jac
             g += (jac * w[:, None]).T @ r

@@ -173,6 +173,13 @@ def edge_offsets(prof, offsets, min_strength, reach_px, dominance) -> np.ndarray
     return np.where(w_other > dominance * w_same, t_other, t_same)
 
 
+def tukey_weights(r: np.ndarray, tukey_sigmas: float, floor_px: float) -> np.ndarray:
+    """Tukey biweights of residuals ``r``: cut off at ``tukey_sigmas`` robust sigmas (MAD), at least ``floor_px``."""
+    scale = 1.4826 * np.median(np.abs(r - np.median(r)))
+    c = max(tukey_sigmas * scale, floor_px)
+    return np.where(np.abs(r) < c, (1 - (r / c) ** 2) ** 2, 0.0)
+
+
 def edge_step(prof, offsets, jac, min_strength, reach_px, dominance, tukey_sigmas, floor_px, min_points) -> EdgeStep:
     """See the module docstring.  prof (n, S) float32: the profiles sampled at ``offsets``; each point takes
     the edge of the polarity that responds more strongly near its start (the set-up's counting
@@ -184,9 +191,7 @@ def edge_step(prof, offsets, jac, min_strength, reach_px, dominance, tukey_sigma
     if n_found < min_points:
         return EdgeStep(n_found, np.zeros(3), float("nan"), 0, r_all)
     r, jac = r_all[found], jac[found]
-    scale = 1.4826 * np.median(np.abs(r - np.median(r)))
-    c = max(tukey_sigmas * scale, floor_px)
-    w = np.where(np.abs(r) < c, (1 - (r / c) ** 2) ** 2, 0.0)
+    w = tukey_weights(r, tukey_sigmas, floor_px)
     jw = jac * w[:, None]
     delta = np.linalg.solve(jw.T @ jac + 1e-9 * np.eye(3), -(jw.T @ r))
     residual = float(np.sqrt(np.sum(w * r**2) / max(np.sum(w), 1e-9)))
