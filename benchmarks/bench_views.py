@@ -17,7 +17,9 @@ inspected by the device's one-view pipeline on the first view and by the two-vie
 and the time per view: the one-view cycle (``Inspector.inspect``), the two-view first step
 (``measure``: the robot waits for VIEW_DONE) and the final step (``measure`` + ``combine``), medians.
 
-Usage: python benchmarks/bench_views.py [--parts led5mm] [--straight 1000] [--bent 420] [--tilted 100]
+``--random-looks``: every part under a random look (the set-up's bundle built with the cell's own).
+
+Usage: python benchmarks/bench_views.py [--parts led5mm] [--straight 1000] [--bent 420] [--tilted 100] [--random-looks]
 Writes .cache/bench_views/results.json (and the bundles beside it).
 """
 
@@ -40,6 +42,7 @@ from setup_tools.cell.description import default_cell
 from setup_tools.cell.grasp import default_grasp
 from setup_tools.parts import make_part
 from setup_tools.parts.bending import PinBend, bend_pins
+from setup_tools.sim.appearance import AppearanceRange
 from setup_tools.sim.render import Renderer
 from setup_tools.sim.scene import CellScene, InHandState
 from setup_tools.sim.sensor import Sensor
@@ -60,17 +63,19 @@ def _bundle(name: str, cell, part, grasp, max_tilt_deg: float):
 class _Views:
     """Renders every view of one in-hand state, as the simulated cell's cameras see it."""
 
-    def __init__(self, cell, part, grasp, names, renderer):
+    def __init__(self, cell, part, grasp, names, renderer, looks: AppearanceRange | None = None):
         self.scenes = [CellScene(cell, part, grasp, cell.pose(n)) for n in names]
         self.sensor = Sensor(cell.camera.width, cell.camera.height)
-        self.renderer, self.cell, self.grasp = renderer, cell, grasp
+        self.renderer, self.cell, self.grasp, self.looks = renderer, cell, grasp, looks
 
     def frames(self, mesh, state: InHandState, rng: np.random.Generator) -> list[np.ndarray]:
         d = STANDARD_DISTURBANCES.draw(rng)
         seed = int(rng.integers(0, 2**31 - 1))
+        # one look per part, the same in every view (one cell, one light)
+        lighting = self.cell.lighting if self.looks is None else self.looks.draw(rng, self.cell.lighting)
         out = []
         for k, scene in enumerate(self.scenes):
-            r = self.renderer.render(scene.items(mesh, state.g_T_obj(self.grasp)), lighting=self.cell.lighting)
+            r = self.renderer.render(scene.items(mesh, state.g_T_obj(self.grasp)), lighting=lighting)
             out.append(self.sensor.expose(r.gray, d, bit_depth=8, rng=np.random.default_rng([seed, k]), content=r.content))
         return out
 
@@ -105,7 +110,7 @@ def bench_part(name: str, args) -> dict:
            "view_guard_bands_mm": [m["inspection"]["guard_band_mm"]] + [v["guard_band_mm"] for v in m["views"]]}
     times = {"one_view_cycle": [], "two_view_first_step": [], "two_view_final_step": []}
     with Renderer(cell.camera) as renderer:
-        views = _Views(cell, part, grasp, names, renderer)
+        views = _Views(cell, part, grasp, names, renderer, AppearanceRange() if args.random_looks else None)
         # straight parts
         fr1 = fr2 = 0
         codes2: dict = {}
@@ -203,6 +208,8 @@ def main() -> None:
     ap.add_argument("--max-tilt", type=float, default=2.0, help="tilted set: tilts drawn from 0..this, deg")
     ap.add_argument("--max-tilt-limit", type=float, default=2.5, help="the bundle's max_tilt_deg (reject above)")
     ap.add_argument("--seed", type=int, default=16)
+    ap.add_argument("--random-looks", action="store_true",
+                    help="render every part with a random look (materials, background, lights; AppearanceRange)")
     ap.add_argument("--verbose", action="store_true")
     args = ap.parse_args()
     OUT.mkdir(parents=True, exist_ok=True)
