@@ -19,7 +19,10 @@ and the time per view: the one-view cycle (``Inspector.inspect``), the two-view 
 
 ``--random-looks``: every part under a random look (the set-up's bundle built with the cell's own).
 
+``--pose a,b`` forces the pair (as ``pinspect-setup build --views 2 --pose a,b``).
+
 Usage: python benchmarks/bench_views.py [--parts led5mm] [--straight 1000] [--bent 420] [--tilted 100] [--random-looks]
+       [--pose A,B]
 Writes .cache/bench_views/results.json (and the bundles beside it).
 """
 
@@ -52,11 +55,12 @@ BINS = (0, 15, 30, 45, 60, 75, 90)
 OUT = Path(".cache/bench_views")
 
 
-def _bundle(name: str, cell, part, grasp, max_tilt_deg: float):
-    path = OUT / f"{name}.views2.pinb"
+def _bundle(name: str, cell, part, grasp, max_tilt_deg: float, pair: str | None = None):
+    tag = f"views2.{pair.replace(',', '+')}" if pair else "views2"
+    path = OUT / f"{name}.{tag}.pinb"
     if not path.exists():
-        build_bundle(part, cell, grasp, path, views=2, hole_diameter_mm=HOLES.get(name), max_tilt_deg=max_tilt_deg,
-                     sheet_png=OUT / f"{name}.views2.poses.png")
+        build_bundle(part, cell, grasp, path, views=2, pose_name=pair, hole_diameter_mm=HOLES.get(name),
+                     max_tilt_deg=max_tilt_deg, sheet_png=OUT / f"{name}.{tag}.poses.png")
     return read_bundle(path)
 
 
@@ -101,7 +105,7 @@ def bench_part(name: str, args) -> dict:
     cell = default_cell()
     part = make_part(name)
     grasp = default_grasp(part, cell.gripper)
-    bundle = _bundle(name, cell, part, grasp, args.max_tilt_limit)
+    bundle = _bundle(name, cell, part, grasp, args.max_tilt_limit, args.pose)
     m = bundle.manifest
     names = [m["inspection_pose"]["name"]] + [v["name"] for v in m["views"]]
     one, two = Inspector(bundle), MultiViewInspector(bundle)
@@ -210,6 +214,7 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=16)
     ap.add_argument("--random-looks", action="store_true",
                     help="render every part with a random look (materials, background, lights; AppearanceRange)")
+    ap.add_argument("--pose", metavar="A,B", help="force this pair of poses (default: the pair the set-up ranks first)")
     ap.add_argument("--verbose", action="store_true")
     args = ap.parse_args()
     OUT.mkdir(parents=True, exist_ok=True)

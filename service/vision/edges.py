@@ -55,9 +55,14 @@ def _profile_derivatives(image, points_uv, normals_uv, search_px: float) -> tupl
     return t, (prof[:, 2:] - prof[:, :-2]) / (2 * PROFILE_STEP_PX)
 
 
-def _strongest(t: np.ndarray, score: np.ndarray, min_strength: float) -> tuple[np.ndarray, np.ndarray]:
-    """Sub-pixel offset of each row's largest ``score`` (NaN where none above ``min_strength``), and it."""
-    k = np.argmax(score, axis=1)
+def _strongest(t: np.ndarray, score: np.ndarray, min_strength: float,
+               weights: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Sub-pixel offset of each row's largest ``score`` (NaN where none above ``min_strength``), and it.
+
+    With ``weights`` (S - 2,) the sample taken is the one where ``score * weights`` peaks, and the
+    sub-pixel centre is sought within that sample from the unweighted score: an edge whose own peak
+    lies further out reads nearer by up to the weights' lean (``kernels.NEAREST_REACH``)."""
+    k = np.argmax(score if weights is None else score * weights, axis=1)
     rows = np.arange(len(k))
     peak = score[rows, k]
     # the derivative of a blurred step is Gaussian: a parabola through the logarithms of the peak and

@@ -32,6 +32,18 @@ from service.vision.edges import PROFILE_STEP_PX, _strongest
 
 
 log = logging.getLogger("pinspect.vision")
+# Each point's edge is the sample where strength times nearness peaks (a Gaussian of its distance from
+# the point, sigma this times the search's reach), located to sub-pixel within that sample.  The
+# strongest edge anywhere in the search was taken before: under another look a lead's highlight or the
+# crease between a square lead's faces, 3-5 px from a weaker outline, took the points, and the fit
+# followed them.  A far edge now reads nearer than it lies (at the 2 px search by about half): it pulls
+# the pose less, a near one is located as before.  One view, 30 frames a set, against edce405
+# (benchmarks/compare_accuracy.py on the sweep's sets; pose mean / max mm, false rejects):
+# LED right60 random looks 0.195 / 1.25, 8 -> 0.145 / 0.61, 5; DE-9 front random 0.092 / 0.33, 21 ->
+# 0.058 / 0.12, 6; DE-9 front set-up look 0.0082 / 0.023 -> 0.0056 / 0.016.  Choosing the nearer edge
+# but locating it exactly (at its own peak) gained little (0.154 / 0.91, 8; 0.090 / 0.36, 19): the
+# lean is what helps; branch experiment/pin-outlines has both.
+NEAREST_REACH = 0.5
 _compiled = None  # service.vision.kernels_numba once compiled or loaded from its cache
 _warming: threading.Thread | None = None
 
@@ -162,12 +174,21 @@ def in_view(uv: np.ndarray, window, finger_distance: np.ndarray, margin: float) 
     return ok & (finger_distance[iv, iu] > margin)
 
 
+def nearness(offsets: np.ndarray) -> np.ndarray:
+    """(S - 2,) the weight of an edge at each derivative sample: a Gaussian of its distance from the
+    profile's start, sigma ``NEAREST_REACH`` times the search's reach."""
+    return np.exp(-0.5 * (offsets[1:-1] / (NEAREST_REACH * offsets[-1])) ** 2)
+
+
 def edge_offsets(prof, offsets, min_strength, reach_px, dominance) -> np.ndarray:
-    """(n,) offset (px, NaN: none) of each profile's edge: the polarity that responds more strongly near
-    the profile's start, the set-up's counting ``dominance`` times (see ``edge_step``)."""
+    """(n,) offset (px, NaN: none) of each profile's edge: per polarity the edge where strength times
+    ``nearness`` peaks, then the polarity that responds more strongly near the profile's start, the
+    set-up's counting ``dominance`` times (see ``edge_step``)."""
     # in float64, so that the compiled form's logarithms agree to the last bits (float32 ones differ by an ulp)
     deriv = np.subtract(prof[:, 2:], prof[:, :-2], dtype=np.float64) / (2 * PROFILE_STEP_PX)
-    (t_same, s_same), (t_other, s_other) = _strongest(offsets, deriv, min_strength), _strongest(offsets, -deriv, min_strength)
+    near = nearness(offsets)
+    (t_same, s_same), (t_other, s_other) = (_strongest(offsets, deriv, min_strength, near),
+                                            _strongest(offsets, -deriv, min_strength, near))
     w_same, w_other = (np.where(np.isfinite(t), s * np.exp(-0.5 * (t / reach_px) ** 2), 0.0)
                        for t, s in ((t_same, s_same), (t_other, s_other)))
     return np.where(w_other > dominance * w_same, t_other, t_same)

@@ -18,7 +18,7 @@ import numpy as np
 from numba import njit
 
 from service.vision.edges import PROFILE_STEP_PX
-from service.vision.kernels import STEPS, EdgeStep, FitPoints
+from service.vision.kernels import NEAREST_REACH, STEPS, EdgeStep, FitPoints
 
 
 def supports(dist: np.ndarray) -> bool:
@@ -165,14 +165,17 @@ def _edge_step(prof, offsets, jac, min_strength, reach_px, dominance, tukey_sigm
     n = prof.shape[0]
     r_all = np.empty(n)
     found = 0
+    sigma = NEAREST_REACH * offsets[-1]
     for i in range(n):
-        k_max, k_min, d_max, d_min = 0, 0, -np.inf, np.inf  # both polarities' strongest edge in one pass
+        k_max, k_min, w_max, w_min = 0, 0, -np.inf, np.inf  # both polarities' edge (strength x nearness) in one pass
         for k in range(prof.shape[1] - 2):
             d = _derivative(prof, i, k)
-            if d > d_max:
-                k_max, d_max = k, d
-            if d < d_min:
-                k_min, d_min = k, d
+            w = d * np.exp(-0.5 * (offsets[k + 1] / sigma) ** 2)
+            if w > w_max:
+                k_max, w_max = k, w
+            if w < w_min:
+                k_min, w_min = k, w
+        d_max, d_min = _derivative(prof, i, k_max), _derivative(prof, i, k_min)
         t_same, s_same = _peak_offset(prof, i, offsets, k_max, d_max, 1.0, min_strength)
         t_other, s_other = _peak_offset(prof, i, offsets, k_min, -d_min, -1.0, min_strength)
         w_same = s_same * np.exp(-0.5 * (t_same / reach_px) ** 2) if np.isfinite(t_same) else 0.0

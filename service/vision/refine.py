@@ -4,7 +4,8 @@ The 3-D model edge points are re-projected at the current pose, their edges foun
 precision along the projected normals (``service.vision.edges``), and the point-to-edge distances
 minimised with Tukey-weighted Gauss-Newton.  Which way an edge goes (dark to bright or back) is
 the set-up render's guess, not a property of the part: each point takes the edge of either polarity
-that this frame shows near it (``kernels.edge_step``), so a darker body or a brighter background than the
+that this frame shows near it, a far edge counting less (``kernels.edge_step``,
+``NEAREST_REACH``), so a darker body or a brighter background than the
 set-up rendered does not pull the fit onto the wrong edges.  Refining 3-D points through the camera model, not a
 2-D template, is what removes the parallax of faces in front of the grasp plane (FACTS: a DE-9's
 flange sits 5-6 mm in front of it).  A pin whose points disagree with the rest (a bent pin) is left

@@ -112,3 +112,19 @@ def test_in_view_is_the_kernels_test_of_the_window_and_fingers(led):
         model.refiner.kernels = form
         fit = model.refiner.fit_points(rows, pose, margin=4.0)
         np.testing.assert_array_equal(np.flatnonzero(model.in_view(uv, 4.0)), fit.keep)
+
+
+@pytest.mark.parametrize("module", [kernels, kernels_numba], ids=["numpy", "numba"])
+def test_a_weak_edge_at_the_point_beats_a_stronger_one_across_the_lead(module):
+    """A lead's outline at the point (contrast 30 grey) and its highlight 4.5 px inside (contrast 42): the
+    point takes its own edge, not the strongest in the search (the old rule took the highlight).  Alone,
+    the highlight is found, reading nearer than it lies: a far edge pulls the fit less."""
+    offsets = kernels.profile_offsets(8.0)
+    step = lambda at, height: height / (1 + np.exp(-(offsets - at) / 0.7))  # noqa: E731 - a blurred step
+    both = (60 + step(0.0, 30.0) + step(4.5, 42.0)).astype(np.float32)[None]
+    highlight_only = (60 + step(4.5, 42.0)).astype(np.float32)[None]
+    jac = np.ones((1, 3))
+    at_point, alone = (-module.edge_step(prof, offsets, jac, 2.0, 2.0, 4.0, 4.685, 0.5, 1).r[0]
+                       for prof in (both, highlight_only))
+    assert at_point == pytest.approx(0.0, abs=0.1)
+    assert 3.5 < alone < 4.5
