@@ -59,10 +59,29 @@ class JointPose:
 
 def tilted_g_T_obj(model: MatchModel, params) -> np.ndarray:
     """``Trans(dx, dy, 0) @ Rot_z(dtheta) @ Rot(rx, ry, 0) @ g_T_nominal`` of ``params`` (5,)."""
-    dx, dy, dth, rx, ry = params
-    angle = float(np.hypot(rx, ry))
-    tilt = T.rotation((rx / angle, ry / angle, 0.0), angle) if angle > 0 else np.eye(4)
-    return T.in_hand_offset(dx, dy, dth) @ tilt @ model.g_T_nominal
+    return _tilted_poses(model.g_T_nominal, np.asarray(params, dtype=np.float64)[None])[0]
+
+
+def _tilted_poses(g_T_nominal: np.ndarray, params: np.ndarray) -> np.ndarray:
+    """(K, 4, 4) ``tilted_g_T_obj`` of each row of ``params`` (K, 5) at once (the fit asks for six per
+    view and step: the pose and its five perturbations for the derivatives)."""
+    dx, dy, dth, rx, ry = params.T
+    angle = np.hypot(rx, ry)
+    safe = np.where(angle > 0, angle, 1.0)
+    ax, ay = rx / safe, ry / safe
+    s, c = np.sin(angle), 1 - np.cos(angle)
+    # Rodrigues about the unit axis (ax, ay, 0)
+    tilt = np.zeros((len(params), 3, 3))
+    tilt[:, 0, 0], tilt[:, 0, 1], tilt[:, 0, 2] = 1 - c * ay**2, c * ax * ay, s * ay
+    tilt[:, 1, 0], tilt[:, 1, 1], tilt[:, 1, 2] = c * ax * ay, 1 - c * ax**2, -s * ax
+    tilt[:, 2, 0], tilt[:, 2, 1], tilt[:, 2, 2] = -s * ay, s * ax, 1 - c
+    cz, sz = np.cos(dth), np.sin(dth)
+    turn = np.zeros((len(params), 3, 3))
+    turn[:, 0, 0], turn[:, 0, 1], turn[:, 1, 0], turn[:, 1, 1], turn[:, 2, 2] = cz, -sz, sz, cz, 1.0
+    out = np.zeros((len(params), 4, 4))
+    out[:, :3, :3] = turn @ tilt
+    out[:, 0, 3], out[:, 1, 3], out[:, 3, 3] = dx, dy, 1.0
+    return out @ g_T_nominal
 
 
 def _view_rows(model: MatchModel, frame: SearchFrame, params, search: float, drop_labels: tuple, whole: bool):
@@ -71,7 +90,8 @@ def _view_rows(model: MatchModel, frame: SearchFrame, params, search: float, dro
     pose3 = tuple(params[:3])
     rows = model.rows_at(params[2], whole=whole, drop_labels=drop_labels)
     pts = model.model_points(rows, pose3)
-    cam_T_obj = model.cam_T_g @ tilted_g_T_obj(model, params)
+    poses = model.cam_T_g @ _tilted_poses(model.g_T_nominal, np.asarray(params) + np.vstack([np.zeros(5), np.diag(_STEPS)]))
+    cam_T_obj = poses[0]
     uv = model.camera.project(T.apply(cam_T_obj, pts))
     tip = model.camera.project(T.apply(cam_T_obj, pts + 0.05 * model.tangents[rows]))
     t = tip - uv
@@ -87,8 +107,7 @@ def _view_rows(model: MatchModel, frame: SearchFrame, params, search: float, dro
     if found.sum() < model.params.min_points:
         return None
     uv, grad, pts, offset, rows = uv[found], grad[found], pts[found], offset[found], rows[found]
-    moved = np.concatenate([T.apply(model.cam_T_g @ tilted_g_T_obj(model, np.asarray(params) + d), pts)
-                            for d in np.diag(_STEPS)])
+    moved = np.concatenate([T.apply(c, pts) for c in poses[1:]])
     uv_d = model.camera.project(moved).reshape(len(_STEPS), len(pts), 2)
     jac = np.einsum("kij,ij->ik", uv_d - uv[None], grad) / _STEPS
     return -offset, jac, model.labels[rows]

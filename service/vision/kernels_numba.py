@@ -161,10 +161,9 @@ def _peak_offset(prof, i, offsets, k, peak, sign, min_strength):
 
 
 @njit(cache=True, nogil=True)
-def _edge_step(prof, offsets, jac, min_strength, reach_px, dominance, tukey_sigmas, floor_px, min_points):
+def _edge_offsets(prof, offsets, min_strength, reach_px, dominance):
     n = prof.shape[0]
-    r_all = np.empty(n)
-    found = 0
+    t_all = np.empty(n)
     sigma = NEAREST_REACH * offsets[-1]
     for i in range(n):
         k_max, k_min, w_max, w_min = 0, 0, -np.inf, np.inf  # both polarities' edge (strength x nearness) in one pass
@@ -180,9 +179,17 @@ def _edge_step(prof, offsets, jac, min_strength, reach_px, dominance, tukey_sigm
         t_other, s_other = _peak_offset(prof, i, offsets, k_min, -d_min, -1.0, min_strength)
         w_same = s_same * np.exp(-0.5 * (t_same / reach_px) ** 2) if np.isfinite(t_same) else 0.0
         w_other = s_other * np.exp(-0.5 * (t_other / reach_px) ** 2) if np.isfinite(t_other) else 0.0
-        t = t_other if w_other > dominance * w_same else t_same
-        r_all[i] = -t
-        if np.isfinite(t):
+        t_all[i] = t_other if w_other > dominance * w_same else t_same
+    return t_all
+
+
+@njit(cache=True, nogil=True)
+def _edge_step(prof, offsets, jac, min_strength, reach_px, dominance, tukey_sigmas, floor_px, min_points):
+    r_all = -_edge_offsets(prof, offsets, min_strength, reach_px, dominance)
+    n = prof.shape[0]
+    found = 0
+    for i in range(n):
+        if np.isfinite(r_all[i]):
             found += 1
     if found < min_points:
         return found, np.zeros(3), np.nan, 0, r_all
@@ -288,6 +295,11 @@ def fit_points(pose, cam_T_g, g_T_nominal, rows, points, tangents, far_points, f
                                   float(margin), offsets, with_jac, STEPS))
 
 
+def edge_offsets(prof, offsets, min_strength, reach_px, dominance) -> np.ndarray:
+    """``kernels.edge_offsets`` compiled."""
+    return _edge_offsets(prof, offsets, float(min_strength), float(reach_px), float(dominance))
+
+
 def edge_step(prof, offsets, jac, min_strength, reach_px, dominance, tukey_sigmas, floor_px, min_points) -> EdgeStep:
     """``kernels.edge_step`` compiled."""
     found, delta, residual, used, r = _edge_step(prof, offsets, jac, float(min_strength), float(reach_px),
@@ -311,6 +323,7 @@ def warm_up() -> None:
                     np.zeros(1, bool), np.eye(3), np.zeros(12), has_dist, np.array([-9, -9, 9, 9]),
                     np.ones((2, 2), np.float32), 1.0, np.zeros(3), True, STEPS)
     _edge_step(np.ones((2, 5), np.float32), np.arange(5.0), np.ones((2, 3)), 2.0, 2.0, 4.0, 4.685, 0.5, 1)
+    _edge_offsets(np.ones((2, 5), np.float32), np.arange(5.0), 2.0, 2.0, 4.0)
     _coarse_totals(np.ones(4, np.float32), np.zeros(2, np.int32), np.zeros(2, np.int32), np.zeros(1, np.int64))
     _shift_totals(np.zeros((1, 2)), np.ones((1, 2)), np.ones((8, 4), np.float32), np.ones(4, np.float32), 0.0, 0.0,
                   2.0, 1, 1, 0, 2, np.zeros(1, np.int64), 8)

@@ -120,8 +120,8 @@ class Refiner:
         pts = uv[:, None, :] + offsets[None, :, None] * grad[:, None, :]
         prof = cv2.remap(level0, pts[..., 0].astype(np.float32), pts[..., 1].astype(np.float32), cv2.INTER_CUBIC,
                          borderMode=cv2.BORDER_REPLICATE)
-        return kernels.edge_offsets(prof, offsets, self.p.min_edge_strength, self.p.polarity_reach_px,
-                                    self.p.polarity_dominance)
+        return self.kernels.edge_offsets(prof, offsets, self.p.min_edge_strength, self.p.polarity_reach_px,
+                                         self.p.polarity_dominance)
 
     def score(self, frame: "SearchFrame", pose, *, drop_labels: tuple = (), whole: bool = True) -> float:
         """Steger's polarity-invariant similarity of the level-0 model at ``pose`` (unseen points

@@ -93,8 +93,8 @@ def test_compiled_projection_is_opencvs_camera_model():
 def test_warm_up_compiles_every_signature_an_inspection_uses(led):
     bundle, images = led
     kernels_numba.warm_up()
-    compiled = [kernels_numba._fit_points, kernels_numba._edge_step, kernels_numba._coarse_totals,
-                kernels_numba._shift_totals]
+    compiled = [kernels_numba._fit_points, kernels_numba._edge_step, kernels_numba._edge_offsets,
+                kernels_numba._coarse_totals, kernels_numba._shift_totals]
     before = [len(k.signatures) for k in compiled]
     inspector = Inspector(bundle)
     for image in images[:2]:
@@ -128,3 +128,20 @@ def test_a_weak_edge_at_the_point_beats_a_stronger_one_across_the_lead(module):
                        for prof in (both, highlight_only))
     assert at_point == pytest.approx(0.0, abs=0.1)
     assert 3.5 < alone < 4.5
+
+
+
+def test_compiled_edge_offsets_are_the_numpy_ones():
+    """The joint pose of several views takes each point's edge from ``edge_offsets``: the compiled form
+    finds the same edges (random profiles: edges of both polarities, noise, none at all)."""
+    rng = np.random.default_rng(7)
+    offsets = kernels.profile_offsets(4.0)
+    prof = 80 + rng.normal(0, 3, (200, len(offsets)))
+    for row, at, height in zip(prof, rng.uniform(-4, 4, 200), rng.uniform(-60, 60, 200)):
+        row += height / (1 + np.exp(-(offsets - at) / 0.7))
+    prof = cv2.GaussianBlur(prof.astype(np.float32), (0, 0), 0.8)
+    want = kernels.edge_offsets(prof, offsets, 2.0, 2.0, 4.0)
+    got = kernels_numba.edge_offsets(prof, offsets, 2.0, 2.0, 4.0)
+    assert np.isfinite(want).sum() > 150
+    np.testing.assert_array_equal(np.isnan(got), np.isnan(want))
+    np.testing.assert_allclose(got[np.isfinite(want)], want[np.isfinite(want)], atol=1e-9)

@@ -9,6 +9,7 @@ import pytest
 
 from service import transforms as T
 from service.bundle.archive import read_bundle
+from service.vision.joint_pose import _tilted_poses
 from service.vision.multi_view import MultiViewInspector
 from service.vision.pipeline import Inspector
 from service.vision.result import ResultCode
@@ -112,3 +113,17 @@ def test_a_blank_second_view_is_never_an_accept(bundle):
     frames = _frames(bundle, InHandState(0.3, 0.2, 1.0))
     r = MultiViewInspector(bundle).inspect([frames[0], np.full_like(frames[1], 30)])
     assert not r.accept and r.code == ResultCode.PART_NOT_FOUND
+
+
+def test_the_joint_fits_batched_poses_are_the_grasp_offset_the_tilt_and_the_nominal_in_turn():
+    """``Trans(dx, dy, 0) @ Rot_z(dtheta) @ Rot(rx, ry, 0) @ g_T_nominal``, six at once, as the transforms
+    module composes them one by one (the simulated cell's ``InHandState`` draws the tilt so)."""
+    rng = np.random.default_rng(3)
+    params = rng.normal(size=(6, 5)) * [2.0, 2.0, 0.2, 0.04, 0.04]
+    params[0, 3:] = 0.0  # no tilt at all
+    got = _tilted_poses(GRASP.g_T_obj, params)
+    for p, g in zip(params, got):
+        dx, dy, dth, rx, ry = p
+        angle = np.hypot(rx, ry)
+        tilt = T.rotation((rx / angle, ry / angle, 0.0), angle) if angle else np.eye(4)
+        np.testing.assert_allclose(g, T.in_hand_offset(dx, dy, dth) @ tilt @ GRASP.g_T_obj, atol=1e-12)
