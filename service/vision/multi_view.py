@@ -52,6 +52,9 @@ class ViewMeasurement:
 
 TILT_CHECKED_ABOVE_DEG = 0.3  # a tilt above this is checked against each pin left out (``_tilt_or_bend``)
 TILT_CARRIED_DEG = 0.3  # ... and put down to one pin's bend when leaving that pin out lowers it by more
+# ... and the other pins and the body then sit closer to their edges by this much (mean of their median |residual|;
+# a LED tilted 1.8 deg about its leads: -0.01 / -0.03 px, worse without either lead; leads bent 0.4-0.7 deg: 0.033-0.30)
+BEND_RELIEF_PX = 0.02
 
 
 VIEWS_AGREE_MM = 0.3  # views' own poses this close (and VIEWS_AGREE_DEG) start the joint fit from their mean
@@ -194,19 +197,33 @@ class MultiViewInspector:
     def _tilt_or_bend(self, views, joint: JointPose, dropped: tuple) -> JointPose:
         """A tilt is the whole part's: leaving any one pin out of the fit keeps it.  A tilt that one pin
         carries (its bend leaning the weak turn about the leads' axis) shrinks by more than
-        ``TILT_CARRIED_DEG`` without that pin, and the pin then disagrees with the pose of the others:
-        the fit without it is the pose, the pin is judged there."""
+        ``TILT_CARRIED_DEG`` without that pin, and the pin then disagrees with the others' pose; and it
+        is that pin's alone: the others then fit better (by ``BEND_RELIEF_PX``), or leaving any other pin
+        out keeps at least twice the tilt.  The fit without it is then the pose, the pin is judged there.
+
+        With one lead fewer a two-lead part's turn about its leads is unobservable, so a true tilt about
+        them drops without either lead, and the lead left out disagrees as a bent one would: that the
+        pin disagrees, or that the tilt drops, proves nothing on its own (a LED tilted 1.8 deg about its
+        leads: 0.48 deg without lead 2, 0.74 without lead 1, the others no better; a lead bent 0.45 deg:
+        0.11 without it, 0.84 without the other)."""
+        candidates = [pin.index for pin in self.views[0].pins if pin.index not in dropped]
+        alone = {k: refine_joint(views, joint.params, tilt=True, drop_labels=dropped + (k,), iterations=6)
+                 for k in candidates}
+        alone = {k: a for k, a in alone.items() if a.found}
+        at_joint = label_residuals(views, joint.params)
         best = joint
-        for pin in self.views[0].pins:
-            if pin.index in dropped:
+        for k, a in sorted(alone.items(), key=lambda item: item[1].tilt_deg):
+            if a.tilt_deg >= joint.tilt_deg - TILT_CARRIED_DEG:
+                break
+            at_alone = label_residuals(views, a.params)
+            if k not in self._disagreeing(at_alone):
                 continue
-            alone = refine_joint(views, joint.params, tilt=True, drop_labels=dropped + (pin.index,), iterations=6)
-            if not alone.found or alone.tilt_deg >= best.tilt_deg - TILT_CARRIED_DEG:
-                continue
-            # a bend only if the pin left out then disagrees with the others' pose; with one lead fewer a
-            # two-lead part's turn about its leads is looser, and a lower tilt alone proves nothing
-            if pin.index in self._disagreeing(label_residuals(views, alone.params)):
-                best = alone
+            others = [j for j in at_joint if j in at_alone and j != k and j not in dropped]
+            relief = float(np.mean([at_joint[j] - at_alone[j] for j in others])) if others else 0.0
+            rest = [b.tilt_deg for j, b in alone.items() if j != k]
+            if relief > BEND_RELIEF_PX or (rest and a.tilt_deg < 0.5 * min(rest)):
+                best = a
+                break
         return best
 
     def _disagreeing(self, per_label: dict) -> tuple:

@@ -35,8 +35,8 @@ def bundle(tmp_path_factory):
     return read_bundle(out)
 
 
-def _frames(bundle, state: InHandState, mesh=PART, seed=0):
-    """Both views of one in-hand state: noise 2 grey levels, blur 0.8 px."""
+def _frames(bundle, state: InHandState, mesh=PART, seed=0, disturbance=Disturbance(noise_sigma=2.0, blur_sigma_px=0.8)):
+    """Both views of one in-hand state: noise 2 grey levels, blur 0.8 px (unless ``disturbance``)."""
     names = [bundle.manifest["inspection_pose"]["name"]] + [v["name"] for v in bundle.manifest["views"]]
     sensor = Sensor(CELL.camera.width, CELL.camera.height)
     out = []
@@ -44,7 +44,7 @@ def _frames(bundle, state: InHandState, mesh=PART, seed=0):
         for k, name in enumerate(names):
             scene = CellScene(CELL, PART, GRASP, CELL.pose(name))
             res = r.render(scene.items(mesh, state.g_T_obj(GRASP)), lighting=CELL.lighting)
-            out.append(sensor.expose(res.gray, Disturbance(noise_sigma=2.0, blur_sigma_px=0.8), bit_depth=8,
+            out.append(sensor.expose(res.gray, disturbance, bit_depth=8,
                                      rng=np.random.default_rng([seed, k]), content=res.content))
     return out
 
@@ -64,9 +64,17 @@ def test_the_joint_pose_without_tilt_measures_no_tilt_and_accepts(bundle):
     assert all(p.tip_deviation_mm < 0.05 and len(p.scores["per_view_mm"]) == 2 for p in r.pins)
 
 
-def test_the_joint_pose_measures_a_tilt_that_one_view_cannot_see(bundle):
-    state = InHandState(-0.5, 0.6, -3.0, tilt_deg=1.8, tilt_axis_deg=20.0)
-    frames = _frames(bundle, state)
+@pytest.mark.parametrize("state, seed, disturbance", [
+    (InHandState(-0.5, 0.6, -3.0, tilt_deg=1.8, tilt_axis_deg=20.0), 0, Disturbance(noise_sigma=2.0, blur_sigma_px=0.8)),
+    # bench_views.py's tilted part 99 (seed 16): tip error 0.13 mm before the others' relief was asked for
+    (InHandState(-0.7767812422601572, 1.3996882626980183, 6.320788470082363, tilt_deg=1.842402737838469,
+                 tilt_axis_deg=81.47204801321837), 1832399220,
+     Disturbance(noise_sigma=3.0, blur_sigma_px=1.0, exposure=1.2590707149966627)),
+], ids=["across the leads", "about the leads"])
+def test_the_joint_pose_measures_a_tilt_that_one_view_cannot_see(bundle, state, seed, disturbance):
+    """About the leads' own axis (81.5 deg: nearly g's y) a two-lead part's tilt is seen by both leads
+    together only: leaving either out of the fit loses it, which must not pass for a bent lead."""
+    frames = _frames(bundle, state, seed=seed, disturbance=disturbance)
     r = MultiViewInspector(bundle).inspect(frames)
     assert r.tilt_deg == pytest.approx(1.8, abs=0.3)
     assert _tip_error_mm(r, state) < 0.03, "two views put the tips within 0.03 mm of the truth"
@@ -127,3 +135,22 @@ def test_the_joint_fits_batched_poses_are_the_grasp_offset_the_tilt_and_the_nomi
         angle = np.hypot(rx, ry)
         tilt = T.rotation((rx / angle, ry / angle, 0.0), angle) if angle else np.eye(4)
         np.testing.assert_allclose(g, T.in_hand_offset(dx, dy, dth) @ tilt @ GRASP.g_T_obj, atol=1e-12)
+
+
+@pytest.mark.parametrize("angle, direction, state, seed, exposure", [
+    (0.44654361580273755, -83.66102575514003, InHandState(2.297927284012199, -2.273091543268369, -6.954530005974915),
+     756361682, 0.9203250421001228),
+    (0.43463388063817976, -85.33598839148452, InHandState(0.807392427403669, -1.1662695819680091, -0.046730612365010415),
+     1453976715, 1.1547114646107588),
+], ids=["the tilt is lead 2's alone", "the other lead fits better without it"])
+def test_a_lead_bent_just_over_its_limit_is_a_bend_not_a_tilt(bundle, angle, direction, state, seed, exposure):
+    """bench_views.py's bent parts 50 (seed 16) and 927 (seed 17): lead 2 bent ~0.44 deg (tip 0.21-0.22 mm,
+    limit 0.2 mm), no tilt.  The joint fit first explains each as a 2.1-2.3 deg tilt with both leads inside
+    the circle.  Part 50: without lead 2 the tilt is 0.11 deg, without lead 1 still 0.84 (lead 2's alone);
+    part 927: 0.40 and 0.69, but lead 1 and the body sit closer to their edges without lead 2."""
+    mesh = bend_pins(PART, [PinBend(2, angle, direction)]).mesh
+    frames = _frames(bundle, state, mesh, seed=seed,
+                     disturbance=Disturbance(noise_sigma=3.0, blur_sigma_px=1.0, exposure=exposure))
+    r = MultiViewInspector(bundle).inspect(frames)
+    assert r.code == ResultCode.PIN_DEFECT and r.failed_pins == (2,), r.message
+    assert r.tilt_deg < 0.5
