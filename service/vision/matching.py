@@ -232,6 +232,8 @@ class MatchModel:
             if result.found:
                 return result
             second = self._search(frame, False, {})
+            if second.failure is MatchFailure.LOW_SCORE:
+                second = self._without_one_pin(frame, second)
             timings["second_search"] = sum(second.timings_ms.values())
             return second if second.found else result
         if result.found and result.score >= p.second_search_below:
@@ -282,8 +284,7 @@ class MatchModel:
         score = self.refiner.score(frame, pose, drop_labels=bent)
         timings["refine"] = _ms(t)
         dx, dy, dth = pose
-        in_range = (abs(dx) <= self.range_mm[0] * 1.1 + 0.1 and abs(dy) <= self.range_mm[1] * 1.1 + 0.1
-                    and abs(dth) <= self.range_rad * 1.1)
+        in_range = self._in_range(pose)
         found = score >= self.min_score and n_points > 0
         failure, reason = MatchFailure.NONE, ""
         if not found:
@@ -304,6 +305,37 @@ class MatchModel:
             failure=failure,
             reason=reason,
         )
+
+    def _in_range(self, pose) -> bool:
+        """The pose within the in-hand range the bundle was built for (10 % and 0.1 mm beyond it)."""
+        dx, dy, dth = pose
+        return (abs(dx) <= self.range_mm[0] * 1.1 + 0.1 and abs(dy) <= self.range_mm[1] * 1.1 + 0.1
+                and abs(dth) <= self.range_rad * 1.1)
+
+    def _without_one_pin(self, frame: SearchFrame, result: MatchResult) -> MatchResult:
+        """The pin-base pose refitted and scored without each pin in turn, the best if it scores: a lead
+        bent far off pulls the pin-base fit of a part whose body hides in the fingers (an LED lead bent
+        1.7 mm at the tip: 0.5 deg off, score 0.73 with it, 0.998 without it) and the bent-pin rule
+        cannot tell it there; the pin check then names the lead (a pin defect, not a missing part)."""
+        start = np.array([result.dx_mm, result.dy_mm, np.radians(result.dtheta_deg)])
+        best = None
+        for k in np.unique(self.labels[self.labels > 0]):
+            pose, residual, n_points, _ = self.refiner.gauss_newton(
+                frame.level0, start, drop_labels=(int(k),), first_search_px=self.params.first_search_px)
+            if n_points < self.params.min_points:
+                continue
+            score = self.refiner.score(frame, pose, drop_labels=(int(k),))
+            if best is None or score > best[0]:
+                best = (score, pose, residual, n_points, int(k))
+        if best is None or best[0] < self.min_score or not self._in_range(best[1]):
+            return result
+        score, pose, residual, n_points, k = best
+        dx, dy, dth = pose
+        return replace(result, found=True, score=float(score),
+                       fit_score=float(self.refiner.score(frame, pose, drop_labels=(k,), whole=False)),
+                       dx_mm=float(dx), dy_mm=float(dy), dtheta_deg=float(np.degrees(dth)),
+                       g_T_obj=self.g_T_obj(dx, dy, dth), residual_px=float(residual), points=int(n_points),
+                       failure=MatchFailure.NONE, reason="")
 
     def polish(self, image: "np.ndarray | SearchFrame", result: MatchResult) -> MatchResult:
         """Refit a found pose with the whole pins (a pin that disagrees with the rest left out).

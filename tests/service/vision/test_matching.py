@@ -177,3 +177,22 @@ def test_looks_the_set_up_never_rendered_do_not_move_the_pose(tmp_path):
         measured = np.asarray(inspector.inspect(image).g_T_obj).reshape(4, 4)
         errors.append(np.linalg.norm(measured[:2, 3] - np.asarray(truth["g_T_obj"])[:2, 3]))
     assert max(errors) < 0.1, errors
+
+
+def test_a_lead_bent_far_off_is_a_pin_defect_not_a_missing_part(tmp_path):
+    """``make demo``'s LED #9: lead 2 bent 3.4 deg (tip 1.67 mm off).  The whole model finds nothing, and
+    the pin-base fit is pulled 0.5 deg off by the bent lead (score 0.73, below the bundle's 0.75):
+    refitted without each lead in turn, the pose without lead 2 scores and the pin check names it."""
+    part = make_part("led5mm")
+    grasp = default_grasp(part, CELL.gripper)
+    build_bundle(part, CELL, grasp, tmp_path / "p.pinb", pose_name="front", hole_diameter_mm=0.9)
+    inspector = Inspector(read_bundle(tmp_path / "p.pinb"))
+    mesh = bend_pins(part, [PinBend(2, 3.4119272903012217, 0.0)]).mesh
+    state = InHandState(-1.2329316128134864, 0.13769417823212882, 5.2197311750087465)
+    scene = CellScene(CELL, part, grasp, CELL.pose("front"))
+    image = _render(scene.items(mesh, state.g_T_obj(grasp)), seed=9,
+                    disturbance=Disturbance(noise_sigma=2.0, blur_sigma_px=0.8, exposure=1.0093, vignetting=0.0592))
+    r = inspector.inspect(image)
+    assert r.code == ResultCode.PIN_DEFECT and r.failed_pins == (2,), (r.code, r.message)
+    off = np.asarray(r.g_T_obj).reshape(4, 4) @ T.invert(inspector.model.g_T_nominal)
+    assert np.hypot(off[0, 3] - state.dx_mm, off[1, 3] - state.dy_mm) < 0.1
