@@ -502,13 +502,17 @@ class Daemon:
 
     async def _after_cycle(self, doc: dict, out: _Outcome) -> None:
         """After a result is published: to the page at once, then on the I/O thread (off the PLC's critical
-        path) its overlay, drawn and encoded once, and for a reject the kept frame, overlay and result."""
+        path) its overlay, drawn and encoded once where the page or a kept reject shows it, and for a reject
+        the kept frame, overlay and result."""
         doc["at"] = now_iso()
         self.board.post(doc)
         serial, inspector = self.board.serial, self.recipe.inspector if self.recipe else None
-        overlay = await self._background(self._overlay, out, inspector) if out.frame is not None else None
+        reject = not out.result.accept and out.frame is not None
+        # drawn only for someone to see it: the page (web.enabled) or a kept reject
+        wanted = out.frame is not None and (self.web is not None or (reject and self.state.keep_rejected_frames))
+        overlay = await self._background(self._overlay, out, inspector) if wanted else None
         self.board.set_overlay(serial, overlay)
-        if not out.result.accept and out.frame is not None:
+        if reject:
             keep = functools.partial(self.state.keep_rejected, out.frame, result_id=doc["result_id"], code_name=doc["code_name"],
                                      overlay=overlay, result=doc)
             path = await self._background(keep)

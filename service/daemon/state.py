@@ -44,8 +44,9 @@ def jsonable(value):
     raise TypeError(f"{type(value).__name__} is not JSON serialisable")
 
 
-def _dumps(doc: dict) -> bytes:
-    return json.dumps(doc, default=jsonable).encode()
+def dumps(doc) -> str:
+    """JSON text of a result or status document (numpy values as plain ones): the state files, the page."""
+    return json.dumps(doc, default=jsonable)
 
 
 def now_iso() -> str:
@@ -102,10 +103,10 @@ class StateDir:
 
     # --- running state -------------------------------------------------------------------------
     def save_status(self, status: dict) -> None:
-        atomic_write(self.path / STATUS, _dumps({**status, "updated_at": now_iso()}), durable=False)
+        atomic_write(self.path / STATUS, dumps({**status, "updated_at": now_iso()}).encode(), durable=False)
 
     def save_last_result(self, result: dict) -> None:
-        atomic_write(self.path / LAST_RESULT, _dumps({**result, "at": now_iso()}), durable=False)
+        atomic_write(self.path / LAST_RESULT, dumps({**result, "at": now_iso()}).encode(), durable=False)
 
     # --- rejected parts --------------------------------------------------------------------------
     def keep_rejected(self, image: np.ndarray, *, result_id: int, code_name: str, overlay: bytes | None = None,
@@ -122,7 +123,7 @@ class StateDir:
         if overlay is not None:
             atomic_write(path.with_suffix(OVERLAY_SUFFIX), overlay, durable=False)
         if result is not None:
-            atomic_write(path.with_suffix(".json"), _dumps({**result, "image": path.name}), durable=False)
+            atomic_write(path.with_suffix(".json"), dumps({**result, "image": path.name}).encode(), durable=False)
         atomic_write(path, png.tobytes(), durable=False)  # last: a frame listed has its companions
         self._prune()
         return path

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import csv
 import io
-from enum import Enum
+from enum import Enum, Flag
 
 from service.modbus import registers as R
 from service.vision.result import ResultCode
@@ -27,7 +27,7 @@ def _values(name: str) -> str:
     enum = _ENUMS.get(name)
     if enum is None:
         return ""
-    if issubclass(enum, R.Control) or issubclass(enum, R.Status):
+    if issubclass(enum, Flag):
         return ", ".join(f"b{int(m).bit_length() - 1} {m.name}" for m in enum)
     return ", ".join(f"{int(m)} {m.name}" for m in enum)
 

@@ -26,6 +26,7 @@ import numpy as np
 from service import transforms as T
 from service.vision import kernels
 from service.vision.matching import MatchModel
+from service.vision.refine import label_medians
 from service.vision.search import SearchFrame
 
 TILT_PRIOR_DEG = 5.0  # one sigma of the tilt prior: far wider than any tilt a part survives the grasp with
@@ -121,9 +122,8 @@ def label_residuals(views: list[tuple[MatchModel, SearchFrame]], params, *, sear
         got = _view_rows(model, frame, np.asarray(params, dtype=np.float64), search_px, (), True)
         if got is None:
             continue
-        r, lab = np.abs(got[0]), got[2]
-        for k in np.unique(lab):
-            out[int(k)] = max(out.get(int(k), 0.0), float(np.median(r[lab == k])))
+        for k, median in label_medians(got[2], np.abs(got[0])).items():
+            out[k] = max(out.get(k, 0.0), median)
     return out
 
 
@@ -172,8 +172,7 @@ def refine_joint(views: list[tuple[MatchModel, SearchFrame]], start, *, tilt: bo
         if np.all(np.abs(delta) < _CONVERGED):
             break
     rx, ry = params[3], params[4]
-    lab, r = np.concatenate(labels), np.concatenate(res)
-    per_label = {int(k): float(np.median(r[lab == k])) for k in np.unique(lab)}
+    per_label = label_medians(np.concatenate(labels), np.concatenate(res))
     return JointPose(True, tuple(float(x) for x in params), tilted_g_T_obj(views[0][0], params),
                      float(np.degrees(np.hypot(rx, ry))), float(np.degrees(np.arctan2(ry, rx))), residual, tuple(counts),
                      per_label)

@@ -284,7 +284,7 @@ class MatchModel:
         score = self.refiner.score(frame, pose, drop_labels=bent)
         timings["refine"] = _ms(t)
         dx, dy, dth = pose
-        in_range = self._in_range(pose)
+        in_range = self.in_range(pose)
         found = score >= self.min_score and n_points > 0
         failure, reason = MatchFailure.NONE, ""
         if not found:
@@ -306,7 +306,7 @@ class MatchModel:
             reason=reason,
         )
 
-    def _in_range(self, pose) -> bool:
+    def in_range(self, pose) -> bool:
         """The pose within the in-hand range the bundle was built for (10 % and 0.1 mm beyond it)."""
         dx, dy, dth = pose
         return (abs(dx) <= self.range_mm[0] * 1.1 + 0.1 and abs(dy) <= self.range_mm[1] * 1.1 + 0.1
@@ -327,7 +327,7 @@ class MatchModel:
             score = self.refiner.score(frame, pose, drop_labels=(int(k),))
             if best is None or score > best[0]:
                 best = (score, pose, residual, n_points, int(k))
-        if best is None or best[0] < self.min_score or not self._in_range(best[1]):
+        if best is None or best[0] < self.min_score or not self.in_range(best[1]):
             return result
         score, pose, residual, n_points, k = best
         dx, dy, dth = pose

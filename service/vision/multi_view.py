@@ -127,10 +127,7 @@ class MultiViewInspector:
         common = dict(dx_mm=dx, dy_mm=dy, dtheta_deg=dth, match_score=min(v.match.score for v in found),
                       g_T_obj=tuple(float(x) for x in joint.g_T_obj.ravel()), views=self.view_count,
                       tilt_deg=joint.tilt_deg, tilt_rx_deg=rx, tilt_ry_deg=ry)
-        model = self.views[0].model
-        dx0, dy0, dth0 = joint.params[:3]
-        if not (abs(dx0) <= model.range_mm[0] * 1.1 + 0.1 and abs(dy0) <= model.range_mm[1] * 1.1 + 0.1
-                and abs(dth0) <= model.range_rad * 1.1):  # as one view's match bounds its pose
+        if not self.views[0].model.in_range(joint.params[:3]):  # as one view's match bounds its pose
             timings["total"] = _ms(t0)
             return InspectionResult(ResultCode.POSE_OUT_OF_RANGE, timings_ms=timings, **common,
                                     message=MatchFailure.OUT_OF_RANGE.value)

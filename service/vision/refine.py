@@ -100,7 +100,7 @@ class Refiner:
                 break
         if last is not None:  # each label's median distance at the last step: who disagrees (a bent pin)?
             found = np.isfinite(last[1])
-            per_label = _label_medians(m.labels[last[0][found]], np.abs(last[1][found]))
+            per_label = label_medians(m.labels[last[0][found]], np.abs(last[1][found]))
         return tuple(pose), residual, n_used, per_label
 
     def fit_points(self, rows: np.ndarray, pose: np.ndarray, *, margin: float, offsets: np.ndarray = _NO_OFFSETS,
@@ -145,7 +145,7 @@ class Refiner:
         return float(np.mean(np.where(mag > self.p.min_gradient, cos, 0.0)))
 
 
-def _label_medians(labels: np.ndarray, values: np.ndarray) -> dict:
+def label_medians(labels: np.ndarray, values: np.ndarray) -> dict:
     """{label: median of its ``values``}: one sort for every label (np.median per label costs ~0.1 ms each)."""
     order = np.lexsort((values, labels))
     labels, values = labels[order], values[order]

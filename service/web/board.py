@@ -9,10 +9,9 @@ inspection.  ``wait_newer`` is the page's long poll: it returns as soon as the b
 from __future__ import annotations
 
 import asyncio
-import json
 from collections import Counter, deque
 
-from service.daemon.state import jsonable
+from service.daemon.state import dumps
 from service.vision.result import ResultCode
 
 ROW_KEYS = ("result_id", "tag", "recipe", "code", "code_name", "accept", "dx_mm", "dy_mm", "dtheta_deg", "match_score",
@@ -57,7 +56,7 @@ class Board:
     def _encode(self) -> bytes:
         doc = {"version": self.version, "serial": self.serial, "last": self.last, "has_overlay": self.overlay_jpeg is not None,
                "history": list(self.rows), "counts": dict(self.counts)}
-        return json.dumps(doc, default=jsonable).encode()
+        return dumps(doc).encode()
 
     async def wait_newer(self, version: int, timeout_s: float) -> None:
         """Return once the board changed after ``version``, or after ``timeout_s``."""

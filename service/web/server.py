@@ -34,7 +34,7 @@ import numpy as np
 from aiohttp import web
 
 from service.cameras import CameraError
-from service.daemon.state import jsonable
+from service.daemon.state import dumps
 from service.daemon.worker import Worker
 from service.modbus import registers as R
 from service.modbus.handshake import Command
@@ -146,18 +146,18 @@ class PageServer:
                 flag = R.Control if row["name"] == "CONTROL" else R.Status
                 bits = [m.name for m in flag if int(value) & int(m)]
             out.append({**row, "value": value, "bits": bits})
-        return web.json_response(out, dumps=_dumps)
+        return web.json_response(out, dumps=dumps)
 
     async def _device_info(self, request: web.Request) -> web.Response:
         cached = self._device
         if cached is None or time.monotonic() - cached[0] > _DEVICE_CACHE_S:
-            body = await self._worker.run(lambda: _dumps(self.d.device_doc()).encode())
+            body = await self._worker.run(lambda: dumps(self.d.device_doc()).encode())
             cached = self._device = (time.monotonic(), body)
         return web.Response(body=cached[1], content_type="application/json", headers={"Cache-Control": "no-store"})
 
     async def _rejects(self, request: web.Request) -> web.Response:
         found = await self._worker.run(self.d.state.rejected, self.cfg["history"])
-        return web.json_response(found, dumps=_dumps)
+        return web.json_response(found, dumps=dumps)
 
     async def _reject_file(self, request: web.Request) -> web.StreamResponse:
         path = self.d.state.rejected_file(request.match_info["name"])
@@ -209,5 +209,3 @@ def _live_picture(frame: np.ndarray) -> tuple[bytes, dict]:
     return encode(g, ".jpg", 80), figures
 
 
-def _dumps(doc) -> str:
-    return json.dumps(doc, default=jsonable)
