@@ -18,8 +18,8 @@ import cv2
 import numpy as np
 from scipy.optimize import least_squares
 
-from service import transforms as T
-from service.camera_model import CameraModel
+from service.core import transforms as T
+from service.core.camera_model import CameraModel
 from setup_tools.calibration.board import detect_images, parse_board_spec
 from setup_tools.calibration.hand_eye import calibrate_hand_eye
 from setup_tools.calibration.intrinsics import calibrate_intrinsics

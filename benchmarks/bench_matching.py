@@ -38,8 +38,8 @@ from service.bundle.archive import read_bundle
 from service.vision.pipeline import Inspector
 from service.vision.result import ResultCode
 from setup_tools.build.bundle_builder import build_bundle
-from service.config_schema import validate
-from service.errors import UserError
+from service.core.config_schema import validate
+from service.core.errors import UserError
 from setup_tools.cell.description import CELL_SCHEMA, DEFAULT_VIEWS, cell_from_dict, default_cell
 from setup_tools.sim.evaluate import evaluate_set
 from setup_tools.cell.grasp import default_grasp, finger_mesh

@@ -36,7 +36,7 @@ import numpy as np
 from service.bundle.archive import read_bundle
 from service.vision.pipeline import Inspector
 from setup_tools.build.bundle_builder import build_bundle
-from service.errors import UserError
+from service.core.errors import UserError
 from setup_tools.cell.description import DEFAULT_VIEWS, default_cell
 from setup_tools.sim.evaluate import PIN_METHODS, evaluate_set, method_summary, part_class, part_score
 from setup_tools.cell.grasp import default_grasp

@@ -35,7 +35,7 @@ from pathlib import Path
 
 import numpy as np
 
-from service import transforms as T
+from service.core import transforms as T
 from service.bundle.archive import read_bundle
 from service.vision.multi_view import MultiViewInspector
 from service.vision.pipeline import Inspector

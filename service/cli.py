@@ -13,9 +13,9 @@ import cv2
 import numpy as np
 
 from service import __version__
-from service.cli_support import Report, add_json_flag, add_version_flag, extra_needed, run
+from service.core.cli_support import Report, add_json_flag, add_version_flag, extra_needed, run
 from service.daemon.config import DEFAULT_PATH, load_config
-from service.errors import UserError
+from service.core.errors import UserError
 
 # The device extras of pyproject.toml: extra -> {distribution: top-level module}. `pinspect version`
 # reports them; a command that imports a missing one is refused naming its extra.
@@ -152,7 +152,7 @@ def _inspect(args) -> Report:
     several views takes each part's views together: ``NAME.png`` and ``NAME.viewK.png`` (as simulate writes)."""
     from pathlib import Path
 
-    from service.atomic_file import atomic_write
+    from service.core.atomic_file import atomic_write
     from service.bundle.archive import read_bundle
     from service.vision.overlay import draw_overlay, encode
     from service.bundle.contract import view_count

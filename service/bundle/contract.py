@@ -6,7 +6,7 @@ is written) and the device checks every bundle against it before use (``read_bun
 ``pinspect bundle verify``).  A bundle the device cannot run is refused with one line naming the
 missing or wrong key or array, never a ``KeyError`` in the middle of an inspection.
 
-Manifest sections are ``service.config_schema`` trees (unknown keys refused, numbers finite);
+Manifest sections are ``service.core.config_schema`` trees (unknown keys refused, numbers finite);
 arrays are ``ArraySpec`` rows whose shapes use symbols resolved per bundle (T templates, N model
 points, ...).
 
@@ -28,8 +28,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from service.config_schema import ConfigError, ListOf, Section, Value, non_negative, positive, validate
-from service.transforms import is_rigid
+from service.core.config_schema import ConfigError, ListOf, Section, Value, non_negative, positive, validate
+from service.core.transforms import is_rigid
 
 SCHEMA_VERSION = 3
 READABLE_SCHEMAS = (2, 3)  # a schema 2 bundle is a one-view bundle of schema 3

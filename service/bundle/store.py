@@ -29,10 +29,10 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Callable
 
-from service.atomic_file import atomic_write
+from service.core.atomic_file import atomic_write
 from service.bundle.archive import SUFFIX, Bundle, BundleError, read_bundle
 from service.bundle.contract import part_id_problem
-from service.errors import UserError
+from service.core.errors import UserError
 
 ACTIVE = "active"
 LOADED = "loaded"

@@ -38,14 +38,14 @@ from typing import Any, Callable
 
 import numpy as np
 
-from service import transforms as T
+from service.core import transforms as T
 from service.bundle.archive import Bundle, BundleError
 from service.bundle.contract import view_count
 from service.bundle.store import store_for
 from service.cameras import Camera, CameraError, GrabTimeout, make_camera
 from service.cameras.runner import CameraRunner
 from service.daemon.log import log_cycle
-from service.errors import UserError
+from service.core.errors import UserError
 from service.modbus.handshake import Command, RegisterImage
 from service.modbus.registers import ErrorCode, Status
 from service.vision.result import InspectionResult, PinVerdict, ResultCode

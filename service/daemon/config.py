@@ -1,6 +1,6 @@
 """The device configuration (``/etc/pinspect/pinspect.yaml``): schema, loading and path resolution.
 
-Validated on load with ``service.config_schema`` (unknown keys refused, errors
+Validated on load with ``service.core.config_schema`` (unknown keys refused, errors
 ``FILE:LINE: key: problem``); relative paths are taken from the config file's
 folder.  The configuration never changes while the daemon runs.
 Example with every key: ``deploy/pinspect.example.yaml``.
@@ -11,10 +11,10 @@ from __future__ import annotations
 import ipaddress
 from pathlib import Path
 
-from service import config_schema as cs
+from service.core import config_schema as cs
 from service.bundle.store import check_part_id
-from service.config_schema import ConfigError, ListOf, Section, Value, non_negative, positive
-from service.errors import UserError
+from service.core.config_schema import ConfigError, ListOf, Section, Value, non_negative, positive
+from service.core.errors import UserError
 from service.modbus.registers import WORD_ORDERS
 
 DEFAULT_PATH = Path("/etc/pinspect/pinspect.yaml")

@@ -26,7 +26,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from service.atomic_file import atomic_write
+from service.core.atomic_file import atomic_write
 
 TEACH = "teach"
 REJECTED = "rejected"

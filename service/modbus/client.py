@@ -12,7 +12,7 @@ import time
 from pymodbus.client import AsyncModbusTcpClient
 from pymodbus.exceptions import ModbusException
 
-from service.errors import UserError
+from service.core.errors import UserError
 from service.modbus import registers as R
 from service.modbus.registers import Status
 

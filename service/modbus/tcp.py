@@ -42,7 +42,7 @@ import resource
 import struct
 from dataclasses import dataclass
 
-from service.errors import UserError
+from service.core.errors import UserError
 from service.modbus.events import ProtocolEvents
 from service.modbus.handshake import RegisterImage
 

@@ -23,7 +23,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from service import transforms as T
+from service.core import transforms as T
 from service.vision import kernels
 from service.vision.matching import MatchModel
 from service.vision.refine import label_medians

@@ -17,7 +17,8 @@ import cv2
 import numpy as np
 
 from service.bundle.contract import COARSE_LEVEL, MID_LEVEL, search_rows_arrays
-from service.camera_model import CameraModel
+from service.core.camera_model import CameraModel
+from service.core.imaging import levels8
 from service.vision import kernels
 from service.vision.edges import smoothed
 from service.vision.match_parameters import DEFAULT, MatchParameters
@@ -195,10 +196,7 @@ class MatchModel:
         if image.ndim != 2 or image.shape != (self.camera.height, self.camera.width):
             raise ValueError(f"image must be {self.camera.height}x{self.camera.width} grey, got shape {image.shape}")
         u0, v0, u1, v1 = self.window
-        crop = image[v0:v1, u0:u1].astype(np.float32)
-        if image.dtype == np.uint16:
-            crop *= np.float32(1 / 257)
-        return SearchFrame(smoothed(crop), prepare_ms=_ms(t0))  # smoothed as every edge measurement expects
+        return SearchFrame(smoothed(levels8(image[v0:v1, u0:u1])), prepare_ms=_ms(t0))  # smoothed as every edge measurement expects
 
     def match(self, image: "np.ndarray | SearchFrame", *, whole_pins: bool = False) -> MatchResult:
         """Find the part in a grey frame (or a frame ``prepare`` made of it).

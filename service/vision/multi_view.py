@@ -26,7 +26,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from service import transforms as T
+from service.core import transforms as T
 from service.bundle.archive import Bundle
 from service.bundle.contract import view_arrays, view_count, view_manifest
 from service.vision.joint_pose import JointPose, label_residuals, refine_joint

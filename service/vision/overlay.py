@@ -17,17 +17,13 @@ import math
 import cv2
 import numpy as np
 
-from service import transforms as T
+from service.core import transforms as T
+from service.core.imaging import grey8
 from service.vision.result import InspectionResult
 
 WIDTH_PX = 900  # the drawn window is scaled up to about this width (never down)
 GREEN, RED, CYAN, GREY, WHITE = (60, 200, 60), (40, 40, 230), (230, 200, 0), (150, 150, 150), (255, 255, 255)
 _SHIFT = 4  # fractional bits of the drawing coordinates
-
-
-def grey8(frame: np.ndarray) -> np.ndarray:
-    """An 8-bit grey copy of a grey frame (16-bit keeps its high byte)."""
-    return (frame >> 8).astype(np.uint8) if frame.dtype == np.uint16 else frame.astype(np.uint8, copy=False)
 
 
 def draw_overlay(frame: np.ndarray, result: InspectionResult, inspector=None) -> np.ndarray:

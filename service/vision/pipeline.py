@@ -33,7 +33,7 @@ import time
 
 import numpy as np
 
-from service import transforms as T
+from service.core import transforms as T
 from service.bundle.archive import Bundle
 from service.vision.matching import MatchFailure, MatchModel, MatchResult
 from service.vision.pins.metric import PinModel, check_pins, pins_agree

@@ -40,7 +40,8 @@ from service.modbus import registers as R
 from service.modbus.handshake import Command
 from service.modbus.register_table import rows as register_rows
 from service.web.metrics import CONTENT_TYPE
-from service.vision.overlay import encode, grey8
+from service.core.imaging import grey8
+from service.vision.overlay import encode
 
 log = logging.getLogger("pinspect.web")
 LONG_POLL_S = 10.0

@@ -20,11 +20,11 @@ import cv2
 import numpy as np
 
 from service import __version__
-from service import transforms as T
-from service.atomic_file import atomic_write
+from service.core import transforms as T
+from service.core.atomic_file import atomic_write
 from service.bundle.archive import BundleError, generate_key_pair, read_bundle, write_bundle
 from service.bundle.contract import COARSE_LEVEL, SCHEMA_VERSION, VIEW, view_array_name
-from service.errors import UserError
+from service.core.errors import UserError
 from setup_tools.cell.description import Cell, InspectionPose
 from setup_tools.cell.grasp import Grasp, finger_mesh
 from setup_tools.cad.mesh import PartMesh

@@ -23,8 +23,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from service import transforms as T
-from service.errors import UserError
+from service.core import transforms as T
+from service.core.errors import UserError
 from service.vision.pins.metric import VIEW_ANGLES, PinModel, bar_centres, calibrate_pin_look, check_pins, pin_crop
 from service.vision.pins.scores import METHODS
 from setup_tools.cell.description import Cell, InspectionPose

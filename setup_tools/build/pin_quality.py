@@ -11,7 +11,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-from service.errors import UserError
+from service.core.errors import UserError
 from setup_tools.build.pin_models import build_pin_models
 
 POOR_ACCEPT_SHARE = 0.5  # an accept limit below this share of the allowed deviation: the check mostly measures its own noise

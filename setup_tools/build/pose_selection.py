@@ -30,10 +30,10 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from service import transforms as T
-from service.atomic_file import atomic_write
-from service.camera_model import CameraModel
-from service.errors import UserError
+from service.core import transforms as T
+from service.core.atomic_file import atomic_write
+from service.core.camera_model import CameraModel
+from service.core.errors import UserError
 from setup_tools.cell.description import Cell, InspectionPose
 from setup_tools.cell.grasp import Grasp
 from setup_tools.cad.mesh import BODY, PartMesh

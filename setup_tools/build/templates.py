@@ -19,7 +19,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from service import transforms as T
+from service.core import transforms as T
 from service.bundle.contract import COARSE_LEVEL, SEARCH_LEVELS, search_rows_arrays
 from service.vision.edges import edge_offsets, smoothed
 from setup_tools.cad.mesh import PartMesh

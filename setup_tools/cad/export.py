@@ -17,8 +17,8 @@ from pathlib import Path
 
 import numpy as np
 
-from service.atomic_file import atomic_write
-from service.errors import UserError
+from service.core.atomic_file import atomic_write
+from service.core.errors import UserError
 from setup_tools.cad.loading import connected_pieces
 from setup_tools.cad.mesh import BODY, PartMesh
 
@@ -78,7 +78,7 @@ def _export_format(path: Path, format: str | None) -> str:
 
 
 def _write_atomic(path: Path, data: bytes) -> None:
-    """Atomic replace (``service.atomic_file``), with file-system errors as one-line user errors."""
+    """Atomic replace (``service.core.atomic_file``), with file-system errors as one-line user errors."""
     if not path.parent.is_dir():
         raise UserError(f"{path}: folder {path.parent} does not exist")
     try:

@@ -35,7 +35,7 @@ from pathlib import Path
 
 import numpy as np
 
-from service.errors import UserError
+from service.core.errors import UserError
 from setup_tools.cad.mesh import PLASTIC, UNLABELLED, PartMesh
 
 log = logging.getLogger(__name__)

@@ -11,7 +11,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from service.transforms import apply, rotate_vectors
+from service.core.transforms import apply, rotate_vectors
 
 BODY = 0
 UNLABELLED = -1

@@ -25,8 +25,9 @@ import cv2
 import numpy as np
 import yaml
 
-from service.config_schema import ConfigError, Section, Value, load, positive, validate
-from service.errors import UserError
+from service.core.config_schema import ConfigError, Section, Value, load, positive, validate
+from service.core.errors import UserError
+from service.core.imaging import grey8
 
 KINDS = ("charuco", "chessboard")
 _DICTS = tuple(sorted(n for n in dir(cv2.aruco) if n.startswith("DICT_")))
@@ -222,11 +223,9 @@ def read_gray(path: str | Path) -> np.ndarray:
         raise UserError(f"{path}: cannot read image ({hint}): save captures as PNG, TIFF or JPEG")
     if img.ndim == 3:
         img = cv2.cvtColor(img, cv2.COLOR_BGRA2GRAY if img.shape[2] == 4 else cv2.COLOR_BGR2GRAY)
-    if img.dtype == np.uint16:
-        img = (img >> 8).astype(np.uint8)
-    elif img.dtype != np.uint8:
+    if img.dtype not in (np.uint8, np.uint16):
         raise UserError(f"{path}: unsupported pixel type {img.dtype}: save captures as 8- or 16-bit images")
-    return img
+    return grey8(img)
 
 
 def detect_images(

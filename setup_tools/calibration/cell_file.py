@@ -13,10 +13,10 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-from service import transforms as T
-from service.atomic_file import atomic_write
-from service.camera_model import CameraModel
-from service.config_schema import ConfigError
+from service.core import transforms as T
+from service.core.atomic_file import atomic_write
+from service.core.camera_model import CameraModel
+from service.core.config_schema import ConfigError
 from setup_tools.cell.description import load_cell
 
 

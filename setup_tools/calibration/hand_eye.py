@@ -26,10 +26,10 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from service import transforms as T
-from service.camera_model import CameraModel
-from service.config_schema import ListOf, Section, Value, load
-from service.errors import UserError
+from service.core import transforms as T
+from service.core.camera_model import CameraModel
+from service.core.config_schema import ListOf, Section, Value, load
+from service.core.errors import UserError
 from setup_tools.calibration.board import BoardSpec, Detection
 
 MIN_POSES = 5

@@ -12,8 +12,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from service.camera_model import CameraModel
-from service.errors import UserError
+from service.core.camera_model import CameraModel
+from service.core.errors import UserError
 from setup_tools.calibration.board import BoardSpec, Detection
 
 MIN_VIEWS = 6

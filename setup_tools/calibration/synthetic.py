@@ -15,8 +15,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from service import transforms as T
-from service.camera_model import CameraModel
+from service.core import transforms as T
+from service.core.camera_model import CameraModel
 from setup_tools.calibration.board import BoardSpec
 from setup_tools.sim.sensor import Disturbance, Sensor
 

@@ -49,9 +49,9 @@ from pathlib import Path
 
 import numpy as np
 
-from service import transforms as T
-from service.camera_model import DEFAULT_FOCAL_PX, DEFAULT_SIZE, CameraModel
-from service.config_schema import ConfigError, ListOf, Section, Value, load, non_negative, positive, validate
+from service.core import transforms as T
+from service.core.camera_model import DEFAULT_FOCAL_PX, DEFAULT_SIZE, CameraModel
+from service.core.config_schema import ConfigError, ListOf, Section, Value, load, non_negative, positive, validate
 from setup_tools.sim.render import MAX_LIGHTS, Light, Lighting, Material, Materials
 
 DEFAULT_DISTANCE_MM = 150.0

@@ -19,8 +19,8 @@ from pathlib import Path
 
 import numpy as np
 
-from service import transforms as T
-from service.config_schema import ConfigError, Section, Value, load, positive
+from service.core import transforms as T
+from service.core.config_schema import ConfigError, Section, Value, load, positive
 from setup_tools.cell.description import GripperSpec
 from setup_tools.cad.mesh import BODY, FINGER, UNLABELLED, PartMesh, concatenate
 

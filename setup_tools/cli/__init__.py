@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from service.cli_support import add_version_flag, run
+from service.core.cli_support import add_version_flag, run
 from setup_tools.cli import bundle, calibrate, parts, segmentation, simulate
 
 # The workstation extras of pyproject.toml: extra -> {distribution: top-level module}; a command that

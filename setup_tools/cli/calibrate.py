@@ -4,8 +4,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from service.cli_support import Report, add_json_flag
-from service.errors import UserError
+from service.core.cli_support import Report, add_json_flag
+from service.core.errors import UserError
 
 
 def _calibrate_intrinsics(args) -> Report:
@@ -53,7 +53,7 @@ def _calibrate_intrinsics(args) -> Report:
 
 
 def _calibrate_hand_eye(args) -> Report:
-    from service import transforms as T
+    from service.core import transforms as T
     from setup_tools.calibration.board import detect_images, parse_board_spec
     from setup_tools.calibration.cell_file import write_hand_eye
     from setup_tools.calibration.hand_eye import calibrate_hand_eye, match_poses, read_robot_poses

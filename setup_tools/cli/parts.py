@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from service.cli_support import Report, add_json_flag
+from service.core.cli_support import Report, add_json_flag
 
 
 def _parts_list(args) -> Report:

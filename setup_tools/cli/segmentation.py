@@ -4,8 +4,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from service.cli_support import Report, add_json_flag
-from service.errors import UserError
+from service.core.cli_support import Report, add_json_flag
+from service.core.errors import UserError
 from setup_tools.cli.common import load_part, load_part_with_pins
 
 

@@ -6,8 +6,8 @@ import argparse
 from dataclasses import replace
 from pathlib import Path
 
-from service.cli_support import Report, add_json_flag
-from service.errors import UserError
+from service.core.cli_support import Report, add_json_flag
+from service.core.errors import UserError
 from setup_tools.cli.common import load_part
 
 

@@ -34,11 +34,12 @@ import cv2
 import numpy as np
 import yaml
 
-from service import transforms as T
+from service.core.imaging import grey8
+from service.core import transforms as T
 from service.daemon.app import running
 from service.bundle.archive import read_bundle
 from service.daemon.config import load_config
-from service.errors import UserError
+from service.core.errors import UserError
 from service.vision.matching import MatchModel
 from service.vision.pipeline import Inspector
 from service.modbus.plc_sim import run_plc_sim
@@ -204,9 +205,7 @@ def draw_overlay(c: Component, model: MatchModel, manifest: dict, c_g: np.ndarra
     The holes sit, in the gripper's frame at the inspection, at inv(C) @ g_T_obj_ref @ tip: where the
     pin tips must be for the corrected insertion to hit them.
     """
-    frame = cv2.imread(str(c.frame), cv2.IMREAD_UNCHANGED)
-    if frame.dtype == np.uint16:
-        frame = (frame >> 8).astype(np.uint8)
+    frame = grey8(cv2.imread(str(c.frame), cv2.IMREAD_UNCHANGED))
     u0, v0, u1, v1 = (int(x) for x in manifest["search"]["window"])
     s = max(1.0, OVERLAY_WIDTH_PX / (u1 - u0))
     img = cv2.cvtColor(cv2.resize(frame[v0:v1, u0:u1], None, fx=s, fy=s, interpolation=cv2.INTER_LINEAR), cv2.COLOR_GRAY2BGR)

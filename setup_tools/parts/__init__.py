@@ -12,7 +12,7 @@ import re
 from dataclasses import dataclass, replace
 from typing import Callable
 
-from service.errors import UserError
+from service.core.errors import UserError
 from setup_tools.cad.mesh import PartMesh
 from setup_tools.parts.dsub import dsub9
 from setup_tools.parts.header import MAX_COLS, header

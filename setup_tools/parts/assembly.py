@@ -12,7 +12,7 @@ from typing import Callable, Sequence
 
 import numpy as np
 
-from service.errors import UserError
+from service.core.errors import UserError
 from setup_tools.cad.mesh import BODY, Pin, PartMesh, concatenate
 
 DOWN = np.array([0.0, 0.0, -1.0])

@@ -23,8 +23,8 @@ from typing import Sequence
 
 import numpy as np
 
-from service import transforms as T
-from service.errors import UserError
+from service.core import transforms as T
+from service.core.errors import UserError
 from setup_tools.cad.mesh import Pin, PartMesh
 
 

@@ -14,7 +14,7 @@ from functools import partial
 
 import numpy as np
 
-from service.errors import UserError
+from service.core.errors import UserError
 from setup_tools.cad.mesh import BODY, METAL, PLASTIC, PartMesh
 from setup_tools.parts.assembly import PITCH, assemble, straight_leads
 from setup_tools.parts.primitives import box, lathe, square_lead

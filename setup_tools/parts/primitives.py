@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from service import transforms as T
+from service.core import transforms as T
 from setup_tools.cad.mesh import METAL, PartMesh
 from setup_tools.parts.outlines import signed_area, triangulate
 

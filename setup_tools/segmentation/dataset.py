@@ -25,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-from service.errors import UserError
+from service.core.errors import UserError
 from setup_tools.cad.mesh import PLASTIC, UNLABELLED, PartMesh
 from setup_tools.progress import progress
 from setup_tools.segmentation import CACHE_DIR, SPLIT_FILE

@@ -121,7 +121,7 @@ def evaluate_split(split: dict, *, cache_dir: Path, show_progress: bool = True, 
     Needs the clouds and vendor meshes written by ``dataset.build_dataset`` (UserError naming the first
     missing one).
     """
-    from service.errors import UserError
+    from service.core.errors import UserError
     from setup_tools.progress import progress
     from setup_tools.segmentation.dataset import kicad_model, procedural_model, procedural_test_parts, split_models
     from setup_tools.segmentation.vendor import VendorModel

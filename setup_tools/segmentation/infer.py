@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
-from service.errors import UserError
+from service.core.errors import UserError
 from setup_tools.segmentation import DEFAULT_MODEL
 from setup_tools.segmentation.sampling import network_input
 

@@ -44,7 +44,7 @@ from pathlib import Path
 
 import numpy as np
 
-from service.errors import UserError
+from service.core.errors import UserError
 from setup_tools.cad.mesh import BODY, METAL, PLASTIC, PartMesh, Pin
 from setup_tools.segmentation import DEFAULT_MODEL
 from setup_tools.segmentation.checks import pin_warnings

@@ -25,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-from service.config_schema import ConfigError, ListOf, Section, Value, load, positive
+from service.core.config_schema import ConfigError, ListOf, Section, Value, load, positive
 from setup_tools.cad.mesh import BODY, METAL, PLASTIC, PartMesh, Pin
 from setup_tools.segmentation.labels import lead_labels
 

@@ -31,7 +31,7 @@ from pathlib import Path
 
 import numpy as np
 
-from service.errors import UserError
+from service.core.errors import UserError
 from setup_tools.cad.loading import UNITS_MM, connected_pieces, read_cad
 from setup_tools.cad.mesh import PLASTIC, UNLABELLED, PartMesh
 from setup_tools.segmentation.labels import cad_pin_labels, point_instances
@@ -140,7 +140,7 @@ def cluster_vertices(vertices_mm: np.ndarray, grid_mm: float) -> np.ndarray:
 
 def _placement(turn_deg: float, shift_mm) -> np.ndarray:
     """4x4: a turn about z, then a shift in x-y (the board plane and the lead direction kept)."""
-    from service import transforms as T
+    from service.core import transforms as T
 
     m = T.rot_z(np.radians(turn_deg))
     m[:2, 3] = shift_mm

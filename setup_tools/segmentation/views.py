@@ -6,8 +6,8 @@ from pathlib import Path
 
 import numpy as np
 
-from service import transforms as T
-from service.camera_model import CameraModel
+from service.core import transforms as T
+from service.core.camera_model import CameraModel
 from setup_tools.cad.mesh import BODY, PartMesh
 
 _BODY_RGB = np.array([170, 170, 170])
@@ -79,7 +79,7 @@ def write_png(part: PartMesh, path: Path) -> Path:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     if not cv2.imwrite(str(path), image):
-        from service.errors import UserError
+        from service.core.errors import UserError
 
         raise UserError(f"{path}: cannot write the PNG")
     return path

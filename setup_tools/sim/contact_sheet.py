@@ -8,6 +8,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from service.core.imaging import grey8
+
 GREEN = (60, 200, 60)
 RED = (40, 40, 230)
 
@@ -23,8 +25,7 @@ def write_contact_sheet(set_dir: str | Path, out_png: str | Path, *, columns: in
     for tf in truths:
         truth = json.loads(tf.read_text())
         img = cv2.imread(str(set_dir / truth["image"]), cv2.IMREAD_UNCHANGED)
-        if img.dtype == np.uint16:
-            img = (img >> 8).astype(np.uint8)
+        img = grey8(img)
         scale = thumb_width / img.shape[1]
         thumb = cv2.cvtColor(cv2.resize(img, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA), cv2.COLOR_GRAY2BGR)
         for pin in truth["pins"]:

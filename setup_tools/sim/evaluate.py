@@ -25,9 +25,9 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from service import transforms as T
+from service.core import transforms as T
 from service.bundle.archive import Bundle
-from service.errors import UserError
+from service.core.errors import UserError
 from service.vision import kernels
 from service.vision.pipeline import Inspector
 from service.vision.pins.scores import METHODS

@@ -25,7 +25,7 @@ from dataclasses import asdict, dataclass, field
 import cv2
 import numpy as np
 
-from service.camera_model import CameraModel
+from service.core.camera_model import CameraModel
 from setup_tools.cad.mesh import FINGER, METAL, PartMesh
 
 BACKGROUND_ID = -1

@@ -12,8 +12,8 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from service import transforms as T
-from service.errors import UserError
+from service.core import transforms as T
+from service.core.errors import UserError
 from setup_tools.cell.description import Cell, InspectionPose
 from setup_tools.cell.grasp import Grasp, finger_mesh
 from setup_tools.cad.mesh import PartMesh

@@ -21,8 +21,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from service import transforms as T
-from service.errors import UserError
+from service.core import transforms as T
+from service.core.errors import UserError
 from setup_tools.cell.description import Cell, InHandRange
 from setup_tools.cell.grasp import Grasp
 from setup_tools.cad.mesh import PartMesh

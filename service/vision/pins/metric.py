@@ -39,8 +39,9 @@ from functools import cached_property
 import cv2
 import numpy as np
 
-from service import transforms as T
-from service.camera_model import CameraModel
+from service.core import transforms as T
+from service.core.camera_model import CameraModel
+from service.core.imaging import levels8
 from service.vision.pins.scores import score_pins
 from service.vision.result import PinVerdict
 
@@ -146,10 +147,7 @@ def pin_crop(image: np.ndarray, camera: CameraModel, cam_T_obj: np.ndarray, pins
     u0, v0 = (int(max(0, np.floor(x - reach_px))) for x in uv.min(axis=0))
     u1, v1 = (int(min(m, np.ceil(x + reach_px) + 1)) for x, m in zip(uv.max(axis=0), (w, h)))
     u1, v1 = max(u1, u0 + 1), max(v1, v0 + 1)
-    crop = image[v0:v1, u0:u1].astype(np.float32)
-    if image.dtype == np.uint16:
-        crop *= np.float32(1 / 257)
-    crop = cv2.GaussianBlur(crop, (0, 0), _SMOOTH_PX)
+    crop = cv2.GaussianBlur(levels8(image[v0:v1, u0:u1]), (0, 0), _SMOOTH_PX)
     return Crop(crop, u0, v0, None if unseen is None else unseen[v0:v1, u0:u1])
 
 

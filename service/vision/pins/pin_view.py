@@ -15,8 +15,8 @@ from typing import TYPE_CHECKING
 import cv2
 import numpy as np
 
-from service import transforms as T
-from service.camera_model import CameraModel
+from service.core import transforms as T
+from service.core.camera_model import CameraModel
 
 if TYPE_CHECKING:
     from service.vision.pins.metric import Crop, PinModel

@@ -12,7 +12,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from service.camera_model import CameraModel
+from service.core.camera_model import CameraModel
 from service.vision.pins import distance, edge_overlay, gradient, intensity
 from service.vision.pins.pin_view import PinView
 

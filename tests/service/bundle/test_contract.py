@@ -11,7 +11,7 @@ from bundle_support import arrays, make_bundle, manifest, repack
 from service.bundle.archive import BundleError, read_bundle, write_bundle
 from service.bundle.contract import ARRAYS, MANIFEST
 from service.cli import main
-from service.config_schema import ListOf, Section
+from service.core.config_schema import ListOf, Section
 
 
 def _required_paths(spec, path=()):

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import yaml
 
-import service.atomic_file
+import service.core.atomic_file
 import service.bundle.archive
 from bundle_support import make_bundle, manifest, members, npy, zip_members
 from daemon_support import factory, port_of, running, write_config
@@ -171,7 +171,7 @@ def test_a_crash_mid_install_leaves_no_half_bundle_and_the_active_version_unchan
     def power_cut(src, dst):
         raise KeyboardInterrupt  # the process dies between writing the copy and the rename
 
-    monkeypatch.setattr(service.atomic_file.os, "replace", power_cut)
+    monkeypatch.setattr(service.core.atomic_file.os, "replace", power_cut)
     with pytest.raises(KeyboardInterrupt):
         BundleStore(root).install(make_bundle(tmp_path / "in" / "testpart-2.pinb", version=2), activate=True)
     after = _snapshot(root)

@@ -4,7 +4,7 @@ from pathlib import Path
 
 import pytest
 
-from service.config_schema import ConfigError
+from service.core.config_schema import ConfigError
 from service.daemon.config import load_config
 
 EXAMPLE = Path(__file__).parents[3] / "deploy" / "pinspect.example.yaml"

@@ -23,7 +23,7 @@ from bundle_support import make_bundle
 from daemon_support import factory, port_of, running, wait_until, write_config
 from modbus_support import RawModbusTcp, frame, read_pdu, write_pdu
 from service.daemon.app import _offset_from_nominal
-from service.errors import UserError
+from service.core.errors import UserError
 from service.modbus.client import PlcClient
 from service.modbus.events import ProtocolEvents
 from service.modbus.plc_sim import run_plc_sim

@@ -9,7 +9,7 @@ import pytest
 pytest.importorskip("numba")
 
 from service.bundle.archive import read_bundle  # noqa: E402
-from service.camera_model import CameraModel  # noqa: E402
+from service.core.camera_model import CameraModel  # noqa: E402
 from service.vision import kernels, kernels_numba  # noqa: E402
 from service.vision.pipeline import Inspector  # noqa: E402
 from setup_tools.build.bundle_builder import build_bundle  # noqa: E402

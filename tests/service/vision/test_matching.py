@@ -8,7 +8,7 @@ import pytest
 
 from service.bundle.archive import read_bundle
 from service.vision.pipeline import Inspector, planar_correction
-from service import transforms as T
+from service.core import transforms as T
 from service.vision.result import ResultCode
 from setup_tools.build.bundle_builder import build_bundle
 from setup_tools.cell.description import default_cell

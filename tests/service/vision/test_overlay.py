@@ -7,7 +7,7 @@ import cv2
 import numpy as np
 import pytest
 
-from service import transforms as T
+from service.core import transforms as T
 from service.bundle.archive import read_bundle
 from service.vision import overlay
 from service.vision.pipeline import Inspector

@@ -14,10 +14,10 @@ import pytest
 import yaml
 
 from bundle_support import make_bundle
-from service import transforms as T
+from service.core import transforms as T
 from service.bundle.archive import BundleError, generate_key_pair, read_bundle, write_bundle
-from service.config_schema import validate
-from service.errors import UserError
+from service.core.config_schema import validate
+from service.core.errors import UserError
 from setup_tools.build.bundle_builder import _next_version, build_bundle, load_signing_key, separate_pins, write_key_pair
 from setup_tools.cell.description import CELL_SCHEMA, cell_from_dict, default_cell
 from setup_tools.cell.grasp import Grasp, default_grasp, finger_mesh

@@ -15,7 +15,7 @@ from setup_tools.build.pose_selection import select_pose
 from setup_tools.cell.description import CELL_SCHEMA, cell_from_dict
 from setup_tools.cell.grasp import default_grasp
 from setup_tools.parts import make_part
-from service.config_schema import validate
+from service.core.config_schema import validate
 
 
 def _build(*args):

@@ -7,9 +7,9 @@ import numpy as np
 import pytest
 import yaml
 
-from service import transforms as T
-from service.camera_model import CameraModel
-from service.errors import UserError
+from service.core import transforms as T
+from service.core.camera_model import CameraModel
+from service.core.errors import UserError
 from setup_tools.calibration.board import BoardDetector, detect_images, parse_board_spec, read_gray
 from setup_tools.calibration.cell_file import merge_camera, write_hand_eye
 from setup_tools.calibration.hand_eye import calibrate_hand_eye, check_rotations, match_poses, read_robot_poses

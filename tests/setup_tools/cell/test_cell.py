@@ -1,8 +1,8 @@
 import numpy as np
 import pytest
 
-from service import transforms as T
-from service.config_schema import ConfigError
+from service.core import transforms as T
+from service.core.config_schema import ConfigError
 from setup_tools.cell.description import DEFAULT_VIEWS, load_cell, view_pose
 from setup_tools.sim.render import Light, Lighting, Material
 

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from service.errors import UserError
+from service.core.errors import UserError
 from setup_tools.cad.mesh import BODY, METAL, PLASTIC
 from setup_tools.parts import PART_NAMES, describe_parts, make_part
 from setup_tools.parts import outlines as O

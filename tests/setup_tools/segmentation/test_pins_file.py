@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import yaml
 
-from service.errors import UserError
+from service.core.errors import UserError
 from setup_tools.cad.export import export_mesh
 from setup_tools.cad.loading import read_cad
 from setup_tools.cad.mesh import BODY, METAL, UNLABELLED

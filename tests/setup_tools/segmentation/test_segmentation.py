@@ -13,8 +13,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from service import transforms as T
-from service.errors import UserError
+from service.core import transforms as T
+from service.core.errors import UserError
 from setup_tools.cad.loading import read_cad
 from setup_tools.cad.export import export_mesh
 from setup_tools.cell.description import GripperSpec

@@ -5,8 +5,8 @@ import numpy as np
 import pytest
 import trimesh
 
-from service import transforms as T
-from service.camera_model import CameraModel
+from service.core import transforms as T
+from service.core.camera_model import CameraModel
 from setup_tools.cad.mesh import METAL, PLASTIC, PartMesh
 from setup_tools.sim.render import Lighting, RenderItem, Renderer
 

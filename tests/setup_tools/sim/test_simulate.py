@@ -6,9 +6,9 @@ import cv2
 import numpy as np
 import pytest
 
-from service import transforms as T
-from service.errors import UserError
-from service.camera_model import CameraModel
+from service.core import transforms as T
+from service.core.errors import UserError
+from service.core.camera_model import CameraModel
 from setup_tools.cell.description import default_cell, load_cell
 from setup_tools.cell.grasp import Grasp, default_grasp
 from setup_tools.parts import make_part

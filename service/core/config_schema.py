@@ -15,7 +15,7 @@ from typing import Any, Callable
 
 import yaml
 
-from service.errors import UserError
+from service.core.errors import UserError
 
 _REQUIRED = object()
 

@@ -8,7 +8,7 @@ import json
 import pytest
 
 from service.cli import main as device_main
-from service.cli_support import add_json_flag, run
+from service.core.cli_support import add_json_flag, run
 
 EXTRAS = {"frob": {"frobnicator": "pinspect_test_no_such_module"}}
 

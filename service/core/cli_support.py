@@ -18,7 +18,7 @@ from dataclasses import dataclass, field
 from typing import Callable, Mapping
 
 from service import __version__
-from service.errors import UserError
+from service.core.errors import UserError
 
 # extra -> {distribution: its top-level module}; each command line passes the extras its commands import
 Extras = Mapping[str, Mapping[str, str]]

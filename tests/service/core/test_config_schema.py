@@ -1,6 +1,6 @@
 import pytest
 
-from service.config_schema import ConfigError, ListOf, Section, Value, parse, positive
+from service.core.config_schema import ConfigError, ListOf, Section, Value, parse, positive
 
 SCHEMA = Section(
     {
