@@ -57,7 +57,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("config", type=Path)
     ap.add_argument("-o", "--output", type=Path, help="write the drop-in here (atomically) instead of stdout")
     args = ap.parse_args(argv)
-    from service.errors import UserError
+    from service.core.errors import UserError
     from service.daemon.config import load_config
 
     try:
