@@ -1,25 +1,31 @@
 # Two commands for a fresh Debian 12 machine: `make demo` and `make test`.
 VENV   ?= .venv
 PY     := $(VENV)/bin/python
-# every extra, so the OAK and journald code paths are tested too (tests/packaging checks they are there)
-EXTRAS ?= setup,dev,device,oak,journald,train
+# `make test`: every extra, so the OAK and journald code paths are tested too (tests/packaging checks
+# they are there). `make demo`: only what the demo runs (the workstation's build and the device's daemon).
+EXTRAS      ?= setup,dev,device,oak,journald,train
+DEMO_EXTRAS ?= setup,device
 comma  := ,
-STAMP  := $(VENV)/.bootstrap-$(subst $(comma),-,$(EXTRAS))
+stamp   = $(VENV)/.bootstrap-$(subst $(comma),-,$(1))
 DEMO_OUT ?= .cache/demo
 
-.PHONY: demo test bench clean kicad-models
+.PHONY: demo test lint bench clean kicad-models
 
-$(STAMP): pyproject.toml scripts/bootstrap.sh
-	bash scripts/bootstrap.sh $(VENV) $(EXTRAS)
+$(call stamp,$(EXTRAS)) $(call stamp,$(DEMO_EXTRAS)): pyproject.toml scripts/bootstrap.sh
+	bash scripts/bootstrap.sh $(VENV) $(subst -,$(comma),$(patsubst $(VENV)/.bootstrap-%,%,$@))
 	touch $@
 
-demo: $(STAMP)
+demo: $(call stamp,$(DEMO_EXTRAS))
 	$(PY) -m setup_tools.demo.insertion_demo --out $(DEMO_OUT)
 
-test: $(STAMP)
+test: $(call stamp,$(EXTRAS))
+	$(PY) -m ruff check .
 	PINSPECT_EXTRAS=$(EXTRAS) $(PY) -m pytest -q
 
-bench: $(STAMP)
+lint: $(call stamp,$(EXTRAS))
+	$(PY) -m ruff check .
+
+bench: $(call stamp,$(EXTRAS))
 	$(PY) benchmarks/bench_simulate.py
 
 # KiCad's 3-D models (Debian kicad-packages3d, ~380 MB): the pin network's training and test data.

@@ -6,7 +6,7 @@ insertion of the true part after the reported correction) at scale.  Prints the 
 (truth bent / straight vs device reject / accept), the insertion success rate and the cycle-time
 distribution (PLC trigger -> RESULT_VALID).
 
-With ``--views`` the two-view run follows (``insertion_demo.run_views_demo``: the LED with two views,
+With ``--views`` the two-view run follows (``insertion_demo.run_demo(views=2)``: the LED with two views,
 each bent pin bent along the first camera's line of sight, through the daemon view by view): its
 table beside the one-view one, and what the first view alone decides on the same frames.
 
@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from setup_tools.demo.insertion_demo import format_table, format_views_table, run_demo, run_views_demo
+from setup_tools.demo.insertion_demo import format_table, format_views_table, run_demo
 
 # two-row parts (header_2x5, dip8) need an oblique inspection pose, which the pose selection (issue 4)
 # will choose; in the front view one row hides the other
@@ -54,8 +54,8 @@ def main() -> None:
           f"p99 {np.percentile(cycle_ms, 99):.0f}, max {cycle_ms.max():.0f}")
     print(f"timings s: {report['timings_s']}")
     if args.views:
-        views = run_views_demo(args.out, components=args.components, bent=args.components // 2, seed=101,
-                               show_progress=False)
+        views = run_demo(args.out, views=2, components=args.components, bent=args.components // 2, seed=101,
+                         show_progress=False)
         print()
         print(format_views_table(views))
     (args.out / "summary.json").write_text(json.dumps({"confusion": {"bent_rejected": int((bent & rejected).sum()),

@@ -1,17 +1,23 @@
 #!/usr/bin/env bash
-# Set up the development environment: Debian packages (when root), a venv, the project with extras.
-# Usage: scripts/bootstrap.sh VENV EXTRAS   e.g. scripts/bootstrap.sh .venv setup,dev
+# Set up an environment: the Debian packages the chosen extras need (installed when root, else named),
+# a venv, the project with those extras.
+# Usage: scripts/bootstrap.sh VENV EXTRAS   e.g. scripts/bootstrap.sh .venv setup,device (make demo)
 set -euo pipefail
 venv=${1:-.venv}
-extras=${2:-setup,dev}
+extras=${2:-setup,device}
 
-# EGL rendering on the CPU (Mesa llvmpipe), venv support, what the journald extra (systemd-python)
-# builds against (a C compiler, the Python headers, libsystemd), Debian's python3-systemd (the
-# compiler-free journald of `deploy/install.sh --journald`, tested in tests/packaging), the KiCad 3-D
-# models (pin network tests), mbpoll (an independent Modbus master the tests check the register map
-# with), systemd (systemd-analyze checks the unit), chromium (the headless browser the commissioning
-# page is tested in). The device itself needs none of the build tools.
-debs=(python3-venv python3-dev gcc libegl1 libgl1 libegl-mesa0 libgl1-mesa-dri libsystemd-dev pkg-config python3-systemd kicad-packages3d mbpoll systemd chromium)
+# Always: venv support, and EGL rendering on the CPU (Mesa llvmpipe; moderngl's renderer, and the
+# device's tests render too). Per extra:
+#   journald  what systemd-python builds against: a C compiler, the Python headers, libsystemd
+#   dev       the test run's tools: Debian's python3-systemd (the compiler-free journald of
+#             `deploy/install.sh --journald`, tests/packaging), the KiCad 3-D models (pin network tests),
+#             mbpoll (an independent Modbus master for the register map), systemd (systemd-analyze checks
+#             the unit), chromium (the headless browser the commissioning page is tested in)
+# The device itself needs none of the build tools.
+debs=(python3-venv libegl1 libgl1 libegl-mesa0 libgl1-mesa-dri)
+has_extra() { [[ ",$extras," == *",$1,"* ]]; }
+if has_extra journald; then debs+=(python3-dev gcc libsystemd-dev pkg-config); fi
+if has_extra dev; then debs+=(python3-systemd kicad-packages3d mbpoll systemd chromium); fi
 
 missing=()
 for p in "${debs[@]}"; do
@@ -24,7 +30,7 @@ if ((${#missing[@]})); then
     DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends "${missing[@]}" >/dev/null
   else
     echo "bootstrap: missing Debian packages: ${missing[*]}" >&2
-    echo "bootstrap: install them with: sudo apt-get install ${missing[*]}" >&2
+    echo "bootstrap: install them with: sudo apt-get install --no-install-recommends ${missing[*]}" >&2
     exit 1
   fi
 fi
@@ -36,6 +42,7 @@ if ! "$python" -c 'import sys; sys.exit(sys.version_info < (3, 10))'; then
 fi
 [ -x "$venv/bin/python" ] || "$python" -m venv "$venv"
 "$venv/bin/python" -m pip install -q --upgrade pip >/dev/null
-# torch only for training: pin the CPU build (a plain 'torch' pulls a multi-GB CUDA build)
+# the train extra pins torch==2.13.0+cpu (pyproject.toml): pip finds it on this project's machines; elsewhere
+# set PIP_EXTRA_INDEX_URL=https://download.pytorch.org/whl/cpu
 "$venv/bin/python" -m pip install -q -e ".[${extras}]"
 echo "bootstrap: $venv ready with extras [$extras]"

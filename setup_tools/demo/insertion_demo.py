@@ -6,10 +6,11 @@ noise and blur); replay all of it, in production order, as the camera of the rea
 TCP on 127.0.0.1; drive it with the PLC simulator (recipe load per part, then the handshake per
 component); then "insert": the robot moves by the correction it read from the registers, and every
 true pin tip is checked against its hole.  A component the device rejects is not inserted.
-Writes one overlay per component (frame, matched model edges, pins by verdict, holes from the
-insertion pose) and ``index.html`` linking them; exit status 0 only if every decision is correct.
+Writes one picture per component, the device's own overlay (``service.vision.overlay``) with the holes
+from the insertion pose on top, and ``index.html`` linking them; exit status 0 only if every decision is
+correct.
 
-Then the same with two views (``views_demo``): bundles built with ``--views 2``, every component
+Then the same flow with two views (``run_demo(views=2)``): bundles built with ``--views 2``, every component
 rendered in both views of the same in-hand state, its bent pin bent towards or away from the first
 camera (the direction one view cannot see), the daemon driven view by view (VIEW, VIEW_DONE); the
 table puts beside each part what the first view alone decides on the same frames.
@@ -34,19 +35,18 @@ import cv2
 import numpy as np
 import yaml
 
-from service.core.imaging import grey8
-from service.core import transforms as T
-from service.daemon.app import running
 from service.bundle.archive import read_bundle
-from service.daemon.config import load_config
+from service.core import transforms as T
 from service.core.errors import UserError
-from service.vision.matching import MatchModel
-from service.vision.pipeline import Inspector
+from service.daemon.app import running
+from service.daemon.config import load_config
 from service.modbus.plc_sim import run_plc_sim
+from service.vision import overlay
+from service.vision.pipeline import Inspector
+from service.vision.result import InspectionResult
 from setup_tools.build.bundle_builder import build_bundle
 from setup_tools.build.pin_models import across_sight_directions
 from setup_tools.cell.description import default_cell
-from setup_tools.sim.contact_sheet import GREEN, RED
 from setup_tools.cell.grasp import default_grasp
 from setup_tools.parts import make_part
 from setup_tools.progress import progress
@@ -69,7 +69,7 @@ BEND_MIN_DEG = 3.0
 BEND_MARGIN = 1.5  # the smallest bend moves the tip by 1.5x the hole clearance: it misses the hole
 LIGHT = DisturbanceRange(noise_sigma=2.0, blur_sigma_px=0.8, exposure=0.2, vignetting=0.1)
 CYCLE_TIMEOUT_S = 10.0
-OVERLAY_WIDTH_PX = 900
+HOLE_FITS, HOLE_COLLIDES = (0, 220, 255), (255, 0, 255)  # BGR: yellow, magenta (the device draws pins green / red)
 
 
 @dataclass
@@ -124,8 +124,8 @@ def render_run(part, cell, grasp, folder: Path, *, components: int, bent: int, a
     rng = np.random.default_rng(seed)
     directions = np.resize(directions_deg, bent)  # every direction in every run; the order is shuffled below
     subsets = [("straight", components - bent, BendRange(fraction=0.0))]
-    subsets += [(f"bent_{d % 360:03.0f}deg", int(np.sum(directions == d)), BendRange(fraction=1.0, pins=1, angle_deg=angles, direction_deg=d))
-                for d in directions_deg]
+    subsets += [(f"bent_{d % 360:03.0f}deg", int(np.sum(directions == d)),
+                 BendRange(fraction=1.0, pins=1, angle_deg=angles, direction_deg=d)) for d in directions_deg]
     frames = []
     for k, (name, n, bends) in enumerate(subsets):
         if n == 0:
@@ -199,53 +199,34 @@ def pose_error_mm(truth: dict, g_T_meas: np.ndarray, manifest: dict) -> float:
     return float(np.mean(np.linalg.norm(T.apply(g_T_meas, tips) - T.apply(np.asarray(truth["g_T_obj"]), tips), axis=1)))
 
 
-def draw_overlay(c: Component, model: MatchModel, manifest: dict, c_g: np.ndarray, out_png: Path) -> Path:
-    """Frame, model edges at the measured pose, pins by verdict, holes from the insertion pose (paper Fig. 9-10).
+def draw_holes(picture: np.ndarray, c: Component, inspector: Inspector, manifest: dict, c_g: np.ndarray) -> np.ndarray:
+    """The holes (paper Fig. 9-10) drawn on the device's overlay of ``c`` (``service.vision.overlay``), in place.
 
-    The holes sit, in the gripper's frame at the inspection, at inv(C) @ g_T_obj_ref @ tip: where the
-    pin tips must be for the corrected insertion to hit them.
+    A hole sits, in the gripper's frame at the inspection, at inv(C) @ g_T_obj_ref @ tip: where the pin tip
+    must be for the corrected insertion to hit it; yellow where the true tip fits, magenta where it collides.
     """
-    frame = grey8(cv2.imread(str(c.frame), cv2.IMREAD_UNCHANGED))
-    u0, v0, u1, v1 = (int(x) for x in manifest["search"]["window"])
-    s = max(1.0, OVERLAY_WIDTH_PX / (u1 - u0))
-    img = cv2.cvtColor(cv2.resize(frame[v0:v1, u0:u1], None, fx=s, fy=s, interpolation=cv2.INTER_LINEAR), cv2.COLOR_GRAY2BGR)
-
-    def px(uv):
-        return tuple(int(round(x)) for x in ((np.asarray(uv) - (u0, v0)) * s * 16))  # 4 fractional bits
-
-    g_T_ref = np.asarray(manifest["grasp"]["g_T_obj"])
-    g_T_meas = T.invert(c_g) @ g_T_ref
-    off = g_T_meas @ T.invert(model.g_T_nominal)
-    pose = (off[0, 3], off[1, 3], math.atan2(off[1, 0], off[0, 0]))
-    rows = model.refine_rows[model.template_of(pose[2])]
-    for uv in model.project(pose, model.model_points(rows, pose)):
-        cv2.circle(img, px(uv), int(s * 8), (255, 200, 0), -1, cv2.LINE_AA, shift=4)
-    cam = model.camera
-    cam_T_obj = model.cam_T_g @ g_T_meas
-    ok_pins = set(c.cycle["pins_ok"])
+    model = inspector.model
+    u0, v0, u1, v1 = model.window
+    s = max(1.0, overlay.WIDTH_PX / max(u1 - u0, 1))  # the device's scale; its text band sits above the window
+    top = picture.shape[0] - int(round((v1 - v0) * s))
+    cam_T_ref = model.cam_T_g @ T.invert(c_g) @ np.asarray(manifest["grasp"]["g_T_obj"])
     fit = {p["index"]: p["fits"] for p in c.insertion["pins"]}
     for p in manifest["pins"]:
-        base, tip = cam.project(T.apply(cam_T_obj, np.array([p["base_mm"], p["tip_mm"]])))
-        cv2.line(img, px(base), px(tip), GREEN if p["index"] in ok_pins else RED, max(2, int(2 * s)), cv2.LINE_AA, shift=4)
-        hole = T.apply(model.cam_T_g @ T.invert(c_g) @ g_T_ref, np.asarray(p["tip_mm"])[None])
-        r_px = p["hole_diameter_mm"] / 2 * cam.K[0, 0] / hole[0, 2] * s
-        cv2.circle(img, px(cam.project(hole)[0]), int(round(r_px * 16)), GREEN if fit[p["index"]] else RED, max(1, int(s)),
-                   cv2.LINE_AA, shift=4)
-    bent = [p for p in c.truth["pins"] if p["bent"]]
-    truth = ("straight" if not bent else
-             "; ".join(f"pin {p['index']} bent {p['bend_angle_deg']:.1f} deg dir {p['bend_direction_deg']:.0f}, "
-                       f"tip {p['tip_deviation_mm']:.2f} mm" for p in bent))
-    verdict = "ACCEPT -> inserted" if c.cycle["accept"] else f"REJECT ({c.cycle['code_name']}) -> not inserted"
-    holes = "all pins fit" if c.insertion["fits"] else "would collide"
-    lines = [f"{c.part} #{c.number}: {verdict}; holes: {holes}; {'correct' if c.correct else 'WRONG'}",
-             f"truth: {truth}",
-             f"correction dx {c.cycle['dx_mm']:+.3f} mm dy {c.cycle['dy_mm']:+.3f} mm dth {c.cycle['dtheta_deg']:+.2f} deg; "
-             f"WORST_PIN {c.cycle['worst_pin_score']:.2f}; match {c.cycle['match_score']:.2f}"]
-    band = np.zeros((22 * len(lines) + 8, img.shape[1], 3), np.uint8)
-    for i, text in enumerate(lines):
-        cv2.putText(band, text, (8, 22 * i + 20), cv2.FONT_HERSHEY_SIMPLEX, 0.55, (255, 255, 255), 1, cv2.LINE_AA)
+        hole = T.apply(cam_T_ref, np.asarray(p["tip_mm"])[None])
+        (u, v), = model.camera.project(hole)
+        r_px = p["hole_diameter_mm"] / 2 * model.camera.K[0, 0] / hole[0, 2] * s
+        centre = (int(round((u - u0) * s * 16)), int(round(((v - v0) * s + top) * 16)))  # 4 fractional bits
+        cv2.circle(picture, centre, int(round(r_px * 16)), HOLE_FITS if fit[p["index"]] else HOLE_COLLIDES,
+                   max(1, int(s)), cv2.LINE_AA, shift=4)
+    return picture
+
+
+def write_overlay(c: Component, inspector: Inspector, result: InspectionResult, manifest: dict, c_g: np.ndarray,
+                  out_png: Path) -> Path:
+    """The device's overlay of the first view's frame with the holes on top, as a PNG."""
+    frame = cv2.imread(str(c.frame), cv2.IMREAD_UNCHANGED)
     out_png.parent.mkdir(parents=True, exist_ok=True)
-    if not cv2.imwrite(str(out_png), np.vstack([band, img])):
+    if not cv2.imwrite(str(out_png), draw_holes(overlay.draw_overlay(frame, result, inspector), c, inspector, manifest, c_g)):
         raise OSError(f"cannot write {out_png}")
     return out_png
 
@@ -273,67 +254,93 @@ def summarise(part: str, comps: list[Component], pose_errors: list[float]) -> di
     }
 
 
+
+
 def write_index(out: Path, comps: list[Component], table: str) -> Path:
-    """A static page: the table, then every component's overlay (thumbnail linking the full picture)."""
+    """A static page: the table, then every component's overlay (thumbnail linking the full picture) with
+    what the demo knows beyond the device: the truth and where the pins landed."""
     cells = []
     for c in comps:
         colour = "#2a2" if c.correct else "#d22"
-        caption = f"{c.part} #{c.number} {'bent' if c.bent else 'straight'}: {'accept' if c.cycle['accept'] else 'reject'}"
+        bent = [p for p in c.truth["pins"] if p["bent"]]
+        truth = ("straight" if not bent else
+                 "; ".join(f"pin {p['index']} bent {p['bend_angle_deg']:.1f} deg dir {p['bend_direction_deg']:.0f}, "
+                           f"tip {p['tip_deviation_mm']:.2f} mm" for p in bent))
+        verdict = "accept -> inserted" if c.cycle["accept"] else f"reject ({c.cycle['code_name']}) -> not inserted"
+        holes = "all pins fit" if c.insertion["fits"] else "would collide"
+        caption = f"{c.part} #{c.number}: {verdict}; holes: {holes}; {'correct' if c.correct else 'WRONG'}. Truth: {truth}"
         cells.append(f'<figure style="border:3px solid {colour}"><a href="{c.overlay}"><img src="{c.overlay}" width="420"></a>'
                      f"<figcaption>{html.escape(caption)}</figcaption></figure>")
     page = ("<!doctype html><meta charset='utf-8'><title>pinspect demo</title>"
-            "<style>body{font-family:sans-serif} figure{display:inline-block;margin:4px;padding:2px}</style>"
+            "<style>body{font-family:sans-serif} figure{display:inline-block;margin:4px;padding:2px;width:420px}</style>"
             f"<h1>pinspect complete system test</h1><pre>{html.escape(table)}</pre>"
-            "<p>Cyan: model edges at the measured pose. Pins: green ok / red failed (device verdict). "
-            "Circles: the holes as seen from the insertion pose after the correction (green fits / red collides).</p>"
+            "<p>Each picture is the device's overlay of the (first) view: cyan model edges at the measured pose, per pin "
+            "the expected pin (grey), the measured line and tip and the accept circle (green ok / red failed). On top: the "
+            "holes as seen from the insertion pose after the correction (yellow: the true tip fits / magenta: collides).</p>"
             + "".join(cells))
     path = out / "index.html"
     path.write_text(page)
     return path
 
 
-def run_demo(out: Path, *, parts=DEMO_PARTS, components: int = 10, bent: int = 5, seed: int = 7,
+def run_demo(out: Path, *, views: int = 1, parts=None, components: int = 10, bent: int = 5, seed: int = 7,
              lighting: str = "front", show_progress: bool = True, collect: list | None = None) -> dict:
-    """The whole flow in the default cell (``lighting``: front or backlight); returns the report (``collect``:
-    a list the components are appended to, for a page that shows another run beside them)."""
-    out = Path(out)
+    """The whole flow in the default cell (``lighting``: front or backlight) with ``views`` (1 or 2) per
+    component; ``parts`` defaults to DEMO_PARTS or VIEWS_DEMO_PARTS. Writes index.html and demo.json under
+    ``out`` and returns the report (``collect``: a list the components are appended to, for a page that shows
+    another run beside them)."""
+    if views not in (1, 2):
+        raise UserError(f"the demo runs one view or two, got {views}")
+    two = views == 2
+    parts = parts or (VIEWS_DEMO_PARTS if two else DEMO_PARTS)
+    out, tag = Path(out), "_views" if two else ""
     cell = replace(default_cell(), lighting=Lighting(mode=lighting))
     timings, conditions = {}, {}
     t0 = time.perf_counter()
     bundles, held, comps, schedule = {}, {}, [], []
-    for name, hole in progress(parts, desc="build bundles", enabled=show_progress):
+    for name, hole in progress(parts, desc="build two-view bundles" if two else "build bundles", enabled=show_progress):
         part = make_part(name)
         grasp = default_grasp(part, cell.gripper)
         held[name] = (part, grasp)
-        bundles[name] = build_bundle(part, cell, grasp, out / "bundles" / f"{name}.pinb", hole_diameter_mm=hole).bundle
+        bundles[name] = build_bundle(part, cell, grasp, out / f"bundles{tag}" / f"{name}.pinb", hole_diameter_mm=hole,
+                                     views=views).bundle
     timings["build_s"] = time.perf_counter() - t0
 
     t = time.perf_counter()
     loaded = {name: read_bundle(path) for name, path in bundles.items()}
-    manifests = {name: b.manifest for name, b in loaded.items()}
     for k, (name, hole) in enumerate(parts):
         part, grasp = held[name]
-        angles = bend_angles(manifests[name]["pins"])
-        conditions[name] = {"hole_mm": hole, "bend_deg": list(angles), "line_of_sight_obj": line_of_sight_obj(manifests[name]).round(6).tolist()}
-        run = render_run(part, cell, grasp, out / "sets" / name,
-                         components=components, bent=bent, angles=angles, seed=seed + k)
+        m = loaded[name].manifest
+        angles = bend_angles(m["pins"])
+        conditions[name] = {"hole_mm": hole, "bend_deg": list(angles)}
+        if two:  # bends along the first camera's line of sight: only the second view sees them
+            names = (m["inspection_pose"]["name"], *(v["name"] for v in m["views"]))
+            across = across_sight_directions(part, cell, cell.pose(names[0]), grasp, part.pins[0])[0]
+            directions = ((across + 90.0) % 360.0, (across + 270.0) % 360.0)
+            conditions[name].update(views=list(names), bend_directions_deg=[round(d, 1) for d in directions])
+        else:  # bends across the line of sight, towards obj +x / -x
+            names, directions = (), BEND_DIRECTIONS_DEG
+            conditions[name]["line_of_sight_obj"] = line_of_sight_obj(m).round(6).tolist()
+        run = render_run(part, cell, grasp, out / f"sets{tag}" / name, components=components, bent=bent, angles=angles,
+                         seed=seed + k, directions_deg=directions, views=names)
         comps += [Component(name, i + 1, frame, truth) for i, (frame, truth) in enumerate(run)]
         schedule.append((k + 1, len(run)))
-    replay = replay_folder(comps, out / "replay")
+    replay = replay_folder(comps, out / f"replay{tag}")
     timings["render_s"] = time.perf_counter() - t
 
     t = time.perf_counter()
-    shutil.rmtree(out / "state", ignore_errors=True)  # no taught reference from an earlier run
+    state = out / f"state{tag}"
+    shutil.rmtree(state, ignore_errors=True)  # no taught reference from an earlier run
     doc = {
         "modbus": {"host": "127.0.0.1"},
         "camera": {"source": "replay", "path": str(replay.resolve()), "loop": False},
         "recipes": [{"number": k + 1, "bundle": str(bundles[name].resolve())} for k, (name, _) in enumerate(parts)],
         "timeouts": {"grab_s": 2, "inspect_s": 5, "recipe_load_s": 60},
-        "state": {"dir": str((out / "state").resolve())},
+        "state": {"dir": str(state.resolve())},
         "bundles": {"allow_unsigned": True},  # the simulated cell's bundles are built unsigned
     }
-    (out / "pinspect.yaml").write_text(yaml.safe_dump(doc))
-    config = load_config(out / "pinspect.yaml")
+    (out / f"pinspect{tag}.yaml").write_text(yaml.safe_dump(doc))
+    config = load_config(out / f"pinspect{tag}.yaml")
     config["modbus"]["port"] = 0  # an ephemeral port (a file may not say 0: no PLC could find it); plc-sim asks the daemon
     runs = asyncio.run(drive_daemon(config, schedule))
     for c, cycle in zip(comps, [c for r in runs for c in r["cycles"]], strict=True):
@@ -341,124 +348,47 @@ def run_demo(out: Path, *, parts=DEMO_PARTS, components: int = 10, bent: int = 5
     timings["daemon_s"] = time.perf_counter() - t
 
     t = time.perf_counter()
-    models = {name: MatchModel(b.manifest, b.arrays) for name, b in loaded.items()}
+    first_view = {name: Inspector(b) for name, b in loaded.items()}  # the device's inspection of the first view alone
     pose_errors = {name: [] for name, _ in parts}
-    for c in progress(comps, desc="insert + overlays", enabled=show_progress):
-        m = manifests[c.part]
+    alone = {}
+    for c in progress(comps, desc="insert + overlays (two views)" if two else "insert + overlays", enabled=show_progress):
+        m = loaded[c.part].manifest
         c_g = correction_in_g(c.cycle, m)
         c.insertion = insertion(c.truth, c_g, m)
         if c.cycle["code_name"] in ("accept", "pin_defect"):  # the part was found: a measured pose exists
             pose_errors[c.part].append(pose_error_mm(c.truth, T.invert(c_g) @ np.asarray(m["grasp"]["g_T_obj"]), m))
-        c.overlay = str(draw_overlay(c, models[c.part], m, c_g, out / "overlays" / f"{c.part}_{c.number:02d}.png").relative_to(out))
-    rows = [summarise(name, [c for c in comps if c.part == name], pose_errors[name] or [float("nan")]) for name, _ in parts]
+        result = first_view[c.part].inspect(cv2.imread(str(c.frame), cv2.IMREAD_UNCHANGED))
+        alone[(c.part, c.number)] = result.accept
+        png = out / f"overlays{tag}" / f"{c.part}_{c.number:02d}.png"
+        c.overlay = str(write_overlay(c, first_view[c.part], result, m, c_g, png).relative_to(out))
+    rows = []
+    for name, _ in parts:
+        mine = [c for c in comps if c.part == name]
+        rows.append(summarise(name, mine, pose_errors[name] or [float("nan")]))
+        if two:
+            rows[-1]["bent_rejected_first_view_alone"] = sum(not alone[(c.part, c.number)] for c in mine if c.bent)
+            rows[-1]["tilt_deg_max"] = max(c.cycle["tilt_deg"] for c in mine)
     timings["insert_overlays_s"] = time.perf_counter() - t
     timings["total_s"] = time.perf_counter() - t0
+    ranges = cell.in_hand_range
     report = {
         "ok": all(c.correct for c in comps),
         "rows": rows,
-        "conditions": {"lighting": lighting, "offsets": {"dx_mm": cell.in_hand_range.dx_mm, "dy_mm": cell.in_hand_range.dy_mm,
-                                   "dtheta_deg": cell.in_hand_range.dtheta_deg},
-                       "disturbances": asdict(LIGHT), "bend_directions_deg": list(BEND_DIRECTIONS_DEG), "parts": conditions},
+        "conditions": {"lighting": lighting, "views": views,
+                       "offsets": {"dx_mm": ranges.dx_mm, "dy_mm": ranges.dy_mm, "dtheta_deg": ranges.dtheta_deg},
+                       "disturbances": asdict(LIGHT), "parts": conditions,
+                       **({} if two else {"bend_directions_deg": list(BEND_DIRECTIONS_DEG)})},
         "components": [{"part": c.part, "number": c.number, "frame": str(c.frame), "truth_in_hand": c.truth["in_hand"],
                         "bent_pins": [p for p in c.truth["pins"] if p["bent"]], "cycle": c.cycle,
-                        "insertion": c.insertion, "correct": c.correct, "overlay": c.overlay} for c in comps],
+                        "insertion": c.insertion, "correct": c.correct, "overlay": c.overlay,
+                        **({"first_view_alone_accepts": alone[(c.part, c.number)]} if two else {})} for c in comps],
         "timings_s": {k: round(v, 2) for k, v in timings.items()},
     }
-    table = format_table(report)
-    report["index"] = str(write_index(out, comps, table))
+    report["index"] = str(write_index(out, comps, (format_views_table if two else format_table)(report)))
     (out / "demo.json").write_text(json.dumps(report, indent=1))
     if collect is not None:
         collect.extend(comps)
     return report
-
-
-def run_views_demo(out: Path, *, parts=VIEWS_DEMO_PARTS, components: int = 10, bent: int = 5, seed: int = 7,
-                   lighting: str = "front", show_progress: bool = True, collect: list | None = None) -> dict:
-    """The same production run with two views per component (see the module docstring); returns the report."""
-    out = Path(out)
-    cell = replace(default_cell(), lighting=Lighting(mode=lighting))
-    timings, conditions = {}, {}
-    t0 = time.perf_counter()
-    bundles, held = {}, {}
-    for name, hole in progress(parts, desc="build two-view bundles", enabled=show_progress):
-        part = make_part(name)
-        grasp = default_grasp(part, cell.gripper)
-        held[name] = (part, grasp)
-        bundles[name] = build_bundle(part, cell, grasp, out / "bundles_views" / f"{name}.pinb", hole_diameter_mm=hole,
-                                     views=2).bundle
-    timings["build_s"] = time.perf_counter() - t0
-    t = time.perf_counter()
-    loaded = {name: read_bundle(path) for name, path in bundles.items()}
-    comps, schedule = [], []
-    for k, (name, hole) in enumerate(parts):
-        part, grasp = held[name]
-        m = loaded[name].manifest
-        names = (m["inspection_pose"]["name"], *(v["name"] for v in m["views"]))
-        across = across_sight_directions(part, cell, cell.pose(names[0]), grasp, part.pins[0])[0]
-        towards = ((across + 90.0) % 360.0, (across + 270.0) % 360.0)  # along the first camera's line of sight
-        angles = bend_angles(m["pins"])
-        conditions[name] = {"hole_mm": hole, "views": list(names), "bend_deg": list(angles),
-                            "bend_directions_deg": [round(d, 1) for d in towards]}
-        run = render_run(part, cell, grasp, out / "sets_views" / name, components=components, bent=bent, angles=angles,
-                         seed=seed + k, directions_deg=towards, views=names)
-        comps += [Component(name, i + 1, frame, truth) for i, (frame, truth) in enumerate(run)]
-        schedule.append((k + 1, len(run)))
-    replay = replay_folder(comps, out / "replay_views")
-    timings["render_s"] = time.perf_counter() - t
-
-    t = time.perf_counter()
-    state = out / "state_views"
-    shutil.rmtree(state, ignore_errors=True)
-    doc = {
-        "modbus": {"host": "127.0.0.1"},
-        "camera": {"source": "replay", "path": str(replay.resolve()), "loop": False},
-        "recipes": [{"number": k + 1, "bundle": str(bundles[name].resolve())} for k, (name, _) in enumerate(parts)],
-        "timeouts": {"grab_s": 2, "inspect_s": 5, "recipe_load_s": 60},
-        "state": {"dir": str(state.resolve())},
-        "bundles": {"allow_unsigned": True},
-    }
-    (out / "pinspect_views.yaml").write_text(yaml.safe_dump(doc))
-    config = load_config(out / "pinspect_views.yaml")
-    config["modbus"]["port"] = 0
-    runs = asyncio.run(drive_daemon(config, schedule))
-    for c, cycle in zip(comps, [c for r in runs for c in r["cycles"]], strict=True):
-        c.cycle = cycle
-    timings["daemon_s"] = time.perf_counter() - t
-
-    t = time.perf_counter()
-    first_view = {name: Inspector(b) for name, b in loaded.items()}  # the first view alone, on the same frames
-    models = {name: MatchModel(b.manifest, b.arrays) for name, b in loaded.items()}
-    pose_errors = {name: [] for name, _ in parts}
-    alone = {}
-    for c in progress(comps, desc="insert + overlays (two views)", enabled=show_progress):
-        m = loaded[c.part].manifest
-        c_g = correction_in_g(c.cycle, m)
-        c.insertion = insertion(c.truth, c_g, m)
-        if c.cycle["code_name"] in ("accept", "pin_defect"):
-            pose_errors[c.part].append(pose_error_mm(c.truth, T.invert(c_g) @ np.asarray(m["grasp"]["g_T_obj"]), m))
-        alone[(c.part, c.number)] = first_view[c.part].inspect(cv2.imread(str(c.frame), cv2.IMREAD_UNCHANGED)).accept
-        c.overlay = str(draw_overlay(c, models[c.part], m, c_g, out / "overlays_views" / f"{c.part}_{c.number:02d}.png")
-                        .relative_to(out))
-    rows = []
-    for name, _ in parts:
-        mine = [c for c in comps if c.part == name]
-        row = summarise(name, mine, pose_errors[name] or [float("nan")])
-        row["bent_rejected_first_view_alone"] = sum(not alone[(c.part, c.number)] for c in mine if c.bent)
-        row["tilt_deg_max"] = max(c.cycle["tilt_deg"] for c in mine)
-        rows.append(row)
-    timings["insert_overlays_s"] = time.perf_counter() - t
-    timings["total_s"] = time.perf_counter() - t0
-    if collect is not None:
-        collect.extend(comps)
-    return {
-        "ok": all(c.correct for c in comps),
-        "rows": rows,
-        "conditions": {"lighting": lighting, "parts": conditions},
-        "components": [{"part": c.part, "number": c.number, "frame": str(c.frame), "bent_pins": [p for p in c.truth["pins"] if p["bent"]],
-                        "cycle": c.cycle, "insertion": c.insertion, "correct": c.correct, "overlay": c.overlay,
-                        "first_view_alone_accepts": alone[(c.part, c.number)]} for c in comps],
-        "timings_s": {k: round(v, 2) for k, v in timings.items()},
-    }
 
 
 def format_views_table(report: dict) -> str:
@@ -473,7 +403,8 @@ def format_views_table(report: dict) -> str:
         lines.append(f"{r['part']:<11} {views:<17} {r['components']:>4} {r['bent']:>4} {r['inserted']:>8} {r['rejected']:>8} "
                      f"{r['correct']:>4}/{r['components']:<2} {r['bent_rejected']:>8}/{r['bent']:<2} "
                      f"{r['bent_rejected_first_view_alone']:>11}/{r['bent']:<2} "
-                     f"{r['pose_error_mm'][0]:>6.3f} / {r['pose_error_mm'][1]:<5.3f} {r['cycle_ms'][0]:>6.0f} / {r['cycle_ms'][1]:<5.0f}")
+                     f"{r['pose_error_mm'][0]:>6.3f} / {r['pose_error_mm'][1]:<5.3f} "
+                     f"{r['cycle_ms'][0]:>6.0f} / {r['cycle_ms'][1]:<5.0f}")
     total = sum(r["components"] for r in report["rows"])
     lines.append(f"correct decisions: {sum(r['correct'] for r in report['rows'])}/{total}; bent rejected with two views: "
                  f"{sum(r['bent_rejected'] for r in report['rows'])}/{sum(r['bent'] for r in report['rows'])}, by the first "
@@ -501,7 +432,8 @@ def format_table(report: dict) -> str:
         lines.append(f"{r['part']:<11} {r['components']:>4} {r['bent']:>4} {r['inserted']:>8} {r['rejected']:>8} "
                      f"{r['correct']:>4}/{r['components']:<2} {r['bent_pin_flagged']:>6}/{r['bent']:<1} "
                      f"{rng(r['worst_pin_bent']):>14} {rng(r['worst_pin_straight']):>10} "
-                     f"{r['pose_error_mm'][0]:>6.3f} / {r['pose_error_mm'][1]:<5.3f} {r['cycle_ms'][0]:>4.0f} / {r['cycle_ms'][1]:<4.0f}")
+                     f"{r['pose_error_mm'][0]:>6.3f} / {r['pose_error_mm'][1]:<5.3f} "
+                     f"{r['cycle_ms'][0]:>4.0f} / {r['cycle_ms'][1]:<4.0f}")
     total = sum(r["components"] for r in report["rows"])
     lines.append(f"correct decisions: {sum(r['correct'] for r in report['rows'])}/{total}; straight inserted within tolerance: "
                  f"{sum(r['straight_fit'] for r in report['rows'])}/{total - sum(r['bent'] for r in report['rows'])}; "
@@ -509,15 +441,17 @@ def format_table(report: dict) -> str:
                  f"{sum(r['bent'] for r in report['rows'])}")
     cond = report["conditions"]
     o, d = cond["offsets"], cond["disturbances"]
-    lines.append(f"conditions: {cond['lighting']} lighting; in-hand offsets uniform +-{o['dx_mm']} / +-{o['dy_mm']} mm, +-{o['dtheta_deg']} deg; "
+    lines.append(f"conditions: {cond['lighting']} lighting; in-hand offsets uniform +-{o['dx_mm']} / +-{o['dy_mm']} mm, "
+                 f"+-{o['dtheta_deg']} deg; "
                  f"noise sigma {d['noise_sigma']}, blur sigma {d['blur_sigma_px']} px, exposure +-{d['exposure']:.0%}, "
                  f"vignetting <= {d['vignetting']}")
     for name, p in cond["parts"].items():
         los = ", ".join(f"{x:+.2f}" for x in p["line_of_sight_obj"])
         lines.append(f"  {name}: hole {p['hole_mm']} mm; one pin bent {p['bend_deg'][0]:.1f}..{p['bend_deg'][1]:.1f} deg towards "
                      f"obj +x or -x (bend dir 0/180 deg), across the line of sight (camera looks along obj ({los}))")
-    lines.append("WORST_PIN = worst measured tip deviation / (hole clearance - guard band) (> 1 rejects; a pin whose tip leaves "
-                 "the check's search corridor fails as not observable and adds no value); bent pin flagged = rejected as pin_defect with "
+    lines.append("WORST_PIN = worst measured tip deviation / (hole clearance - guard band) (> 1 rejects; a pin whose tip "
+                 "leaves the check's search corridor fails as not observable and adds no value); bent pin flagged = rejected "
+                 "as pin_defect with "
                  "the bent pin among the failed ones; pose error = mean distance of the pin tips between measured and true "
                  "pose (found parts); cycle = PLC trigger -> RESULT_VALID")
     for c in report["components"]:
@@ -553,9 +487,9 @@ def main(argv: list[str] | None = None) -> int:
         comps: list = []
         report = run_demo(args.out, components=args.components, bent=args.bent, seed=args.seed, lighting=args.lighting,
                           show_progress=not args.json, collect=comps)
-        views = None if args.one_view else run_views_demo(args.out, components=args.components, bent=args.bent,
-                                                           seed=args.seed, lighting=args.lighting, show_progress=not args.json,
-                                                           collect=comps)
+        views = None if args.one_view else run_demo(args.out, views=2, components=args.components, bent=args.bent,
+                                                     seed=args.seed, lighting=args.lighting, show_progress=not args.json,
+                                                     collect=comps)
     except UserError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

@@ -8,7 +8,6 @@ the first camera's line of sight: caught with two views, missed by the first vie
 
 import json
 
-
 from setup_tools.demo.insertion_demo import run_demo
 
 
@@ -37,10 +36,10 @@ def test_dsub_through_the_daemon_is_inserted_or_rejected_correctly(tmp_path):
 
 
 def test_two_views_catch_bends_towards_the_first_camera_that_the_first_view_alone_misses(tmp_path):
-    from setup_tools.demo.insertion_demo import format_views_table, run_views_demo
+    from setup_tools.demo.insertion_demo import format_views_table
 
     collected = []
-    report = run_views_demo(tmp_path, components=2, bent=1, show_progress=False, collect=collected)
+    report = run_demo(tmp_path, views=2, components=2, bent=1, show_progress=False, collect=collected)
     for c in report["components"]:
         where = f"{c['part']} #{c['number']} ({c['frame']}): {c['cycle']['code_name']}"
         assert c["cycle"]["accept"] == (not c["bent_pins"]), where

@@ -1,4 +1,4 @@
-"""`pinspect registers` and the README's register table: both come from service/modbus/registers.py."""
+"""`pinspect registers` and the register table of docs/integrator.md: both come from service/modbus/registers.py."""
 
 import csv
 import io
@@ -10,7 +10,7 @@ from service.modbus import register_table
 from service.modbus import registers as R
 from service.vision.result import ResultCode
 
-README = Path(__file__).parents[3] / "README.md"
+INTEGRATOR_DOC = Path(__file__).parents[3] / "docs" / "integrator.md"
 
 
 def test_registers_csv_is_the_register_module(capsys):
@@ -40,6 +40,6 @@ def test_registers_json_and_text(capsys):
 
 
 def test_the_readme_table_is_the_generated_one():
-    table = register_table.readme_table(README.read_text())
-    assert table, f"README.md has no register table between {register_table.README_BEGIN!r} and its end marker"
-    assert table == register_table.markdown(), "README.md's register table is stale: paste `pinspect registers --markdown`"
+    table = register_table.readme_table(INTEGRATOR_DOC.read_text())
+    assert table, f"docs/integrator.md has no register table between {register_table.README_BEGIN!r} and its end marker"
+    assert table == register_table.markdown(), "docs/integrator.md's register table is stale: paste `pinspect registers --markdown`"
