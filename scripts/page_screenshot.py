@@ -21,6 +21,7 @@ sys.path.insert(0, str(REPO / "tests"))
 
 from browser_support import Browser  # noqa: E402
 from daemon_support import port_of, running, write_config  # noqa: E402
+
 from service.modbus.plc_sim import run_plc_sim  # noqa: E402
 
 

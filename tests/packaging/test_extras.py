@@ -7,11 +7,11 @@ import importlib.metadata
 import importlib.util
 import os
 import re
-import tomllib
 
 import pytest
-
+import tomllib
 from conftest import REPO
+
 from service.cli import EXTRAS as DEVICE_EXTRAS
 from setup_tools.cli import EXTRAS as SETUP_EXTRAS
 

@@ -14,9 +14,9 @@ import sys
 import zipfile
 
 import pytest
-
 from conftest import CACHE, REPO, checked, clean_env, no_network_prefix, sh, staged
 from daemon_support import write_config
+
 from service import __version__
 
 STEP = REPO / "tests/data/two_lead_component.step"
@@ -142,7 +142,8 @@ def test_install_sh_journald_uses_debians_python3_systemd_offline(wheelhouse, tm
     debian = subprocess.run(["/usr/bin/python3", "-c", "import sys, systemd.journal; print(sys.version_info[:2])"],
                             capture_output=True, text=True)
     if debian.returncode != 0 or debian.stdout.strip() != f"{sys.version_info[:2]}":
-        assert "journald" not in os.environ.get("PINSPECT_EXTRAS", ""), f"make test needs Debian's python3-systemd: {debian.stderr}"
+        assert "journald" not in os.environ.get("PINSPECT_EXTRAS", ""), \
+            f"make test needs Debian's python3-systemd: {debian.stderr}"
         pytest.skip(f"no Debian python3 {sys.version_info[:2]} with python3-systemd here")
     root = tmp_path / "root"
     env = clean_env()
