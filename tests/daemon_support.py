@@ -18,7 +18,7 @@ import cv2
 import numpy as np
 import yaml
 
-from service.daemon.app import running as app_running
+from service.daemon.in_process import running as app_running
 from service.daemon.config import load_config
 from service.vision.result import InspectionResult, PinVerdict, ResultCode
 

@@ -23,10 +23,12 @@ import numpy as np
 
 from service.bundle.contract import MAX_IMAGE_SIDE
 from service.cameras.base import Camera, CameraError, as_gray
+from service.core.errors import UserError
 
 _FRAME = re.compile(r"^frame_(\d+)(?:\.view(\d+))?\.png$")
 _IMAGE_SUFFIXES = (".png", ".tif", ".tiff", ".bmp", ".jpg", ".jpeg", ".pgm")
 _PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+_VIEW_STEM = re.compile(r"^(.*?)(?:\.view(\d+))?$")  # NAME or NAME.viewK
 
 
 def png_size(path: Path) -> tuple[int, int] | None:
@@ -125,3 +127,18 @@ class FolderCamera(_FileListCamera):
         if not self.path.is_dir():
             raise CameraError(f"folder: {self.path} does not exist")
         return sorted(p for p in self.path.iterdir() if p.suffix.lower() in _IMAGE_SUFFIXES and p.is_file())
+
+
+def view_groups(files: list, views: int) -> list[list]:
+    """Image files grouped per part, as ``pinspect-setup simulate`` names a part's views: ``NAME.ext`` then
+    ``NAME.view1.ext`` ...; a part missing a view is a user error."""
+    named: dict = {}
+    for f in files:
+        m = _VIEW_STEM.match(f.stem)
+        named.setdefault(m.group(1), {})[int(m.group(2) or 0)] = f
+    groups = []
+    for stem, by_view in sorted(named.items()):
+        if sorted(by_view) != list(range(views)):
+            raise UserError(f"{stem}: views {sorted(by_view)} found, the bundle has {views} (NAME.png, NAME.view1.png, ...)")
+        groups.append([by_view[k] for k in range(views)])
+    return groups

@@ -46,6 +46,7 @@ log = logging.getLogger("pinspect.vision")
 NEAREST_REACH = 0.5
 _compiled = None  # service.vision.kernels_numba once compiled or loaded from its cache
 _warming: threading.Thread | None = None
+_failure: tuple[str, str] | None = None  # ("unavailable" | "failed", why) when the warm-up gave no compiled form
 
 
 def start_warm_up() -> None:
@@ -63,17 +64,30 @@ def start_warm_up() -> None:
 
 
 def _warm_up() -> None:
-    global _compiled
+    global _compiled, _failure
     try:
         from service.vision import kernels_numba
-    except ImportError:  # pragma: no cover - where numba is not installed
+    except ImportError as e:  # where numba is not installed
+        _failure = ("unavailable", f"numba is not installed ({e})")
         return
     try:
         kernels_numba.warm_up()
     except Exception as e:  # pragma: no cover - a broken numba install: the numpy form serves
-        log.warning("compiled kernels unavailable, the numpy form serves: %s: %s", type(e).__name__, e)
+        _failure = ("failed", f"{type(e).__name__}: {e}")
+        log.warning("compiled kernels unavailable, the numpy form serves: %s", _failure[1])
         return
     _compiled = kernels_numba
+
+
+def status() -> dict:
+    """Which form serves: ``{"form": "compiled"|"numpy", "state": "compiling"|"ready"|"failed"|"unavailable",
+    "error": str|None}``; "unavailable" with no error before ``start_warm_up`` (no recipe loaded yet)."""
+    if _compiled is not None:
+        return {"form": "compiled", "state": "ready", "error": None}
+    if _warming is not None and _warming.is_alive():
+        return {"form": "numpy", "state": "compiling", "error": None}
+    state, error = _failure or ("unavailable", None)
+    return {"form": "numpy", "state": state, "error": error}
 
 
 def wait_for_compiled(timeout_s: float | None = None) -> bool:

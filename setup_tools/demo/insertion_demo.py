@@ -36,7 +36,7 @@ import yaml
 
 from service.core.imaging import grey8
 from service.core import transforms as T
-from service.daemon.app import running
+from service.daemon.in_process import running
 from service.bundle.archive import read_bundle
 from service.daemon.config import load_config
 from service.core.errors import UserError

@@ -13,7 +13,7 @@ import pytest
 
 from bundle_support import make_bundle
 from daemon_support import factory, port_of, running, wait_until, write_config, write_frames
-from service.daemon.app import Daemon
+from service.daemon.cycle import Cycle
 from service.modbus.client import PlcClient
 from service.modbus.registers import Control, ErrorCode, Status
 from service.modbus.plc_sim import run_plc_sim
@@ -323,10 +323,10 @@ def test_an_implausible_inspector_answer_never_reaches_the_plc_as_accept(tmp_pat
 def test_an_unexpected_failure_inside_a_cycle_still_answers_the_plc(tmp_path, monkeypatch):
     cfg = write_config(tmp_path, {"recipes": _recipes(tmp_path, 1), "startup_recipe": 1})
 
-    async def broken(self, trigger_ns, reference):
+    async def broken(self, recipe, trigger_ns, reference):
         raise RuntimeError("a bug")
 
-    monkeypatch.setattr(Daemon, "_grab_and_inspect", broken)
+    monkeypatch.setattr(Cycle, "grab_and_inspect", broken)
 
     async def main():
         async with running(cfg, inspector_factory=factory()) as d:
