@@ -12,7 +12,8 @@
 # python3-systemd (a venv with --system-site-packages; no compiler); without it the daemon logs plain
 # text to the journal's stdout stream. --destdir (or DESTDIR) installs into a staging root instead and
 # skips what changes the running system (apt, useradd, chown, systemctl, udevadm); --no-pip skips the
-# venv. --uninstall removes the venv, the link, the unit and the rule; config and state are kept.
+# venv. The matcher's compiled kernels are compiled into the unit's cache (/var/cache/pinspect/numba).
+# --uninstall removes the venv, the kernels' cache, the link, the unit and the rule; config and state are kept.
 # Network: none with --wheelhouse (apt only for python3-venv / python3-systemd when they are missing);
 # else pip's index.
 set -euo pipefail
@@ -38,7 +39,7 @@ while (($#)); do
     --journald) journald=1; shift ;;
     --no-pip) pip=0; shift ;;
     --uninstall) uninstall=1; shift ;;
-    -h|--help) sed -n '2,16p' "$0"; exit 0 ;;
+    -h|--help) sed -n '2,18p' "$0"; exit 0 ;;
     *) echo "install.sh: unknown option $1" >&2; usage ;;
   esac
 done
@@ -62,6 +63,7 @@ unit=$root/etc/systemd/system/pinspect.service
 rule=$root/etc/udev/rules.d/60-pinspect-oak.rules
 ipfilter=$unit.d/50-ip-filter.conf
 link=$root/usr/local/bin/pinspect
+numba_cache=/var/cache/pinspect/numba  # pinspect.service's NUMBA_CACHE_DIR
 say() { echo "install.sh: $*"; }
 
 reload_system() {
@@ -73,7 +75,7 @@ reload_system() {
 
 if ((uninstall)); then
   if ((live)) && systemctl is-enabled --quiet pinspect.service 2>/dev/null; then systemctl disable --now pinspect.service; fi
-  rm -rf "$root$prefix/venv"
+  rm -rf "$root$prefix/venv" "$root$numba_cache"
   rm -f "$unit" "$rule" "$ipfilter"
   [ -d "$unit.d" ] && rmdir --ignore-fail-on-non-empty "$unit.d"
   [ -L "$link" ] && rm -f "$link"
@@ -121,6 +123,18 @@ if ((pip)); then
   if [ -n "$destdir" ]; then  # the box runs the venv from PREFIX: its scripts must not name the staging root
     grep -rlI --null -F "$venv" "$venv/bin" | xargs -0 -r sed -i "s|$venv|$prefix/venv|g"
   fi
+  # the compiled kernels of this version into the unit's cache, so the first start loads them in seconds
+  # (compiling takes a minute, and cycles run 3-5x slower meanwhile); numba keys the cache by CPU: a box
+  # staged with --destdir on another CPU compiles them at its first start instead
+  rm -rf "$root$numba_cache"
+  install -d -m 0755 "$root$numba_cache"
+  staging=(); [ -n "$destdir" ] && staging=(--staging-root "$destdir")
+  if compiled=$(NUMBA_CACHE_DIR=$root$numba_cache "$venv/bin/python" -m service.cli kernels --compile ${staging[@]+"${staging[@]}"}); then
+    say "$compiled"
+  else
+    say "warning: $compiled; the daemon serves the numpy form until it has compiled them itself"
+  fi
+  ((live)) && chown -R pinspect:pinspect "$(dirname "$root$numba_cache")"
 else
   say "--no-pip: venv $venv not touched"
 fi

@@ -29,7 +29,7 @@ def _cache_folder() -> Path | None:
 def _as_on_the_box(folder: Path, root: Path) -> Path:
     """Rename a staged cache ``folder`` to the name numba gives it on the box: it names the folder after the
     sources' absolute path, which there lacks the staging ``root``."""
-    from numba.core.caching import _UserProvidedCacheLocator
+    from numba.core.caching import UserProvidedCacheLocator
 
     from service.vision import kernels_numba
 
@@ -38,7 +38,7 @@ def _as_on_the_box(folder: Path, root: Path) -> Path:
         on_box = Path("/") / staged.relative_to(os.path.abspath(root))
     except ValueError:
         raise UserError(f"--staging-root {root}: the installed sources {staged} are not under it") from None
-    target = folder.parent / _UserProvidedCacheLocator.get_suitable_cache_subpath(str(on_box))
+    target = folder.parent / UserProvidedCacheLocator.get_suitable_cache_subpath(str(on_box))
     if target != folder:
         shutil.rmtree(target, ignore_errors=True)
         folder.rename(target)

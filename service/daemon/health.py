@@ -35,9 +35,10 @@ class Health:
         self.timeouts = config["timeouts"]
         self._status_line, self._changed = status_line, changed
         self._behind_reported = False  # INSPECTOR_BEHIND latched for the current overrun
-        self._kernels = kernels.status()
+        self._kernels: dict | None = None  # kernels.status() as the status line last said it
 
     async def heartbeat(self) -> None:
+        self._kernels = kernels.status()  # as the start's status line says it
         loop = asyncio.get_running_loop()
         due = loop.time()
         while True:

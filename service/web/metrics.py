@@ -2,16 +2,18 @@
 
 One registry per daemon (not the library's global one), so several daemons in one process (the
 tests) each report their own.  Counters move when a result is published; the camera state,
-heartbeat, READY and the error code are read from the daemon at scrape time.
+heartbeat, READY, the error code and the kernels' form (``service.vision.kernels.status``) are read at
+scrape time.
 """
 
 from __future__ import annotations
 
 from typing import Callable
 
-from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, Info, generate_latest
+from prometheus_client import CollectorRegistry, Counter, Enum, Gauge, Histogram, Info, generate_latest
 
 from service import __version__
+from service.vision import kernels
 from service.vision.result import ResultCode
 
 CONTENT_TYPE = "text/plain; version=0.0.4; charset=utf-8"  # the text format every Prometheus reads (names here need no escaping)
@@ -36,6 +38,10 @@ class Metrics:
               registry=r).set_function(lambda: float(heartbeat()))
         Gauge("pinspect_ready", "1 while STATUS READY is set", registry=r).set_function(lambda: float(ready()))
         Gauge("pinspect_error_code", "the latched ERROR_CODE; 0 = none", registry=r).set_function(lambda: float(error_code()))
+        Gauge("pinspect_kernels_compiled", "1 while the compiled (numba) kernels serve, 0 while the numpy form does",
+              registry=r).set_function(lambda: float(kernels.status()["form"] == "compiled"))
+        self.kernels_state = Enum("pinspect_kernels_state", "the compiled kernels' warm-up", registry=r,
+                                  states=["unavailable", "compiling", "ready", "failed"])
         self.bundle = Gauge("pinspect_bundle_version", "version of the active recipe's bundle", ["recipe", "part"], registry=r)
 
     def observe(self, code: ResultCode, cycle_ms: float) -> None:
@@ -48,4 +54,5 @@ class Metrics:
         self.bundle.labels(str(recipe), part).set(version)
 
     def exposition(self) -> bytes:
+        self.kernels_state.state(kernels.status()["state"])
         return generate_latest(self.registry)

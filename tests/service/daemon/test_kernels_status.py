@@ -1,0 +1,59 @@
+"""Which kernel form serves, said where an operator looks: the start's log line, systemd's STATUS=,
+status.json and ``pinspect status``, the page's device document and /metrics (real daemon and server)."""
+
+import asyncio
+import json
+import logging
+
+import aiohttp
+import pytest
+from prometheus_client.parser import text_string_to_metric_families
+
+from bundle_support import make_bundle
+from daemon_support import factory, running, write_config
+from service.cli import main as cli
+from service.daemon.status import kernels_line
+from service.vision import kernels
+
+
+def test_the_kernel_form_is_said_in_the_log_the_status_the_page_and_the_metrics(tmp_path, caplog, capsys):
+    pytest.importorskip("numba")
+    assert kernels.wait_for_compiled(120), kernels.status()
+    cfg = write_config(tmp_path, {"recipes": [{"number": 1, "bundle": str(make_bundle(tmp_path / "p.pinb"))}],
+                                  "startup_recipe": 1})
+
+    async def main():
+        async with running(cfg, inspector_factory=factory()) as d:
+            base = f"http://127.0.0.1:{d.web.address[1]}"
+            async with aiohttp.ClientSession() as s:
+                async with s.get(f"{base}/api/device") as r:
+                    device = await r.json()
+                async with s.get(f"{base}/metrics") as r:
+                    metrics = {(m.name, frozenset(m.labels.items())): m.value
+                               for f in text_string_to_metric_families(await r.text()) for m in f.samples}
+            return device, metrics
+
+    with caplog.at_level(logging.INFO, logger="pinspect"):
+        device, metrics = asyncio.run(main())
+    started = [r.getMessage() for r in caplog.records if r.getMessage().startswith("started: ")]
+    assert len(started) == 1 and ", kernels compiled, " in started[0]
+    assert device["kernels"] == {"form": "compiled", "state": "ready", "error": None}
+    assert ", kernels compiled, " in device["status_line"]  # the page's header shows the status line
+    assert metrics[("pinspect_kernels_compiled", frozenset())] == 1.0
+    assert metrics[("pinspect_kernels_state", frozenset({("pinspect_kernels_state", "ready")}))] == 1.0
+    assert metrics[("pinspect_kernels_state", frozenset({("pinspect_kernels_state", "compiling")}))] == 0.0
+    capsys.readouterr()
+    assert cli(["status", "--state-dir", str(tmp_path / "state"), "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["daemon"]["kernels"]["form"] == "compiled"
+    assert cli(["status", "--state-dir", str(tmp_path / "state")]) == 0
+    assert "camera ok, kernels compiled" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("status, line", [
+    ({"form": "compiled", "state": "ready", "error": None}, "kernels compiled"),
+    ({"form": "numpy", "state": "compiling", "error": None}, "kernels numpy (compiling)"),
+    ({"form": "numpy", "state": "unavailable", "error": "numba is not installed"}, "kernels numpy (unavailable)"),
+    ({"form": "numpy", "state": "failed", "error": "LoweringError: x"}, "kernels numpy (failed: LoweringError: x)"),
+])
+def test_the_kernel_line_names_the_form_and_why_not_compiled(status, line):
+    assert kernels_line(status) == line
