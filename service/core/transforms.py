@@ -60,9 +60,24 @@ def rotate_vectors(a_T_b: np.ndarray, vectors_b: np.ndarray) -> np.ndarray:
     return np.asarray(vectors_b, dtype=np.float64) @ a_T_b[:3, :3].T
 
 
-def in_hand_offset(dx_mm: float, dy_mm: float, dtheta_rad: float) -> np.ndarray:
-    """The 3-DOF slip on the grasp manifold: ``Trans(dx, dy, 0) @ Rot_z(dtheta)`` in the grasp frame."""
-    return translation(dx_mm, dy_mm, 0.0) @ rot_z(dtheta_rad)
+def in_hand_offset(dx_mm, dy_mm, dtheta_rad) -> np.ndarray:
+    """The 3-DOF slip on the grasp manifold: ``Trans(dx, dy, 0) @ Rot_z(dtheta)`` in the grasp frame,
+    so that ``g_T_obj = in_hand_offset(dx, dy, dtheta) @ g_T_obj_nominal``.  Scalars give (4, 4), arrays
+    of one shape S give (*S, 4, 4) (the matcher builds four per fit step).  Written out: it runs per
+    projection; ``in_hand_params`` is its inverse."""
+    dx, dy, th = np.broadcast_arrays(*(np.asarray(x, dtype=np.float64) for x in (dx_mm, dy_mm, dtheta_rad)))
+    c, s = np.cos(th), np.sin(th)
+    out = np.zeros(th.shape + (4, 4))
+    out[..., 0, 0], out[..., 0, 1], out[..., 0, 3] = c, -s, dx
+    out[..., 1, 0], out[..., 1, 1], out[..., 1, 3] = s, c, dy
+    out[..., 2, 2], out[..., 3, 3] = 1.0, 1.0
+    return out
+
+
+def in_hand_params(offset: np.ndarray) -> tuple[float, float, float]:
+    """(dx mm, dy mm, dtheta rad) of an in-hand offset ``in_hand_offset`` made (its planar part: the
+    translation's x, y and the turn about z)."""
+    return float(offset[0, 3]), float(offset[1, 3]), float(np.arctan2(offset[1, 0], offset[0, 0]))
 
 
 def look_at(eye, target, up) -> np.ndarray:

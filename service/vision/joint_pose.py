@@ -24,9 +24,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from service.core import transforms as T
-from service.vision import kernels
-from service.vision.matching import MatchModel
-from service.vision.refine import label_medians
+from service.vision.kernels.numpy_form import tukey_weights
+from service.vision.refine import Refiner, label_medians
 from service.vision.search import SearchFrame
 
 TILT_PRIOR_DEG = 5.0  # one sigma of the tilt prior: far wider than any tilt a part survives the grasp with
@@ -58,9 +57,9 @@ class JointPose:
         return float(np.degrees(self.params[2]))
 
 
-def tilted_g_T_obj(model: MatchModel, params) -> np.ndarray:
+def tilted_g_T_obj(g_T_nominal: np.ndarray, params) -> np.ndarray:
     """``Trans(dx, dy, 0) @ Rot_z(dtheta) @ Rot(rx, ry, 0) @ g_T_nominal`` of ``params`` (5,)."""
-    return _tilted_poses(model.g_T_nominal, np.asarray(params, dtype=np.float64)[None])[0]
+    return _tilted_poses(g_T_nominal, np.asarray(params, dtype=np.float64)[None])[0]
 
 
 def _tilted_poses(g_T_nominal: np.ndarray, params: np.ndarray) -> np.ndarray:
@@ -72,54 +71,50 @@ def _tilted_poses(g_T_nominal: np.ndarray, params: np.ndarray) -> np.ndarray:
     ax, ay = rx / safe, ry / safe
     s, c = np.sin(angle), 1 - np.cos(angle)
     # Rodrigues about the unit axis (ax, ay, 0)
-    tilt = np.zeros((len(params), 3, 3))
+    tilt = np.zeros((len(params), 4, 4))
     tilt[:, 0, 0], tilt[:, 0, 1], tilt[:, 0, 2] = 1 - c * ay**2, c * ax * ay, s * ay
     tilt[:, 1, 0], tilt[:, 1, 1], tilt[:, 1, 2] = c * ax * ay, 1 - c * ax**2, -s * ax
     tilt[:, 2, 0], tilt[:, 2, 1], tilt[:, 2, 2] = -s * ay, s * ax, 1 - c
-    cz, sz = np.cos(dth), np.sin(dth)
-    turn = np.zeros((len(params), 3, 3))
-    turn[:, 0, 0], turn[:, 0, 1], turn[:, 1, 0], turn[:, 1, 1], turn[:, 2, 2] = cz, -sz, sz, cz, 1.0
-    out = np.zeros((len(params), 4, 4))
-    out[:, :3, :3] = turn @ tilt
-    out[:, 0, 3], out[:, 1, 3], out[:, 3, 3] = dx, dy, 1.0
-    return out @ g_T_nominal
+    tilt[:, 3, 3] = 1.0
+    return T.in_hand_offset(dx, dy, dth) @ tilt @ g_T_nominal
 
 
-def _view_rows(model: MatchModel, frame: SearchFrame, params, search: float, drop_labels: tuple, whole: bool):
+def _view_rows(refiner: Refiner, frame: SearchFrame, params, search: float, drop_labels: tuple, whole: bool):
     """One view's residuals (px), their Jacobian (n, 5) and the points' labels at ``params``: ``refine``'s
     measurement through this view's camera, with the tilted pose."""
+    part = refiner.part
     pose3 = tuple(params[:3])
-    rows = model.rows_at(params[2], whole=whole, drop_labels=drop_labels)
-    pts = model.model_points(rows, pose3)
-    poses = model.cam_T_g @ _tilted_poses(model.g_T_nominal, np.asarray(params) + np.vstack([np.zeros(5), np.diag(_STEPS)]))
+    rows = part.rows_at(params[2], whole=whole, drop_labels=drop_labels)
+    pts = part.model_points(rows, pose3)
+    poses = part.cam_T_g @ _tilted_poses(part.g_T_nominal, np.asarray(params) + np.vstack([np.zeros(5), np.diag(_STEPS)]))
     cam_T_obj = poses[0]
-    uv = model.camera.project(T.apply(cam_T_obj, pts))
-    tip = model.camera.project(T.apply(cam_T_obj, pts + 0.05 * model.tangents[rows]))
+    uv = part.camera.project(T.apply(cam_T_obj, pts))
+    tip = part.camera.project(T.apply(cam_T_obj, pts + 0.05 * part.tangents[rows]))
     t = tip - uv
     grad = np.stack([t[:, 1], -t[:, 0]], 1)
     grad /= np.maximum(np.linalg.norm(grad, axis=1, keepdims=True), 1e-12)
-    ok = model.in_view(uv, search + 2)
+    ok = part.in_view(uv, search + 2)
     uv, grad, pts, rows = uv[ok], grad[ok], pts[ok], rows[ok]
-    if len(pts) < model.params.min_points:
+    if len(pts) < refiner.p.min_points:
         return None
-    u0, v0 = model.window[:2]
-    offset = model.refiner.edge_offsets(frame.level0, uv - (u0, v0), grad, search)
+    u0, v0 = part.window[:2]
+    offset = refiner.edge_offsets(frame.level0, uv - (u0, v0), grad, search)
     found = np.isfinite(offset)
-    if found.sum() < model.params.min_points:
+    if found.sum() < refiner.p.min_points:
         return None
     uv, grad, pts, offset, rows = uv[found], grad[found], pts[found], offset[found], rows[found]
     moved = np.concatenate([T.apply(c, pts) for c in poses[1:]])
-    uv_d = model.camera.project(moved).reshape(len(_STEPS), len(pts), 2)
+    uv_d = part.camera.project(moved).reshape(len(_STEPS), len(pts), 2)
     jac = np.einsum("kij,ij->ik", uv_d - uv[None], grad) / _STEPS
-    return -offset, jac, model.labels[rows]
+    return -offset, jac, part.labels[rows]
 
 
-def label_residuals(views: list[tuple[MatchModel, SearchFrame]], params, *, search_px: float = _WHOLE_SEARCH_PX[0]) -> dict:
+def label_residuals(views: list[tuple[Refiner, SearchFrame]], params, *, search_px: float = _WHOLE_SEARCH_PX[0]) -> dict:
     """{label: its median |point-to-edge distance| (px) in the view where it is largest} of the whole model
     at ``params`` (5,): who disagrees with the pose (a bend shows in the view it is across, and only there)."""
     out: dict = {}
-    for model, frame in views:
-        got = _view_rows(model, frame, np.asarray(params, dtype=np.float64), search_px, (), True)
+    for refiner, frame in views:
+        got = _view_rows(refiner, frame, np.asarray(params, dtype=np.float64), search_px, (), True)
         if got is None:
             continue
         for k, median in label_medians(got[2], np.abs(got[0])).items():
@@ -127,17 +122,18 @@ def label_residuals(views: list[tuple[MatchModel, SearchFrame]], params, *, sear
     return out
 
 
-def refine_joint(views: list[tuple[MatchModel, SearchFrame]], start, *, tilt: bool = True, whole: bool = True,
+def refine_joint(views: list[tuple[Refiner, SearchFrame]], start, *, tilt: bool = True, whole: bool = True,
                  drop_labels: tuple = (), iterations: int = 8) -> JointPose:
     """Gauss-Newton over every view's residuals from ``start`` ((dx mm, dy mm, dtheta rad) or the 5 params).
 
-    views : one (model, prepared frame) per view, the models of one bundle (one grasp)
+    views : one (refiner, prepared frame) per view, the refiners of one bundle's views (one grasp)
     tilt : estimate (rx, ry) too (two or more views); False keeps them at ``start``'s (0 for 3 values)
     whole : fit the whole pins (False: the points each view's first fit uses, pins near their base)
     drop_labels : pins left out of the fit (bent pins)
     """
     if not views:
         raise ValueError("refine_joint needs at least one view")
+    g_T_nominal = views[0][0].part.g_T_nominal
     params = np.zeros(5)
     params[: len(start)] = np.asarray(start, dtype=np.float64)
     free = np.arange(5 if tilt else 3)
@@ -148,15 +144,15 @@ def refine_joint(views: list[tuple[MatchModel, SearchFrame]], start, *, tilt: bo
         schedule = _WHOLE_SEARCH_PX if whole else _SEARCH_PX
         search = schedule[min(it, len(schedule) - 1)]
         h, g, sq, wsum, counts, labels, res = np.zeros((5, 5)), np.zeros(5), 0.0, 0.0, [], [], []
-        for model, frame in views:
-            got = _view_rows(model, frame, params, search, drop_labels, whole)
+        for refiner, frame in views:
+            got = _view_rows(refiner, frame, params, search, drop_labels, whole)
             if got is None:
-                return JointPose(False, tuple(params), tilted_g_T_obj(views[0][0], params), 0.0, 0.0, float("nan"), (), {})
+                return JointPose(False, tuple(params), tilted_g_T_obj(g_T_nominal, params), 0.0, 0.0, float("nan"), (), {})
             r, jac, lab = got
             labels.append(lab)
             res.append(np.abs(r))
-            p = model.params
-            w = kernels.tukey_weights(r, p.tukey_sigmas, p.tukey_min_px if it >= 2 else search)
+            p = refiner.p
+            w = tukey_weights(r, p.tukey_sigmas, p.tukey_min_px if it >= 2 else search)
             # each view weighs by its points: a view with more edges fixes more, as in one view's fit
             h += (jac * w[:, None]).T @ jac
             g += (jac * w[:, None]).T @ r
@@ -173,6 +169,6 @@ def refine_joint(views: list[tuple[MatchModel, SearchFrame]], start, *, tilt: bo
             break
     rx, ry = params[3], params[4]
     per_label = label_medians(np.concatenate(labels), np.concatenate(res))
-    return JointPose(True, tuple(float(x) for x in params), tilted_g_T_obj(views[0][0], params),
+    return JointPose(True, tuple(float(x) for x in params), tilted_g_T_obj(g_T_nominal, params),
                      float(np.degrees(np.hypot(rx, ry))), float(np.degrees(np.arctan2(ry, rx))), residual, tuple(counts),
                      per_label)

@@ -153,7 +153,7 @@ class MultiViewInspector:
     def _joint_pose(self, measured: list[ViewMeasurement], found: list[ViewMeasurement]) -> JointPose:
         """The joint fit over every view from the poses of the views that found the part; pins that
         disagree with the rest left out and refitted."""
-        views = [(self.views[v.view].model, v.frame) for v in measured]
+        views = [(self.views[v.view].model.refiner, v.frame) for v in measured]
         tilt = self.view_count > 1
         # the body and the pins near their base first (a tilt moves them least), then the whole leads without
         # the pins that disagree with that pose (a bent lead would pull the weak tilt about the leads' axis)
@@ -189,7 +189,7 @@ class MultiViewInspector:
             return fits[0]
         # the whole model's score in every view decides: slid along its leads a fit still finds edges
         # on them, but the tips and the body no longer match
-        return max(fits, key=lambda f: sum(model.refiner.score(frame, f.params[:3]) for model, frame in views))
+        return max(fits, key=lambda f: sum(refiner.score(frame, f.params[:3]) for refiner, frame in views))
 
     def _tilt_or_bend(self, views, joint: JointPose, dropped: tuple) -> JointPose:
         """A tilt is the whole part's: leaving any one pin out of the fit keeps it.  A tilt that one pin

@@ -14,38 +14,39 @@ out and the fit repeated.  The score is Steger's polarity-invariant similarity a
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
-
 import cv2
 import numpy as np
 
 from service.vision import kernels
-from service.vision.kernels import profile_offsets
-
-if TYPE_CHECKING:
-    from service.vision.matching import MatchModel
-    from service.vision.search import SearchFrame
+from service.vision.kernels.numpy_form import profile_offsets
+from service.vision.kernels.types import FitPoints
+from service.vision.match_parameters import MatchParameters
+from service.vision.part_model import PartModel
+from service.vision.search import SearchFrame
 
 
 _NO_OFFSETS = np.zeros(0)
 
 
 class Refiner:
-    """Gauss-Newton and scoring on one bundle's model."""
+    """Gauss-Newton and scoring on one bundle's part model.
 
-    def __init__(self, model: "MatchModel"):
-        self.model = model
-        self.p = model.params
-        self._kernels = None  # set: these kernels; else the compiled ones once warm (kernels.start_warm_up)
+    kernels: the kernels form to run (``service.vision.kernels.numpy_form`` or ``.compiled``), or None
+    for ``kernels.current``'s pick per call (the compiled form once warm)."""
+
+    def __init__(self, part: PartModel, params: MatchParameters, kernels=None):
+        self.part = part
+        self.p = params
+        self._kernels = kernels
 
     @property
     def kernels(self):
-        """The kernels' module in use: compiled once warm (``kernels.current``), or the one set here."""
-        return self._kernels or kernels.current(self.model.camera.dist)
+        """The kernels form in use: the one given, else ``kernels.current``'s."""
+        return self._kernels or kernels.current(self.part.camera.dist)
 
     @kernels.setter
-    def kernels(self, module) -> None:
-        self._kernels = module
+    def kernels(self, form) -> None:
+        self._kernels = form
 
     def refine(self, level0: np.ndarray, pose, *, whole_pins: bool = False,
                first_search_px: float | None = None) -> tuple[tuple, float, int, tuple]:
@@ -75,7 +76,7 @@ class Refiner:
         with one cubic ``cv2.remap``, each point's edge and the step (``kernels.edge_step``).
         Returns (pose, weighted RMS residual px, points used, {label: median |residual| px}).
         """
-        m, p, k = self.model, self.p, self.kernels
+        m, p, k = self.part, self.p, self.kernels
         pose = np.asarray(pose, dtype=np.float64)
         residual, n_used, per_label, last = float("nan"), 0, {}, None
         for it in range(p.iterations):
@@ -104,13 +105,9 @@ class Refiner:
         return tuple(pose), residual, n_used, per_label
 
     def fit_points(self, rows: np.ndarray, pose: np.ndarray, *, margin: float, offsets: np.ndarray = _NO_OFFSETS,
-                   with_jac: bool = False) -> kernels.FitPoints:
-        """``kernels.fit_points`` of model ``rows`` at ``pose`` (dx mm, dy mm, dtheta rad): the points at
-        least ``margin`` px inside the window and off the fingers, with the derivatives' perturbed poses."""
-        m = self.model
-        return self.kernels.fit_points(pose, m.cam_T_g, m.g_T_nominal, rows, m.points, m.tangents, m.far_points,
-                                       m.flip_normals, m.flippable, m.camera.K, m.camera.dist, m.window,
-                                       m.finger_distance, margin, offsets, with_jac, m.camera.project)
+                   with_jac: bool = False) -> FitPoints:
+        """``PartModel.fit_points`` with this refiner's kernels."""
+        return self.part.fit_points(self.kernels, rows, pose, margin=margin, offsets=offsets, with_jac=with_jac)
 
     def edge_offsets(self, level0: np.ndarray, uv: np.ndarray, grad: np.ndarray, search: float) -> np.ndarray:
         """Offset (px, NaN: none) along each normal to the edge the fit takes (either polarity, ``kernels.
@@ -123,12 +120,12 @@ class Refiner:
         return self.kernels.edge_offsets(prof, offsets, self.p.min_edge_strength, self.p.polarity_reach_px,
                                          self.p.polarity_dominance)
 
-    def score(self, frame: "SearchFrame", pose, *, drop_labels: tuple = (), whole: bool = True) -> float:
+    def score(self, frame: SearchFrame, pose, *, drop_labels: tuple = (), whole: bool = True) -> float:
         """Steger's polarity-invariant similarity of the level-0 model at ``pose`` (unseen points
         excluded): the whole model, or (``whole`` False) the points the first fit uses.  The whole
         model's pin tips count: with the body hidden in the fingers, leads shifted along their
         length still match everywhere else."""
-        m = self.model
+        m = self.part
         rows = m.rows_at(pose[2], whole=whole, drop_labels=drop_labels)  # a bent pin is the pin check's business
         fit = self.fit_points(rows, np.asarray(pose, dtype=np.float64), margin=1)
         if len(fit.keep) < self.p.min_points:

@@ -14,16 +14,15 @@ are computed once (``SearchFrame``) and shared by every search on it.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
 
 import cv2
 import numpy as np
 
 from service.bundle.contract import COARSE_LEVEL, MID_LEVEL
-from service.vision.kernels import orientation_bins
-
-if TYPE_CHECKING:
-    from service.vision.matching import MatchModel
+from service.vision import kernels
+from service.vision.kernels.numpy_form import orientation_bins
+from service.vision.match_parameters import MatchParameters
+from service.vision.part_model import PartModel
 
 
 class SearchFrame:
@@ -64,13 +63,17 @@ class _CoarsePlan:
 
 
 class PyramidSearch:
-    """The coarse and mid searches of one bundle's model (planned once, then run per frame)."""
+    """The coarse and mid searches of one bundle's part model (planned once, then run per frame).
 
-    def __init__(self, model: "MatchModel"):
-        self.model = model
-        self.p = model.params
-        shifts_px = (np.array([[sx, sy] for sx in (-1, 1) for sy in (-1, 1)]) * model.range_mm
-                     @ model.shift_jacobian.T)
+    kernels: the kernels form to run (``service.vision.kernels.numpy_form`` or ``.compiled``), or None
+    for ``kernels.current``'s pick per call (the compiled form once warm)."""
+
+    def __init__(self, part: PartModel, params: MatchParameters, kernels=None):
+        self.part = part
+        self.p = params
+        self._kernels = kernels
+        shifts_px = (np.array([[sx, sy] for sx in (-1, 1) for sy in (-1, 1)]) * part.range_mm
+                     @ part.shift_jacobian.T)
         # response maps are padded by the largest shift a level's search makes
         self._pad = {COARSE_LEVEL: int(np.ceil(np.abs(shifts_px).max() / 2**COARSE_LEVEL)) + 1,
                      MID_LEVEL: self.p.mid_pad_px}
@@ -80,11 +83,20 @@ class PyramidSearch:
         self._bin_directions = [(np.float32(c), np.float32(s)) for c, s in zip(np.cos(a), np.sin(a))]
         self._coarse = {whole: self._coarse_plan(whole) for whole in (False, True)}
 
+    @property
+    def kernels(self):
+        """The kernels form in use: the one given, else ``kernels.current``'s."""
+        return self._kernels or kernels.current(self.part.camera.dist)
+
+    @kernels.setter
+    def kernels(self, form) -> None:
+        self._kernels = form
+
     def _validity(self, level: int) -> tuple[np.ndarray, int]:
         """((P,) 1 inside the window and off the fingers, else 0, row stride) of a level's padded maps."""
-        u0, v0, u1, v1 = self.model.window
+        u0, v0, u1, v1 = self.part.window
         w, h = (u1 - u0) // 2**level, (v1 - v0) // 2**level  # the window is cut to whole coarse pixels
-        fingers = self.model.finger_mask[v0:v1, u0:u1]
+        fingers = self.part.finger_mask[v0:v1, u0:u1]
         if level:
             fingers = cv2.resize(fingers.astype(np.uint8), (w, h), interpolation=cv2.INTER_AREA) > 0
         pad = self._pad[level]
@@ -95,7 +107,7 @@ class PyramidSearch:
     def _coarse_plan(self, whole_pins: bool) -> _CoarsePlan:
         """Everything of the coarse search that does not depend on the frame: per template and shift the
         flat indices into the response maps, and how many of its points are seen (off the fingers)."""
-        m = self.model
+        m = self.part
         scale = 2**COARSE_LEVEL
         u0, v0 = m.window[:2]
         reach = self._pad[COARSE_LEVEL]
@@ -144,10 +156,10 @@ class PyramidSearch:
     def coarse(self, frame: SearchFrame, *, whole_pins: bool) -> list:
         """Best (template, du, dv) at level 2 by Steger similarity: a list of (score, dx, dy, dtheta);
         empty when the window holds no edges that match."""
-        m = self.model
+        m = self.part
         plan = self._coarse[whole_pins]
         maps = self._response_maps(frame, COARSE_LEVEL).ravel()
-        total = m.refiner.kernels.coarse_totals(maps, plan.flat, plan.shift, plan.starts)
+        total = self.kernels.coarse_totals(maps, plan.flat, plan.shift, plan.starts)
         score = np.where(plan.seen >= self.p.min_points, self._ranking(total, plan.seen, plan.sizes[:, None]), 0.0)
         j = np.argmax(score, axis=1)
         best = sorted(((float(score[t, j[t]]), k, int(plan.du[j[t]]), int(plan.dv[j[t]])) for t, k in enumerate(plan.ks)),
@@ -164,7 +176,7 @@ class PyramidSearch:
     def mid(self, frame: SearchFrame, candidates: list, *, whole_pins: bool) -> list[tuple[float, tuple]]:
         """Re-score candidates at level 1 (angles +-half a step, shifts +-mid_shift_px): (score, pose) per
         candidate, best first."""
-        m = self.model
+        m = self.part
         scale = 2**MID_LEVEL
         pad = self._pad[MID_LEVEL]
         maps = self._response_maps(frame, MID_LEVEL)
@@ -175,13 +187,13 @@ class PyramidSearch:
         shift_flat = (dv * stride + du).ravel()
         inv_j = np.linalg.inv(m.shift_jacobian)
         out = []
-        kernels = m.refiner.kernels
+        form = self.kernels
         for _, dx, dy, dth in candidates:
             best = (-1.0, (dx, dy, dth))
             for a in (dth - m.angle_step / 2, dth, dth + m.angle_step / 2):
                 rows = m.search_rows(MID_LEVEL, m.template_of(a), whole_pins)
-                fit = m.refiner.fit_points(rows, np.array([dx, dy, a]), margin=-np.inf)  # every row, projected
-                total, seen, inside = kernels.shift_totals(fit.uv, fit.grad, maps, valid, np.asarray(m.window[:2], np.float64),
+                fit = m.fit_points(form, rows, np.array([dx, dy, a]), margin=-np.inf)  # every row, projected
+                total, seen, inside = form.shift_totals(fit.uv, fit.grad, maps, valid, np.asarray(m.window[:2], np.float64),
                                                            float(scale), (w, h), pad, stride, shift_flat, self.p.orientation_bins)
                 if inside < self.p.min_points:
                     continue

@@ -4,7 +4,7 @@ Gauss-Newton, two steps per iteration with OpenCV's cubic ``remap`` sampling the
 between them (``service.vision.refine``):
 
 ``fit_points``: the model rows projected at a pose (a face outline flipped to its far edge when the
-face turns to the camera, see ``MatchModel.model_points``), their unit image gradients, the points
+face turns to the camera, see ``PartModel.model_points``), their unit image gradients, the points
 inside the window and off the fingers, each one's derivative along its normal with respect to
 (dx, dy, dtheta) (the three perturbed poses' projections), and the profile sample maps;
 ``edge_step``: each profile's edge of either polarity (``service.vision.edges``), the Tukey-weighted
@@ -14,113 +14,27 @@ The pyramid search (``service.vision.search``): ``coarse_totals`` sums every tem
 responses at every shift; ``shift_totals`` one projected hypothesis' responses at the mid search's
 shifts.
 
-``service.vision.kernels_numba`` is the same arithmetic compiled; both take and return the same
-arrays and agree to rounding (tests/service/vision/test_kernels.py).  ``current`` picks the form:
-the compiled one once a background thread has compiled or loaded it (``start_warm_up``).
+``service.vision.kernels.compiled`` is the same arithmetic compiled; both take and return the same
+arrays (``kernels.types``) and agree to rounding (tests/service/vision/kernels/).  ``service.vision.
+kernels`` picks the form.
 """
 
 from __future__ import annotations
 
-import logging
-import sys
-import threading
-from typing import NamedTuple
-
 import numpy as np
 
+from service.core import transforms as T
 from service.vision.edges import PROFILE_STEP_PX, _strongest
+from service.vision.kernels.types import NEAREST_REACH, STEPS, EdgeStep, FitPoints
 
-
-log = logging.getLogger("pinspect.vision")
-# Each point's edge is the sample where strength times nearness peaks (a Gaussian of its distance from
-# the point, sigma this times the search's reach), located to sub-pixel within that sample.  The
-# strongest edge anywhere in the search was taken before: under another look a lead's highlight or the
-# crease between a square lead's faces, 3-5 px from a weaker outline, took the points, and the fit
-# followed them.  A far edge now reads nearer than it lies (at the 2 px search by about half): it pulls
-# the pose less, a near one is located as before.  One view, 30 frames a set, against edce405
-# (benchmarks/compare_accuracy.py on the sweep's sets; pose mean / max mm, false rejects):
-# LED right60 random looks 0.195 / 1.25, 8 -> 0.145 / 0.61, 5; DE-9 front random 0.092 / 0.33, 21 ->
-# 0.058 / 0.12, 6; DE-9 front set-up look 0.0082 / 0.023 -> 0.0056 / 0.016.  Choosing the nearer edge
-# but locating it exactly (at its own peak) gained little (0.154 / 0.91, 8; 0.090 / 0.36, 19): the
-# lean is what helps; branch experiment/pin-outlines has both.
-NEAREST_REACH = 0.5
-_compiled = None  # service.vision.kernels_numba once compiled or loaded from its cache
-_warming: threading.Thread | None = None
-
-
-def start_warm_up() -> None:
-    """Compile (or load from numba's cache) the compiled kernels in a background thread, once per process.
-
-    Importing numba and loading its kernels takes seconds on a small box (compiling them, the first
-    start after an install, a minute); a daemon should not wait for it to be READY, and a trigger
-    meanwhile is served by the numpy form (``current``): the same results to rounding, at numpy speed.
-    The daemon starts it when a recipe loads, ``evaluate_set`` before its frames; a one-shot
-    ``pinspect inspect`` does not (one frame runs the numpy form)."""
-    global _warming
-    if _warming is None:
-        _warming = threading.Thread(target=_warm_up, name="kernels-warm-up", daemon=True)
-        _warming.start()
-
-
-def _warm_up() -> None:
-    global _compiled
-    try:
-        from service.vision import kernels_numba
-    except ImportError:  # pragma: no cover - where numba is not installed
-        return
-    try:
-        kernels_numba.warm_up()
-    except Exception as e:  # pragma: no cover - a broken numba install: the numpy form serves
-        log.warning("compiled kernels unavailable, the numpy form serves: %s: %s", type(e).__name__, e)
-        return
-    _compiled = kernels_numba
-
-
-def wait_for_compiled(timeout_s: float | None = None) -> bool:
-    """Wait for the background warm-up (``start_warm_up``); True when the compiled kernels are in use."""
-    start_warm_up()
-    _warming.join(timeout_s)
-    return _compiled is not None
-
-
-def current(dist: np.ndarray):
-    """The compiled kernels once warm and where they model the camera's distortion, else this module."""
-    c = _compiled
-    return c if c is not None and c.supports(dist) else sys.modules[__name__]
-
-
-class FitPoints(NamedTuple):
-    """The points of one iteration that are inside the window and off the fingers."""
-
-    keep: np.ndarray  # (n,) positions in the rows passed
-    uv: np.ndarray  # (n, 2) pixels, full frame
-    grad: np.ndarray  # (n, 2) unit image gradient directions (dark -> bright)
-    jac: np.ndarray  # (n, 3) d(grad . uv) / d(dx mm, dy mm, dtheta rad)
-    map_u: np.ndarray  # (n, S) float32 profile sample columns, window pixels (empty without a search)
-    map_v: np.ndarray
-
-
-class EdgeStep(NamedTuple):
-    found: int  # points whose edge was found
-    delta: np.ndarray  # (3,) the Gauss-Newton step
-    residual: float  # weighted RMS residual, px
-    used: int  # points with a non-zero weight
-    r: np.ndarray  # (n,) residual px of every point, NaN where no edge was found
-
-
-STEPS = np.array([1e-3, 1e-3, 1e-5])  # mm, mm, rad: the numeric derivatives' steps
 _PERTURB = np.vstack([np.zeros(3), np.diag(STEPS)])  # the pose, then each numeric derivative's step
 
 
 def pose_matrices(pose, cam_T_g, g_T_nominal, with_jac: bool) -> np.ndarray:
-    """(4, 4, 4) cam_T_obj = cam_T_g @ Trans(dx, dy) @ Rot_z(dtheta) @ g_T_nominal at the pose and at the
-    pose moved by each derivative step (``MatchModel.g_T_obj``, four at once)."""
+    """(4, 4, 4) cam_T_obj = cam_T_g @ in_hand_offset(dx, dy, dtheta) @ g_T_nominal at the pose and at the
+    pose moved by each derivative step (``PartModel.g_T_obj``, four at once)."""
     poses = pose + _PERTURB if with_jac else np.broadcast_to(pose, (4, 3))
-    c, s = np.cos(poses[:, 2]), np.sin(poses[:, 2])
-    offset = np.zeros((4, 4, 4))
-    offset[:, 0, 0], offset[:, 0, 1], offset[:, 1, 0], offset[:, 1, 1] = c, -s, s, c
-    offset[:, 0, 3], offset[:, 1, 3], offset[:, 2, 2], offset[:, 3, 3] = poses[:, 0], poses[:, 1], 1.0, 1.0
-    return cam_T_g @ (offset @ g_T_nominal)
+    return cam_T_g @ (T.in_hand_offset(poses[:, 0], poses[:, 1], poses[:, 2]) @ g_T_nominal)
 
 
 def profile_offsets(search_px: float) -> np.ndarray:

@@ -1,9 +1,9 @@
 """The matcher's inner loops compiled with numba (the ``device`` extra), point by point.
 
-The same kernels as ``service.vision.kernels`` (read its docstring), written as loops that numba
+The same kernels as ``service.vision.kernels.numpy_form`` (read its docstring), written as loops that numba
 compiles to machine code: a Gauss-Newton iteration on ~800 points is a few dozen numpy calls of a
 few microseconds each, most of its time; compiled it is the arithmetic.  Importing this module
-needs numba; ``service.vision.refine`` falls back to the numpy form without it.  ``cache=True``
+needs numba; ``service.vision.kernels.current`` falls back to the numpy form without it.  ``cache=True``
 keeps the machine code on disk (``NUMBA_CACHE_DIR``, else ``__pycache__``); ``warm_up`` compiles or
 loads every kernel with the types the device uses, so that the first trigger is not slow.  The kernels
 release the GIL (``nogil``): the daemon's event loop answers the PLC while one runs.
@@ -18,7 +18,7 @@ import numpy as np
 from numba import njit
 
 from service.vision.edges import PROFILE_STEP_PX
-from service.vision.kernels import NEAREST_REACH, STEPS, EdgeStep, FitPoints
+from service.vision.kernels.types import NEAREST_REACH, STEPS, EdgeStep, FitPoints
 
 
 def supports(dist: np.ndarray) -> bool:
@@ -26,17 +26,12 @@ def supports(dist: np.ndarray) -> bool:
     return len(dist) <= 12 or not np.any(dist[12:])
 
 
-_last_distortion: list = [None, None]  # (the camera's dist array, what _distortion_of made of it)
-
-
 def _distortion_of(dist: np.ndarray) -> tuple[np.ndarray, bool]:
-    """((12,) OpenCV's k1 k2 p1 p2 k3 k4 k5 k6 s1 s2 s3 s4, zeros where ``dist`` has fewer; any non-zero),
-    kept for the last camera's array: a model has one camera, so no work per call."""
-    if _last_distortion[0] is not dist:
-        d = np.zeros(12)
-        d[: min(len(dist), 12)] = dist[:12]
-        _last_distortion[:] = [dist, (d, bool(np.any(d)))]
-    return _last_distortion[1]
+    """((12,) OpenCV's k1 k2 p1 p2 k3 k4 k5 k6 s1 s2 s3 s4, zeros where ``dist`` has fewer; any non-zero).
+    Made per call (a few microseconds): nothing shared between inspection threads."""
+    d = np.zeros(12)
+    d[: min(len(dist), 12)] = dist[:12]
+    return d, bool(np.any(d))
 
 
 @njit(cache=True, inline="always")
@@ -61,7 +56,7 @@ def _project(m, x, y, z, K, d, has_dist):
 
 @njit(cache=True, nogil=True)
 def _pose_matrices(pose, cam_T_g, g_T_nominal, with_jac, steps):
-    """``kernels.pose_matrices`` (4x4 products written out: numba's ``@`` needs SciPy's BLAS)."""
+    """``numpy_form.pose_matrices`` (4x4 products written out: numba's ``@`` needs SciPy's BLAS)."""
     mats = np.empty((4, 4, 4))
     for k in range(4):
         dx, dy, th = pose[0], pose[1], pose[2]
@@ -276,19 +271,19 @@ def _shift_totals(uv, grad, maps, valid, u0, v0, scale, w, h, pad, stride, shift
 
 
 def coarse_totals(maps, flat, shift, starts):
-    """``kernels.coarse_totals`` compiled."""
+    """``numpy_form.coarse_totals`` compiled."""
     return _coarse_totals(maps, flat, shift, starts)
 
 
 def shift_totals(uv, grad, maps, valid, origin, scale, size, pad, stride, shift, n_bins):
-    """``kernels.shift_totals`` compiled."""
+    """``numpy_form.shift_totals`` compiled."""
     return _shift_totals(uv, grad, maps, valid, float(origin[0]), float(origin[1]), float(scale), int(size[0]),
                          int(size[1]), int(pad), int(stride), shift, int(n_bins))
 
 
 def fit_points(pose, cam_T_g, g_T_nominal, rows, points, tangents, far_points, flip_normals, flippable, K, dist,
                window, finger_distance, margin, offsets, with_jac, project=None) -> FitPoints:
-    """``kernels.fit_points`` compiled (``project`` unused: the camera model is built in)."""
+    """``numpy_form.fit_points`` compiled (``project`` unused: the camera model is built in)."""
     d, has_dist = _distortion_of(dist)
     return FitPoints(*_fit_points(pose, cam_T_g, g_T_nominal, np.asarray(rows, np.int64), points, tangents, far_points, flip_normals,
                                   flippable, K, d, has_dist, np.asarray(window, np.int64), finger_distance,
@@ -296,12 +291,12 @@ def fit_points(pose, cam_T_g, g_T_nominal, rows, points, tangents, far_points, f
 
 
 def edge_offsets(prof, offsets, min_strength, reach_px, dominance) -> np.ndarray:
-    """``kernels.edge_offsets`` compiled."""
+    """``numpy_form.edge_offsets`` compiled."""
     return _edge_offsets(prof, offsets, float(min_strength), float(reach_px), float(dominance))
 
 
 def edge_step(prof, offsets, jac, min_strength, reach_px, dominance, tukey_sigmas, floor_px, min_points) -> EdgeStep:
-    """``kernels.edge_step`` compiled."""
+    """``numpy_form.edge_step`` compiled."""
     found, delta, residual, used, r = _edge_step(prof, offsets, jac, float(min_strength), float(reach_px),
                                                  float(dominance), float(tukey_sigmas), float(floor_px), int(min_points))
     return EdgeStep(int(found), delta, float(residual), int(used), r)
@@ -312,7 +307,7 @@ _warm = False
 
 def warm_up() -> None:
     """Compile (first run) or load from the cache every kernel with the argument types the matcher passes,
-    once per process (``kernels.start_warm_up`` runs it in the background when the first recipe loads)."""
+    once per process (``service.vision.kernels.start_warm_up`` runs it in the background when the first recipe loads)."""
     global _warm
     if _warm:
         return
