@@ -32,7 +32,7 @@ from service.bundle.contract import view_arrays, view_count, view_manifest
 from service.vision.joint_pose import JointPose, label_residuals, refine_joint
 from service.vision.matching import MatchFailure, MatchResult
 from service.vision.pins.circle import deviation_vector
-from service.vision.pins.metric import deviation_directions
+from service.vision.pins.stations import deviation_directions
 from service.vision.pipeline import Inspector, planar_correction
 from service.vision.result import InspectionResult, PinVerdict, ResultCode
 from service.vision.search import SearchFrame

@@ -2,7 +2,7 @@
 
 The found pose is first refitted with the whole leads (``MatchModel.polish``; a lead that disagrees
 with the rest, a bent one, is left out), then the pins are judged at it (``service.vision.pins.metric``:
-the metric verdict and the paper's four scores).  When pins fail, the pose is a suspect too: on a part whose body hides in the fingers a wrong angle
+the metric verdict; the paper's four scores, ``pins.scores``, reported beside it).  When pins fail, the pose is a suspect too: on a part whose body hides in the fingers a wrong angle
 makes straight leads look bent, or pushes a lead out of its corridor.  The pose from the whole-pin
 search is the second opinion, kept only if every pin is straight there *and* the pins agree with each
 other (``pins_agree``: each one's tilt against the others, which no pose changes, within half the
@@ -36,14 +36,16 @@ import numpy as np
 from service.core import transforms as T
 from service.bundle.archive import Bundle
 from service.vision.matching import MatchFailure, MatchModel, MatchResult
-from service.vision.pins.metric import PinModel, check_pins, pins_agree
+from service.vision.pins.metric import check_pins, pins_agree
+from service.vision.pins.model import PinModel, inspection_crop
+from service.vision.pins.scores import score_pins, with_scores
 from service.vision.result import InspectionResult, PinVerdict, ResultCode
 
 
 def planar_correction(g_T_obj_ref: np.ndarray, g_T_obj_cur: np.ndarray, tcp_T_g: np.ndarray) -> tuple[float, float, float]:
     """(dx mm, dy mm, dtheta deg) of ``tcp_T_g @ g_T_obj_ref @ inv(g_T_obj_cur) @ inv(tcp_T_g)``."""
-    c = tcp_T_g @ g_T_obj_ref @ T.invert(g_T_obj_cur) @ T.invert(tcp_T_g)
-    return float(c[0, 3]), float(c[1, 3]), float(np.degrees(np.arctan2(c[1, 0], c[0, 0])))
+    dx, dy, dtheta = T.in_hand_params(tcp_T_g @ g_T_obj_ref @ T.invert(g_T_obj_cur) @ T.invert(tcp_T_g))
+    return dx, dy, float(np.degrees(dtheta))
 
 
 class Inspector:
@@ -64,13 +66,16 @@ class Inspector:
         self.tcp_T_g = np.eye(4) if tcp_T_g is None else np.asarray(tcp_T_g, dtype=np.float64)
 
     def check_pins(self, image: np.ndarray, m: MatchResult) -> list[PinVerdict]:
-        """Every pin at the found pose: the metric verdict and the paper's four scores on the pin's model
-        edge points of the template nearest the found angle."""
+        """Every pin at the found pose: the metric verdict, and beside it the paper's four scores on the pin's
+        model edge points of the template nearest the found angle."""
         pose = (m.dx_mm, m.dy_mm, np.radians(m.dtheta_deg))
         edges = {i: (self.model.model_points(rows, pose), self.model.tangents[rows])
                  for i, rows in self._pin_rows[self.model.template_of(pose[2])].items()}
-        return check_pins(image, self.model.camera, self.model.cam_T_g @ m.g_T_obj, self.pins, edges=edges,
-                          unseen=self.model.finger_mask, guard_band_mm=self.guard_band_mm)
+        cam_T_obj = self.model.cam_T_g @ m.g_T_obj
+        crop = inspection_crop(image, self.model.camera, cam_T_obj, self.pins, unseen=self.model.finger_mask)
+        verdicts = check_pins(crop, self.model.camera, cam_T_obj, self.pins, guard_band_mm=self.guard_band_mm)
+        active = [p for p in self.pins if p.inspect]
+        return with_scores(verdicts, score_pins(crop, self.model.camera, cam_T_obj, active, edges))
 
     def inspect(self, image: np.ndarray, *, reference_g_T_obj: np.ndarray | None = None) -> InspectionResult:
         """Inspect one grey frame; every failure is a reject with its ResultCode (never an exception)."""

@@ -7,7 +7,7 @@ here is derived from the part's own renders, so no cut-off is tuned by hand:
   the nominal pose;
 - where the bar sits beside the axis and how it moves with the view (``bar_model``): from clean
   renders over the in-hand range at this pose, per pin an offset plus slopes on the view angles
-  (``service.vision.pins.metric._view_angles``) shared by the part's pins;
+  (``service.vision.pins.stations.view_angles``) shared by the part's pins;
 - a small set-up simulation at the true pose: ``SETUP_STRAIGHT`` renders of straight pins at random
   in-hand offsets with the standard disturbances, and one render per direction across the line of
   sight with every pin bent by exactly its allowed deviation;
@@ -25,8 +25,11 @@ import numpy as np
 
 from service.core import transforms as T
 from service.core.errors import UserError
-from service.vision.pins.metric import VIEW_ANGLES, PinModel, bar_centres, calibrate_pin_look, check_pins, pin_crop
-from service.vision.pins.scores import METHODS
+from service.vision.pins.metric import check_pins
+from service.vision.pins.model import PinModel, inspection_crop, pin_crop
+from service.vision.pins.scores import METHODS, score_pins, with_scores
+from service.vision.pins.stations import VIEW_ANGLES, bar_centres
+from setup_tools.build.pin_look import calibrate_pin_look
 from setup_tools.cell.description import Cell, InspectionPose
 from setup_tools.cell.grasp import Grasp
 from setup_tools.cad.mesh import PartMesh
@@ -197,8 +200,12 @@ def build_pin_models(part: PartMesh, cell: Cell, pose: InspectionPose, grasp: Gr
     edges = pin_edges(part, cell, pose, grasp, renderer)
 
     def verdicts(frames, guard_mm):
-        return [v for image, cam_T_obj in frames for v in check_pins(
-            image, camera, cam_T_obj, models, edges=edges, guard_band_mm=guard_mm, search_mm=SEARCH_MM)]
+        out = []
+        for image, cam_T_obj in frames:
+            crop = inspection_crop(image, camera, cam_T_obj, models, search_mm=SEARCH_MM)
+            out += with_scores(check_pins(crop, camera, cam_T_obj, models, guard_band_mm=guard_mm, search_mm=SEARCH_MM),
+                               score_pins(crop, camera, cam_T_obj, models, edges))
+        return out
 
     v_straight = verdicts(straight, 0.0)
     signed = np.array([v.scores["signed_mm"] for v in v_straight if v.observable])

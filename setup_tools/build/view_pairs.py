@@ -20,7 +20,8 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from service.vision.pins.circle import separation_deg, vector_bound
-from service.vision.pins.metric import PinModel, deviation_directions
+from service.vision.pins.model import PinModel
+from service.vision.pins.stations import deviation_directions
 from setup_tools.build.pin_quality import POOR_ACCEPT_SHARE
 from setup_tools.cad.mesh import PartMesh
 from setup_tools.cell.description import Cell

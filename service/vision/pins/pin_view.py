@@ -10,16 +10,13 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from functools import cached_property
-from typing import TYPE_CHECKING
 
 import cv2
 import numpy as np
 
 from service.core import transforms as T
 from service.core.camera_model import CameraModel
-
-if TYPE_CHECKING:
-    from service.vision.pins.metric import Crop, PinModel
+from service.vision.pins.model import Crop, PinModel
 
 CANNY = (20, 50)  # hysteresis on the Sobel magnitude of the smoothed frame, 8-bit grey levels
 _BAND = np.linspace(-0.3, 0.3, 5)  # across the projected pin, share of its bar width
@@ -47,7 +44,7 @@ class Samples:
 class PinView:
     """The smoothed crop around the pins at the refined pose, and the pins' model in it."""
 
-    def __init__(self, crop: "Crop", camera: CameraModel, cam_T_obj: np.ndarray, pins: list["PinModel"], edges: dict):
+    def __init__(self, crop: Crop, camera: CameraModel, cam_T_obj: np.ndarray, pins: list[PinModel], edges: dict):
         self.crop, self.camera, self.cam_T_obj, self.pins, self.edges = crop, camera, cam_T_obj, pins, edges
         self.image = crop.image
         self.origin = np.array([crop.u0, crop.v0], dtype=np.float64)

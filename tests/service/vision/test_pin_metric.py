@@ -1,8 +1,9 @@
-"""Helpers of the metric pin check (service/vision/pins/metric.py) against their plain numpy meaning."""
+"""Helpers of the metric pin check (service/vision/pins/metric.py, stations.py) against their plain numpy meaning."""
 
 import numpy as np
 
-from service.vision.pins.metric import _medians_of_the_others, _row_medians
+from service.vision.pins.metric import _medians_of_the_others
+from service.vision.pins.stations import row_medians
 
 
 def test_medians_of_the_others_are_the_medians_without_each_entry():
@@ -17,4 +18,4 @@ def test_medians_of_the_others_are_the_medians_without_each_entry():
 def test_row_medians_skip_what_is_not_finite():
     y = np.array([[1.0, np.nan, 3.0, 2.0], [np.inf, 5.0, np.nan, np.nan], [np.nan] * 4])
     finite = np.isfinite(y)
-    np.testing.assert_array_equal(_row_medians(y, finite)[:, 0], [2.0, 5.0, 0.0])
+    np.testing.assert_array_equal(row_medians(y, finite)[:, 0], [2.0, 5.0, 0.0])

@@ -9,6 +9,7 @@ import pytest
 from service.bundle.archive import read_bundle
 from service.modbus.registers import pin_bitmap, pins_from_bitmap
 from service.vision.pins.metric import check_pins
+from service.vision.pins.model import inspection_crop
 from service.vision.pins.scores import METHODS
 from service.vision.pipeline import Inspector
 from service.vision.result import ResultCode
@@ -114,7 +115,8 @@ def test_a_pin_hidden_from_the_camera_is_not_observable_and_fails(header):
     u0, v0 = np.floor(uv.min(axis=0)).astype(int) - 6
     u1, v1 = np.ceil(uv.max(axis=0)).astype(int) + 6
     unseen[v0:v1, u0:u1] = True
-    verdicts = {v.index: v for v in check_pins(image, camera, cam_T_obj, pins, unseen=unseen)}
+    crop = inspection_crop(image, camera, cam_T_obj, pins, unseen=unseen)
+    verdicts = {v.index: v for v in check_pins(crop, camera, cam_T_obj, pins)}
     assert not verdicts[hidden.index].observable and not verdicts[hidden.index].ok
     assert verdicts[hidden.index].tip_deviation_mm is None
     assert all(v.ok and v.observable for k, v in verdicts.items() if k != hidden.index)

@@ -9,7 +9,8 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from service.vision.pins.metric import PinModel, check_pins
+from service.vision.pins.metric import check_pins
+from service.vision.pins.model import PinModel, inspection_crop
 from setup_tools.build.pin_models import STANDARD_DISTURBANCES, across_sight_directions, build_pin_models, pins_with_limits
 from setup_tools.cell.description import InspectionPose, default_cell, view_pose
 from setup_tools.cell.grasp import default_grasp
@@ -52,7 +53,8 @@ def view(request):
                 image = sensor.expose(r.gray, STANDARD_DISTURBANCES.draw(rng), bit_depth=8, rng=rng, content=r.content)
                 frames[kind].append((image, pose.cam_T_g @ g_T_obj))
     models = [PinModel.from_manifest(p) for p in pins]
-    verdicts = {k: [check_pins(image, cell.camera, cam_T_obj, models, guard_band_mm=section["guard_band_mm"])
+    verdicts = {k: [check_pins(inspection_crop(image, cell.camera, cam_T_obj, models), cell.camera, cam_T_obj, models,
+                                guard_band_mm=section["guard_band_mm"])
                     for image, cam_T_obj in v] for k, v in frames.items()}
     return {"name": request.param, "section": section, "limit": limit, "verdicts": verdicts}
 
