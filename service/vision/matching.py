@@ -23,6 +23,7 @@ from service.vision.part_model import PartModel
 from service.vision.refine import Refiner
 from service.vision.search import PyramidSearch, SearchFrame
 
+
 class MatchFailure(Enum):
     """Why a match found no pose (the pipeline maps it to a RESULT_CODE)."""
 

@@ -48,8 +48,7 @@ def draw_overlay(frame: np.ndarray, result: InspectionResult, inspector=None) ->
 
 
 def _draw_model(img, origin, s, model, g_T_obj) -> None:
-    off = g_T_obj @ T.invert(model.g_T_nominal)
-    pose = (off[0, 3], off[1, 3], math.atan2(off[1, 0], off[0, 0]))
+    pose = model.pose_of(g_T_obj)
     k = model.template_of(pose[2])
     rows = np.arange(model.offsets[k], model.offsets[k + 1])
     radius = max(1, int(round(0.6 * s * 2**_SHIFT)))

@@ -15,8 +15,10 @@ import numpy as np
 from service.bundle.contract import COARSE_LEVEL, MID_LEVEL, search_rows_arrays
 from service.core import transforms as T
 from service.core.camera_model import CameraModel
+from service.vision import kernels
 from service.vision.kernels import numpy_form
 from service.vision.kernels.types import FitPoints
+from service.vision.match_parameters import MatchParameters
 
 _NO_OFFSETS = np.zeros(0)
 
@@ -70,6 +72,10 @@ class PartModel:
     def g_T_obj(self, dx_mm: float, dy_mm: float, dtheta_rad: float) -> np.ndarray:
         """The in-hand pose ``in_hand_offset(dx, dy, dtheta) @ g_T_nominal``."""
         return T.in_hand_offset(dx_mm, dy_mm, dtheta_rad) @ self.g_T_nominal
+
+    def pose_of(self, g_T_obj: np.ndarray) -> tuple[float, float, float]:
+        """(dx mm, dy mm, dtheta rad) of an in-hand pose: ``g_T_obj``'s inverse (its planar part)."""
+        return T.in_hand_params(g_T_obj @ T.invert(self.g_T_nominal))
 
     def project(self, pose, points_obj: np.ndarray) -> np.ndarray:
         """(N, 3) object points -> (N, 2) pixels at in-hand pose (dx, dy, dtheta_rad)."""
@@ -158,3 +164,23 @@ class PartModel:
         jx = self.project((0.1, 0.0, 0.0), centre)[0] - base
         jy = self.project((0.0, 0.1, 0.0), centre)[0] - base
         return np.column_stack([jx, jy]) / 0.1
+
+
+class PartStage:
+    """A stage of the matcher (the pyramid search, the refiner) built on one part model alone: its part,
+    its tuning ``p`` and the kernels form it runs (``service.vision.kernels.numpy_form`` or ``.compiled``;
+    None: ``kernels.current``'s pick per call, the compiled form once warm)."""
+
+    def __init__(self, part: PartModel, params: MatchParameters, kernels=None):
+        self.part = part
+        self.p = params
+        self._kernels = kernels
+
+    @property
+    def kernels(self):
+        """The kernels form in use: the one given, else ``kernels.current``'s."""
+        return self._kernels or kernels.current(self.part.camera.dist)
+
+    @kernels.setter
+    def kernels(self, form) -> None:
+        self._kernels = form

@@ -17,36 +17,17 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from service.vision import kernels
 from service.vision.kernels.numpy_form import profile_offsets
 from service.vision.kernels.types import FitPoints
-from service.vision.match_parameters import MatchParameters
-from service.vision.part_model import PartModel
+from service.vision.part_model import PartStage
 from service.vision.search import SearchFrame
 
 
 _NO_OFFSETS = np.zeros(0)
 
 
-class Refiner:
-    """Gauss-Newton and scoring on one bundle's part model.
-
-    kernels: the kernels form to run (``service.vision.kernels.numpy_form`` or ``.compiled``), or None
-    for ``kernels.current``'s pick per call (the compiled form once warm)."""
-
-    def __init__(self, part: PartModel, params: MatchParameters, kernels=None):
-        self.part = part
-        self.p = params
-        self._kernels = kernels
-
-    @property
-    def kernels(self):
-        """The kernels form in use: the one given, else ``kernels.current``'s."""
-        return self._kernels or kernels.current(self.part.camera.dist)
-
-    @kernels.setter
-    def kernels(self, form) -> None:
-        self._kernels = form
+class Refiner(PartStage):
+    """Gauss-Newton and scoring on one bundle's part model (``Refiner(part, params, kernels)``)."""
 
     def refine(self, level0: np.ndarray, pose, *, whole_pins: bool = False,
                first_search_px: float | None = None) -> tuple[tuple, float, int, tuple]:

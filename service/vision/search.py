@@ -19,10 +19,9 @@ import cv2
 import numpy as np
 
 from service.bundle.contract import COARSE_LEVEL, MID_LEVEL
-from service.vision import kernels
 from service.vision.kernels.numpy_form import orientation_bins
 from service.vision.match_parameters import MatchParameters
-from service.vision.part_model import PartModel
+from service.vision.part_model import PartModel, PartStage
 
 
 class SearchFrame:
@@ -62,16 +61,12 @@ class _CoarsePlan:
     dv: np.ndarray
 
 
-class PyramidSearch:
-    """The coarse and mid searches of one bundle's part model (planned once, then run per frame).
-
-    kernels: the kernels form to run (``service.vision.kernels.numpy_form`` or ``.compiled``), or None
-    for ``kernels.current``'s pick per call (the compiled form once warm)."""
+class PyramidSearch(PartStage):
+    """The coarse and mid searches of one bundle's part model (planned once, then run per frame;
+    ``PyramidSearch(part, params, kernels)``)."""
 
     def __init__(self, part: PartModel, params: MatchParameters, kernels=None):
-        self.part = part
-        self.p = params
-        self._kernels = kernels
+        super().__init__(part, params, kernels)
         shifts_px = (np.array([[sx, sy] for sx in (-1, 1) for sy in (-1, 1)]) * part.range_mm
                      @ part.shift_jacobian.T)
         # response maps are padded by the largest shift a level's search makes
@@ -82,15 +77,6 @@ class PyramidSearch:
         a = np.pi * np.arange(self.p.orientation_bins) / self.p.orientation_bins
         self._bin_directions = [(np.float32(c), np.float32(s)) for c, s in zip(np.cos(a), np.sin(a))]
         self._coarse = {whole: self._coarse_plan(whole) for whole in (False, True)}
-
-    @property
-    def kernels(self):
-        """The kernels form in use: the one given, else ``kernels.current``'s."""
-        return self._kernels or kernels.current(self.part.camera.dist)
-
-    @kernels.setter
-    def kernels(self, form) -> None:
-        self._kernels = form
 
     def _validity(self, level: int) -> tuple[np.ndarray, int]:
         """((P,) 1 inside the window and off the fingers, else 0, row stride) of a level's padded maps."""

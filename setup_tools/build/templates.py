@@ -250,7 +250,7 @@ def build_templates(
     mesh_edges = MeshEdges(part)
     try:
         for angle in angles_deg:
-            g_T_obj = T.rot_z(np.radians(angle)) @ g_T_obj_nominal
+            g_T_obj = T.in_hand_offset(0.0, 0.0, np.radians(angle)) @ g_T_obj_nominal
             cam_T_obj = cam_T_g @ g_T_obj
             result = renderer.render([RenderItem(part, cam_T_obj)], lighting=lighting)
             uv, g, x_cam, lab, far_cam, flip_cam = edge_points(

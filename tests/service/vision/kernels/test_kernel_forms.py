@@ -154,7 +154,7 @@ def test_compiled_edge_offsets_are_the_numpy_ones():
 
 def _status_in_a_fresh_process(code: str) -> list:
     out = subprocess.run([sys.executable, "-c", "import json\nfrom service.vision import kernels\n" + code],
-                         capture_output=True, text=True, timeout=600)
+                         capture_output=True, text=True, timeout=600, check=False)
     assert out.returncode == 0, out.stderr
     return [json.loads(line) for line in out.stdout.splitlines()]
 
