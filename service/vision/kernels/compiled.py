@@ -56,7 +56,8 @@ def _project(m, x, y, z, K, d, has_dist):
 
 @njit(cache=True, nogil=True)
 def _pose_matrices(pose, cam_T_g, g_T_nominal, with_jac, steps):
-    """``numpy_form.pose_matrices`` (4x4 products written out: numba's ``@`` needs SciPy's BLAS)."""
+    """``numpy_form.pose_matrices`` (``transforms.in_hand_offset`` and the 4x4 products written out: numba cannot
+    call the one and its ``@`` needs SciPy's BLAS)."""
     mats = np.empty((4, 4, 4))
     for k in range(4):
         dx, dy, th = pose[0], pose[1], pose[2]
