@@ -20,10 +20,10 @@ from service.core.errors import UserError
 def _cache_folder() -> Path | None:
     """Where numba keeps this install's kernels (``NUMBA_CACHE_DIR`` or ``__pycache__``), None without numba."""
     try:
-        from service.vision import kernels_numba
+        from service.vision.kernels import compiled
     except ImportError:
         return None
-    return Path(kernels_numba._fit_points._cache._cache_path)  # numba's FunctionCache: the folder it reads
+    return Path(compiled._fit_points._cache._cache_path)  # numba's FunctionCache: the folder it reads
 
 
 def _as_on_the_box(folder: Path, root: Path) -> Path:
@@ -31,9 +31,9 @@ def _as_on_the_box(folder: Path, root: Path) -> Path:
     sources' absolute path, which there lacks the staging ``root``."""
     from numba.core.caching import UserProvidedCacheLocator
 
-    from service.vision import kernels_numba
+    from service.vision.kernels import compiled
 
-    staged = Path(os.path.abspath(kernels_numba.__file__))  # as numba names it: absolute, links kept
+    staged = Path(os.path.abspath(compiled.__file__))  # as numba names it: absolute, links kept
     try:
         on_box = Path("/") / staged.relative_to(os.path.abspath(root))
     except ValueError:
@@ -49,7 +49,7 @@ def _kernels(args) -> Report:
     from service.vision import kernels
 
     folder = _cache_folder()
-    cached = sorted(p.name for p in folder.glob("kernels_numba.*.nbi")) if folder is not None and folder.is_dir() else []
+    cached = sorted(p.name for p in folder.glob("compiled.*.nbi")) if folder is not None and folder.is_dir() else []
     data = {"cache_dir": str(folder) if folder else None, "cached_kernels": len(cached)}
     if not args.compile:
         where = f"cache {folder}: {len(cached)} kernels" if folder else "numba is not installed: the numpy form serves"
