@@ -6,6 +6,7 @@ modbus:
   host: 127.0.0.1        # bind address: set the cell network interface's address (0.0.0.0 = every interface)
   port: 502              # 1..65535; 502 needs CAP_NET_BIND_SERVICE for a non-root service
   unit_id: 1             # the unit id answered (1..255); requests for other unit ids get no answer
+  accept_unit_ids: [255] # also answered (255: the id the TCP guide asks of a device addressed by IP); [] = unit_id only
   write_allow:           # who may write (the PLC): addresses or networks; everyone else is refused or read-only
     - 127.0.0.1
     - ::1

@@ -113,6 +113,9 @@ SCHEMA = Section(
                 "host": Value("str", "127.0.0.1", doc="TCP bind address: the cell network's interface address (0.0.0.0 = all)"),
                 "port": Value("int", 502, check=_port, doc="TCP port (502 needs CAP_NET_BIND_SERVICE)"),
                 "unit_id": Value("int", 1, check=_unit, doc="the unit id answered; requests for others get no answer"),
+                "accept_unit_ids": ListOf(Value("int", check=_unit), default=lambda: [255],
+                                          doc="further unit ids answered beside unit_id (255: the TCP guide's id of a "
+                                              "device addressed by IP, many masters' default); [] = unit_id only"),
                 "write_allow": ListOf(Value("str", check=_network), default=lambda: ["127.0.0.1", "::1"],
                                       doc="addresses/networks that may write (the PLC); also the unit's IPAddressAllow="),
                 "read_allow": ListOf(Value("str", check=_network), default=list,

@@ -65,7 +65,7 @@ class TcpSettings:
 
     host: str
     port: int
-    unit_id: int
+    unit_ids: frozenset[int]  # answered: modbus.unit_id and modbus.accept_unit_ids
     write_allow: tuple[Network, ...]  # may write (FC 6, 16)
     read_allow: tuple[Network, ...]  # may connect and read
     max_connections: int
@@ -74,7 +74,7 @@ class TcpSettings:
     @classmethod
     def from_config(cls, m: dict) -> "TcpSettings":
         """From the validated ``modbus:`` section (addresses and networks as strings)."""
-        return cls(m["host"], m["port"], m["unit_id"], _networks(m["write_allow"]), _networks(m["read_allow"]),
+        return cls(m["host"], m["port"], frozenset((m["unit_id"], *m["accept_unit_ids"])), _networks(m["write_allow"]), _networks(m["read_allow"]),
                    m["max_connections"], m["idle_timeout_s"])
 
 
@@ -230,9 +230,9 @@ class ModbusTcpServer:
         if pid != 0:
             self.events.note("bad frame", f"{conn.peer}: protocol id {pid} is not Modbus: dropped")
             return None
-        if unit != self.settings.unit_id:
-            self.events.note("other unit id", f"{conn.peer}: request for unit {unit}, this device is unit "
-                             f"{self.settings.unit_id} (modbus.unit_id): not answered")
+        if unit not in self.settings.unit_ids:
+            self.events.note("other unit id", f"{conn.peer}: request for unit {unit}, this device answers units "
+                             f"{sorted(self.settings.unit_ids)} (modbus.unit_id, accept_unit_ids): not answered")
             return None
         conn.served += 1
         conn.last_s = self.loop.time()

@@ -201,6 +201,23 @@ def test_other_unit_ids_get_no_answer(tmp_path):
     assert _serve(_cfg(tmp_path), body) == [0]  # the broadcast write to unit 0 was not applied either
 
 
+def test_unit_255_is_answered_beside_the_configured_unit_unless_configured_away(tmp_path):
+    """The TCP guide's 0xFF (a device addressed by IP) is answered, with 255 in the reply; ``accept_unit_ids: []`` drops it."""
+    def body(d, port):
+        c = RawModbusTcp(port, unit=255)
+        try:
+            c.sock.settimeout(0.5)
+            try:
+                return c.read(132, 2)
+            except socket.timeout:
+                return None
+        finally:
+            c.close()
+
+    assert _serve(_cfg(tmp_path / "default"), body) == [0x3F80, 0]
+    assert _serve(_cfg(tmp_path / "off", accept_unit_ids=[]), body) is None
+
+
 # --- who may do what -------------------------------------------------------------------------------
 def test_a_read_only_host_can_read_but_not_teach(tmp_path, log_bytes):
     def body(d, port):

@@ -124,6 +124,26 @@ def test_mbpoll_reads_test_values_and_drives_the_handshake(tmp_path):
     assert not after & RESULT_VALID
 
 
+@pytest.mark.skipif(shutil.which("mbpoll") is None, reason="Debian package mbpoll not installed")
+def test_mbpoll_reads_unit_255(tmp_path):
+    """A master that addresses the device by IP with unit id 0xFF (mbpoll -a 255) gets answers, not timeouts."""
+    cfg = _cfg(tmp_path)
+
+    def session(port):
+        cmd = ["mbpoll", "-1", "-q", "-a", "255", "-p", str(port), "-0", "-B", "-r", "100", "-t", "4", "-c", "3",
+               "-o", "1", "127.0.0.1"]
+        return subprocess.run(cmd, capture_output=True, text=True, timeout=10)
+
+    async def main():
+        async with running(cfg, inspector_factory=factory()) as d:
+            return await asyncio.to_thread(session, port_of(d))
+
+    out = asyncio.run(main())
+    assert out.returncode == 0, out.stdout + out.stderr
+    values = [int(line.split(":", 1)[1]) for line in out.stdout.splitlines() if line.startswith("[")]
+    assert len(values) == 3 and values[0] & ONLINE and values[2] == 1  # STATUS .. ACTIVE_RECIPE 1
+
+
 def test_garbage_oversized_and_vanishing_clients_do_not_stop_the_daemon(tmp_path):
     cfg = _cfg(tmp_path)
 
