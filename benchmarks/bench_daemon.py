@@ -63,7 +63,7 @@ class _ConstantInspector:
 
     def inspect(self, image, *, reference_g_T_obj=None):
         v = float(image.mean())
-        return InspectionResult(ResultCode.ACCEPT, dx_mm=v / 1000, match_score=0.9, pins=(PinVerdict(0, True),))
+        return InspectionResult(ResultCode.ACCEPT, correction_dx_mm=v / 1000, match_score=0.9, pins=(PinVerdict(0, True),))
 
 
 def _child(config_path: str, real: bool, port_queue) -> None:

@@ -57,9 +57,9 @@ class ScriptedInspector:
         g_T_obj[:3, 3] = [v / 100, -0.5, 0.0]
         return InspectionResult(
             code=ResultCode.PIN_DEFECT if bent else ResultCode.ACCEPT,
-            dx_mm=v / 100,
-            dy_mm=-0.5,
-            dtheta_deg=1.25,
+            correction_dx_mm=v / 100,
+            correction_dy_mm=-0.5,
+            correction_dtheta_deg=1.25,
             match_score=0.9,
             worst_pin_score=0.2 if bent else 0.95,
             pins=pins,
@@ -149,7 +149,7 @@ class ScriptedViews:
     def combine(self, measured, *, reference_g_T_obj=None) -> InspectionResult:
         assert [m.view for m in measured] == [0, 1]
         values = [m.value for m in measured]
-        return InspectionResult(code=ResultCode.ACCEPT, dx_mm=sum(values) / 200, match_score=0.9, views=2,
+        return InspectionResult(code=ResultCode.ACCEPT, correction_dx_mm=sum(values) / 200, match_score=0.9, views=2,
                                 tilt_deg=values[1] / 100, pins=(PinVerdict(index=1, ok=True),), g_T_obj=tuple(np.eye(4).ravel()))
 
 

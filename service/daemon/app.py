@@ -719,7 +719,7 @@ def _implausible(result) -> str | None:
     """Why an inspector's answer must not reach the PLC (a bug upstream), or None."""
     if not isinstance(result, InspectionResult):
         return f"inspector returned {type(result).__name__}, not an InspectionResult"
-    values = (result.dx_mm, result.dy_mm, result.dtheta_deg, result.match_score, result.worst_pin_score)
+    values = (result.correction_dx_mm, result.correction_dy_mm, result.correction_dtheta_deg, result.match_score, result.worst_pin_score)
     if not all(isinstance(v, (int, float)) and math.isfinite(v) for v in values):
         return f"inspector returned a non-finite value (dx, dy, dθ, scores = {values})"
     if not all(isinstance(p, PinVerdict) for p in result.pins):

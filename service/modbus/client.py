@@ -86,10 +86,11 @@ class PlcClient:
             await asyncio.sleep(self.poll_s)
 
     async def device_block(self) -> dict:
-        """The whole device block (100-155), decoded by name."""
+        """The whole device block (100-165), decoded by name."""
         start, end = R.DEVICE_BLOCK
         regs = await self.read(start, end - start)
         out = {f.name: R.read_block(regs, start, f.name, self.word_order) for f in R.FIELDS if f.address >= start}
-        first = R.BY_NAME["PIN_OK_0"].address - start
-        out["PINS_OK"] = R.pins_from_bitmap(regs[first : first + 8])
+        for name, bitmap in (("PINS_OK", "PIN_OK_0"), ("PINS_CHECKED", "PIN_CHECKED_0")):
+            first = R.BY_NAME[bitmap].address - start
+            out[name] = R.pins_from_bitmap(regs[first : first + 8])
         return out

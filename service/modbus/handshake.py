@@ -57,7 +57,7 @@ class Command(Enum):
 
 
 class RegisterImage:
-    """All registers (0..155) plus the handshake; ``on_command(command, args)`` is called for accepted commands.
+    """All registers (0..165) plus the handshake; ``on_command(command, args)`` is called for accepted commands.
 
     ``args`` holds ``trigger_ns`` (``time.monotonic_ns()`` at the request), ``source`` (who wrote it),
     ``tag`` (the latched CYCLE_TAG) for triggers and teaches, and ``recipe`` for loads.
@@ -233,21 +233,24 @@ class RegisterImage:
             ("CYCLE_TAG_ECHO", tag),
             ("VIEW_ECHO", view),
             ("TILT_DEG", result.tilt_deg),
-            ("TILT_RX_DEG", result.tilt_rx_deg),
-            ("TILT_RY_DEG", result.tilt_ry_deg),
+            ("TILT_RX_DEG", result.correction_rx_deg),
+            ("TILT_RY_DEG", result.correction_ry_deg),
+            ("DZ_MM", result.correction_dz_mm),
         ]
         for value, names in (
-            (result.dx_mm, ("DX_MM", "DX_I16", "DX_I32")),
-            (result.dy_mm, ("DY_MM", "DY_I16", "DY_I32")),
-            (result.dtheta_deg, ("DTHETA_DEG", "DTHETA_I16", "DTHETA_I32")),
+            (result.correction_dx_mm, ("DX_MM", "DX_I16", "DX_I32")),
+            (result.correction_dy_mm, ("DY_MM", "DY_I16", "DY_I32")),
+            (result.correction_dtheta_deg, ("DTHETA_DEG", "DTHETA_I16", "DTHETA_I32")),
         ):
             values += [(name, value) for name in names]
         words = [(R.BY_NAME[name], R.encode(R.BY_NAME[name], value, self.word_order)) for name, value in values]
-        bitmap = R.pin_bitmap({p.index: p.ok for p in result.pins})
+        bitmaps = (("PIN_OK_0", R.pin_bitmap({p.index: p.ok and p.checked for p in result.pins})),
+                   ("PIN_CHECKED_0", R.pin_bitmap({p.index: p.checked for p in result.pins})))
         for f, w in words:
             self.regs[f.address : f.address + f.count] = w
-        start = R.BY_NAME["PIN_OK_0"].address
-        self.regs[start : start + 8] = bitmap
+        for name, bitmap in bitmaps:
+            start = R.BY_NAME[name].address
+            self.regs[start : start + 8] = bitmap
         toggled = (self.status ^ Status.DONE_TOGGLE) & Status.DONE_TOGGLE
         # a trigger nobody holds (from the page, or a PLC pulse already dropped) has no falling edge to clear its ack
         unheld = Status(0) if Control.TRIGGER in Control(self.regs[0]) else Status.TRIGGER_ACK

@@ -136,6 +136,7 @@ def _result(b: dict, status: Status, tag: int) -> dict:
         "worst_pin_score": b["WORST_PIN"],
         "failed_pin_count": b["FAILED_PIN_COUNT"],
         "pins_ok": b["PINS_OK"],
+        "pins_checked": b["PINS_CHECKED"],
         "error_code": b["ERROR_CODE"],
         "device_cycle_ms": b["CYCLE_MS"],
     }

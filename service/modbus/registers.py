@@ -2,13 +2,19 @@
 
 Holding registers, 0-based protocol addresses (a master that counts from 1, such
 as ``mbpoll`` without ``-0``, must add one).  The PLC block (0-4) is the only
-writable one; the device block (100-155) is also readable with function code 4.
+writable one; the device block (100-165) is also readable with function code 4.
 
 32-bit values (float32, u32, int32) take two registers; their word order is
 configurable (``big``: most significant word first, the default; ``little``:
 least significant word first).  Bytes inside a register are always big-endian
 (Modbus).  This module is pure Python: the daemon, the PLC simulator and the
 tests share it, and nothing here imports pymodbus.
+
+The correction (DX_MM .. DTHETA_DEG, DZ_MM, TILT_RX_DEG, TILT_RY_DEG) is one motion of the TCP in
+the TCP frame: the robot inserts at ``base_T_tcp_ins @ Trans(dx, dy, dz) @ Rot_z(dtheta) @
+Rot_y(ry) @ Rot_x(rx)`` (Z-Y'-X'' Euler angles, KUKA's A, B, C; a 4-axis robot applies dx, dy,
+dtheta, the only non-zero ones with one view).  It is published wherever a pose was measured
+(ACCEPT, PIN_DEFECT, POSE_OUT_OF_RANGE, TILTED); for every other RESULT_CODE all of it is 0.
 """
 
 from __future__ import annotations
@@ -18,7 +24,7 @@ from dataclasses import dataclass
 from enum import IntEnum, IntFlag
 
 PLC_BLOCK = (0, 5)  # [start, end): written by the PLC
-DEVICE_BLOCK = (100, 156)  # [start, end): written only by the device
+DEVICE_BLOCK = (100, 166)  # [start, end): written only by the device
 TEST_F32_VALUE = 1.0
 TEST_U32_VALUE = 0x01020304
 PIN_BITMAP_PINS = 128  # PIN_OK bitmap capacity (8 registers x 16 bits)
@@ -108,11 +114,15 @@ FIELDS: tuple[Field, ...] = (
     _F("CYCLE_MS", 108, "u16", unit="ms", doc="trigger -> result, saturates at 65535"),
     _F("VIEWS_EXPECTED", 109, "u16", doc="views the PLC presents per part, one TRIGGER each (1: one trigger per part, "
                                          "also for views of several cameras seen at once)"),
-    _F("DX_MM", 110, "f32", unit="mm", doc="correction in the TCP frame"),
-    _F("DY_MM", 112, "f32", unit="mm"),
-    _F("DTHETA_DEG", 114, "f32", unit="deg"),
+    _F("DX_MM", 110, "f32", unit="mm", doc="correction in the TCP frame, for accept, pin defect, pose out of range "
+                                             "and tilted; 0 for every other code"),
+    _F("DY_MM", 112, "f32", unit="mm", doc="as DX_MM"),
+    _F("DTHETA_DEG", 114, "f32", unit="deg", doc="the correction's turn about the TCP z axis, applied after dx, dy, dz "
+                                                 "and before ry, rx (Rot_z @ Rot_y @ Rot_x)"),
     _F("MATCH_SCORE", 116, "f32", doc="0..1"),
-    _F("WORST_PIN", 118, "f32", doc="worst pin: measured tip deviation / (allowed deviation - guard band); > 1 rejects"),
+    _F("WORST_PIN", 118, "f32", doc="worst checked pin: measured tip deviation / (allowed deviation - guard band), "
+                                     "> 1 rejects; 1000 when a checked pin is not observable or its accept limit is "
+                                     "not positive; 0 without pins measured (no pose)"),
     _F("CYCLE_TAG_ECHO", 120, "u32"),
     _F("DX_I16", 122, "i16", scale=0.01, unit="mm", doc="for 16-bit-only masters, saturates"),
     _F("DY_I16", 123, "i16", scale=0.01, unit="mm"),
@@ -122,11 +132,16 @@ FIELDS: tuple[Field, ...] = (
     _F("DTHETA_I32", 130, "i32", scale=0.001, unit="deg"),
     _F("TEST_F32", 132, "f32", doc="always 1.0: lets the integrator check the word order"),
     _F("TEST_U32", 134, "u32", doc="always 0x01020304"),
-    *(_F(f"PIN_OK_{i}", 140 + i, "bits", doc=f"pins {16 * i}..{16 * i + 15}, bit = pin index % 16") for i in range(8)),
+    *(_F(f"PIN_OK_{i}", 140 + i, "bits", doc=f"pins {16 * i}..{16 * i + 15}, bit = pin index % 16: checked and "
+                                               "straight (0 for a pin not checked: see PIN_CHECKED)") for i in range(8)),
     _F("VIEW_ECHO", 148, "u16", doc="the view VIEW_DONE or the result answers"),
     _F("TILT_DEG", 150, "f32", unit="deg", doc="measured tilt out of the grasp plane (several views; 0 with one)"),
-    _F("TILT_RX_DEG", 152, "f32", unit="deg", doc="the correction's turn about the TCP x axis (6-axis robots)"),
-    _F("TILT_RY_DEG", 154, "f32", unit="deg", doc="the correction's turn about the TCP y axis"),
+    _F("TILT_RX_DEG", 152, "f32", unit="deg", doc="the correction's turn about the TCP x axis, applied last "
+                                                  "(6-axis robots; several views, 0 with one)"),
+    _F("TILT_RY_DEG", 154, "f32", unit="deg", doc="the correction's turn about the TCP y axis, after DTHETA, before rx"),
+    _F("DZ_MM", 156, "f32", unit="mm", doc="the correction's shift along the TCP z axis (several views; 0 with one)"),
+    *(_F(f"PIN_CHECKED_{i}", 158 + i, "bits", doc=f"pins {16 * i}..{16 * i + 15}: 1 = inspected this cycle, 0 = "
+                                                  "excluded at set-up or no pins measured") for i in range(8)),
 )
 BY_NAME = {f.name: f for f in FIELDS}
 
@@ -187,10 +202,10 @@ def read_block(regs, start: int, name: str, word_order: str = "big"):
     return decode(f, regs[i : i + f.count], word_order)
 
 
-def pin_bitmap(ok_by_index: dict[int, bool]) -> list[int]:
-    """PIN_OK registers (8 words) from {pin index: ok}; pins past 127 are not representable."""
+def pin_bitmap(bit_by_index: dict[int, bool]) -> list[int]:
+    """PIN_OK or PIN_CHECKED registers (8 words) from {pin index: bit}; pins past 127 are not representable."""
     words = [0] * 8
-    for index, ok in ok_by_index.items():
+    for index, ok in bit_by_index.items():
         if ok and 0 <= index < PIN_BITMAP_PINS:
             words[index // 16] |= 1 << (index % 16)
     return words

@@ -1,7 +1,7 @@
 """The daemon's Modbus servers around one ``RegisterImage``: TCP (``service.modbus.tcp``) and optionally RTU.
 
 RTU runs on pymodbus 3.16's serial server: a ``SimDevice`` with two register
-blocks (0-4, 100-155; other addresses answer ILLEGAL_ADDRESS) and one async
+blocks (0-4, 100-165; other addresses answer ILLEGAL_ADDRESS) and one async
 ``action`` that pymodbus awaits before it applies any request (FACTS.md:
 subclassed data blocks are silently bypassed in 3.16).  The action hands writes
 to the image (which refuses anything outside the PLC block: the master gets an

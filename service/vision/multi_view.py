@@ -15,8 +15,9 @@ edges against the body's and the best pin's is dropped and the fit repeated (the
 are ``MatchParameters``' ``bent_pin_*``).
 
 The correction: ``planar_correction`` of the joint pose, as with one view, plus the correction's turn
-about the TCP's x and y axes (``tilt_rx_deg``, ``tilt_ry_deg``), which a 6-axis robot applies to bring
-a tilted part's pins upright over their holes.
+about the TCP's x and y axes and its shift along z (``correction_rx_deg``, ``correction_ry_deg``,
+``correction_dz_mm``), which a 6-axis robot applies to bring a tilted part's pins upright over their
+holes: the rotation is ``Rot_z(dtheta) @ Rot_y(ry) @ Rot_x(rx)`` (``pipeline.correction_angles_deg``).
 """
 
 from __future__ import annotations
@@ -26,15 +27,14 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from service.core import transforms as T
 from service.bundle.archive import Bundle
 from service.bundle.contract import view_arrays, view_count, view_manifest
 from service.vision.joint_pose import JointPose, label_residuals, refine_joint
 from service.vision.matching import MatchFailure, MatchResult
 from service.vision.pins.circle import deviation_vector
 from service.vision.pins.metric import deviation_directions
-from service.vision.pipeline import Inspector, planar_correction
-from service.vision.result import InspectionResult, PinVerdict, ResultCode
+from service.vision.pipeline import Inspector, correction_angles_deg, out_of_range_reason, planar_correction, tcp_correction
+from service.vision.result import InspectionResult, PinVerdict, ResultCode, worst_pin
 from service.vision.search import SearchFrame
 
 
@@ -109,8 +109,13 @@ class MultiViewInspector:
         found = [v for v in measured if v.match.found]
         if not found:  # no view found the part: the first view's reason
             m = measured[0].match
-            code = ResultCode.POSE_OUT_OF_RANGE if m.failure is MatchFailure.OUT_OF_RANGE else ResultCode.PART_NOT_FOUND
-            return InspectionResult(code, match_score=m.score, views=self.view_count,
+            if m.failure is MatchFailure.OUT_OF_RANGE:  # a pose was measured: its correction (result.py's rule)
+                dx, dy, dth = planar_correction(self.views[0]._reference(reference_g_T_obj), m.g_T_obj, self.tcp_T_g)
+                reason = out_of_range_reason(self.views[0].model, (m.dx_mm, m.dy_mm, np.radians(m.dtheta_deg)))
+                return InspectionResult(ResultCode.POSE_OUT_OF_RANGE, correction_dx_mm=dx, correction_dy_mm=dy,
+                                        correction_dtheta_deg=dth, match_score=m.score, views=self.view_count,
+                                        message=f"view 0 ({self.names[0]}): {reason}")
+            return InspectionResult(ResultCode.PART_NOT_FOUND, match_score=m.score, views=self.view_count,
                                     message=f"view 0 ({self.names[0]}): {m.reason}")
         timings = {f"view{v.view}_{k}": t for v in measured for k, t in v.timings_ms.items()}
         t = time.perf_counter()
@@ -120,17 +125,16 @@ class MultiViewInspector:
         if not joint.found:
             return InspectionResult(ResultCode.PART_NOT_FOUND, match_score=first.score, views=self.view_count,
                                     timings_ms={**timings, "total": _ms(t0)}, message="joint fit lost the part")
-        ref = self.views[0].model.g_T_nominal if reference_g_T_obj is None else np.asarray(reference_g_T_obj, np.float64)
-        dx, dy, dth = planar_correction(ref, joint.g_T_obj, self.tcp_T_g)
-        c = self.tcp_T_g @ ref @ T.invert(joint.g_T_obj) @ T.invert(self.tcp_T_g)
-        rx, ry = (float(np.degrees(a)) for a in _rotation_vector(c[:3, :3])[:2])
-        common = dict(dx_mm=dx, dy_mm=dy, dtheta_deg=dth, match_score=min(v.match.score for v in found),
-                      g_T_obj=tuple(float(x) for x in joint.g_T_obj.ravel()), views=self.view_count,
-                      tilt_deg=joint.tilt_deg, tilt_rx_deg=rx, tilt_ry_deg=ry)
+        c = tcp_correction(self.views[0]._reference(reference_g_T_obj), joint.g_T_obj, self.tcp_T_g)
+        rx, ry, dth = correction_angles_deg(c)
+        common = dict(correction_dx_mm=float(c[0, 3]), correction_dy_mm=float(c[1, 3]), correction_dz_mm=float(c[2, 3]),
+                      correction_dtheta_deg=dth, correction_rx_deg=rx, correction_ry_deg=ry,
+                      match_score=min(v.match.score for v in found),
+                      g_T_obj=tuple(float(x) for x in joint.g_T_obj.ravel()), views=self.view_count, tilt_deg=joint.tilt_deg)
         if not self.views[0].model.in_range(joint.params[:3]):  # as one view's match bounds its pose
             timings["total"] = _ms(t0)
             return InspectionResult(ResultCode.POSE_OUT_OF_RANGE, timings_ms=timings, **common,
-                                    message=MatchFailure.OUT_OF_RANGE.value)
+                                    message=out_of_range_reason(self.views[0].model, joint.params[:3]))
         if self.view_count > 1 and self.max_tilt_deg is not None and joint.tilt_deg > self.max_tilt_deg:
             timings["total"] = _ms(t0)
             return InspectionResult(ResultCode.TILTED, timings_ms=timings, **common,
@@ -140,14 +144,13 @@ class MultiViewInspector:
         pins = self._pins(measured, joint)
         timings["pins"] = _ms(t)
         failed = [p for p in pins if not p.ok]
-        worst = max((p.tip_deviation_mm / max(p.limit_mm - self.vector_guard_mm, 1e-9) for p in pins
-                     if p.tip_deviation_mm is not None and p.limit_mm), default=0.0)
         message = "; ".join(
             f"pin {p.index} tip deviation {p.tip_deviation_mm:.3f} mm, limit {p.limit_mm:.3f} mm "
             f"(guard band {self.vector_guard_mm:.3f} mm)" if p.observable else f"pin {p.index} not observable"
             for p in failed)
         timings["total"] = _ms(t0)
-        return InspectionResult(ResultCode.PIN_DEFECT if failed else ResultCode.ACCEPT, worst_pin_score=float(worst),
+        return InspectionResult(ResultCode.PIN_DEFECT if failed else ResultCode.ACCEPT,
+                                worst_pin_score=worst_pin(pins, self.vector_guard_mm),
                                 pins=tuple(pins), timings_ms=timings, message=message, **common)
 
     def _joint_pose(self, measured: list[ViewMeasurement], found: list[ViewMeasurement]) -> JointPose:
@@ -247,7 +250,7 @@ class MultiViewInspector:
             checks = [pv[pin.index] for pv in per_view]
             inspected = [c for c, insp in zip(checks, self.views) if insp.pins[k].inspect]
             if not inspected:
-                out.append(PinVerdict(pin.index, ok=True, observable=False, limit_mm=pin.limit_mm,
+                out.append(PinVerdict(pin.index, ok=True, observable=False, checked=False, limit_mm=pin.limit_mm,
                                       scores={"note": "excluded at set-up: no view sees this pin"}))
                 continue
             accept = pin.limit_mm - self.vector_guard_mm
@@ -269,15 +272,6 @@ class MultiViewInspector:
                                       "per_view_mm": [None if not np.isfinite(s) else round(float(s), 5) for s in signed],
                                       "accept_mm": accept}))
         return out
-
-
-def _rotation_vector(r: np.ndarray) -> np.ndarray:
-    """(3,) axis times angle (rad) of a rotation matrix."""
-    angle = float(np.arccos(np.clip((np.trace(r) - 1) / 2, -1.0, 1.0)))
-    if angle < 1e-12:
-        return np.zeros(3)
-    w = np.array([r[2, 1] - r[1, 2], r[0, 2] - r[2, 0], r[1, 0] - r[0, 1]])
-    return w / (2 * np.sin(angle)) * angle
 
 
 def _ms(t0: float) -> float:

@@ -37,13 +37,37 @@ from service.core import transforms as T
 from service.bundle.archive import Bundle
 from service.vision.matching import MatchFailure, MatchModel, MatchResult
 from service.vision.pins.metric import PinModel, check_pins, pins_agree
-from service.vision.result import InspectionResult, PinVerdict, ResultCode
+from service.vision.result import InspectionResult, PinVerdict, ResultCode, worst_pin
+
+
+def tcp_correction(g_T_obj_ref: np.ndarray, g_T_obj_cur: np.ndarray, tcp_T_g: np.ndarray) -> np.ndarray:
+    """(4, 4) the correction as a motion of the TCP, in the TCP frame: ``tcp_T_g @ g_T_obj_ref @
+    inv(g_T_obj_cur) @ inv(tcp_T_g)``; the robot inserts at ``base_T_tcp_ins @`` it."""
+    return tcp_T_g @ g_T_obj_ref @ T.invert(g_T_obj_cur) @ T.invert(tcp_T_g)
+
+
+def correction_angles_deg(c: np.ndarray) -> tuple[float, float, float]:
+    """(rx, ry, dtheta) deg of a correction's rotation ``c[:3, :3] = Rot_z(dtheta) @ Rot_y(ry) @ Rot_x(rx)``:
+    Z-Y'-X'' Euler angles (yaw, pitch, roll; KUKA's A, B, C), so dtheta is also the planar atan2 angle."""
+    r = c[:3, :3]
+    return (float(np.degrees(np.arctan2(r[2, 1], r[2, 2]))), float(np.degrees(np.arcsin(np.clip(-r[2, 0], -1.0, 1.0)))),
+            float(np.degrees(np.arctan2(r[1, 0], r[0, 0]))))
 
 
 def planar_correction(g_T_obj_ref: np.ndarray, g_T_obj_cur: np.ndarray, tcp_T_g: np.ndarray) -> tuple[float, float, float]:
-    """(dx mm, dy mm, dtheta deg) of ``tcp_T_g @ g_T_obj_ref @ inv(g_T_obj_cur) @ inv(tcp_T_g)``."""
-    c = tcp_T_g @ g_T_obj_ref @ T.invert(g_T_obj_cur) @ T.invert(tcp_T_g)
-    return float(c[0, 3]), float(c[1, 3]), float(np.degrees(np.arctan2(c[1, 0], c[0, 0])))
+    """(dx mm, dy mm, dtheta deg) of ``tcp_correction``: what a 4-axis robot applies."""
+    c = tcp_correction(g_T_obj_ref, g_T_obj_cur, tcp_T_g)
+    return float(c[0, 3]), float(c[1, 3]), correction_angles_deg(c)[2]
+
+
+def out_of_range_reason(model: MatchModel, pose) -> str:
+    """What lies outside ``model.in_range`` for ``pose`` (dx mm, dy mm, dtheta rad: the in-hand offset,
+    grasp frame), with the figures: "in-hand offset dx -3.34 mm outside ±2.85 mm"."""
+    (rx, ry), rth = model.range_mm, np.degrees(model.range_rad)
+    parts = [f"{name} {v:+.2f} {unit} outside ±{lim:.2f} {unit}" for name, v, lim, unit in
+             (("dx", pose[0], rx * 1.1 + 0.1, "mm"), ("dy", pose[1], ry * 1.1 + 0.1, "mm"),
+              ("dθ", np.degrees(pose[2]), rth * 1.1, "deg")) if abs(v) > lim]
+    return "in-hand offset " + ", ".join(parts)
 
 
 class Inspector:
@@ -72,6 +96,10 @@ class Inspector:
         return check_pins(image, self.model.camera, self.model.cam_T_g @ m.g_T_obj, self.pins, edges=edges,
                           unseen=self.model.finger_mask, guard_band_mm=self.guard_band_mm)
 
+    def _reference(self, reference_g_T_obj) -> np.ndarray:
+        """The reference in-hand pose of the correction: the taught one, or the bundle's nominal grasp."""
+        return self.model.g_T_nominal if reference_g_T_obj is None else np.asarray(reference_g_T_obj, dtype=np.float64)
+
     def inspect(self, image: np.ndarray, *, reference_g_T_obj: np.ndarray | None = None) -> InspectionResult:
         """Inspect one grey frame; every failure is a reject with its ResultCode (never an exception)."""
         t0 = time.perf_counter()
@@ -82,10 +110,16 @@ class Inspector:
         m = self.model.match(frame)
         timings = {"match_pyramid": frame.prepare_ms,
                    **{f"match_{k}": v for k, v in m.timings_ms.items() if k != "total"}, "match": _ms(t0)}
+        if m.failure is MatchFailure.OUT_OF_RANGE:  # a pose was measured: its correction (result.py's rule)
+            dx, dy, dth = planar_correction(self._reference(reference_g_T_obj), m.g_T_obj, self.tcp_T_g)
+            return InspectionResult(ResultCode.POSE_OUT_OF_RANGE, correction_dx_mm=dx, correction_dy_mm=dy,
+                                    correction_dtheta_deg=dth, match_score=m.score,
+                                    timings_ms={**timings, "total": _ms(t0)},
+                                    message=out_of_range_reason(self.model, (m.dx_mm, m.dy_mm, np.radians(m.dtheta_deg))),
+                                    g_T_obj=tuple(float(x) for x in m.g_T_obj.ravel()))
         if not m.found:
-            code = ResultCode.POSE_OUT_OF_RANGE if m.failure is MatchFailure.OUT_OF_RANGE else ResultCode.PART_NOT_FOUND
-            return InspectionResult(code, match_score=m.score, timings_ms={**timings, "total": _ms(t0)}, message=m.reason,
-                                    dx_mm=m.dx_mm if code == ResultCode.POSE_OUT_OF_RANGE else 0.0)
+            return InspectionResult(ResultCode.PART_NOT_FOUND, match_score=m.score, timings_ms={**timings, "total": _ms(t0)},
+                                    message=m.reason)
         # let the whole leads fix the pose before the pins are judged at it (a lead that disagrees with
         # the rest, a bent one, is left out of that fit)
         t = time.perf_counter()
@@ -103,11 +137,7 @@ class Inspector:
                 m, pins = second, again
         timings["pins"] = _ms(t)
         failed = [p for p in pins if not p.ok]
-        ref = self.model.g_T_nominal if reference_g_T_obj is None else np.asarray(reference_g_T_obj, dtype=np.float64)
-        dx, dy, dth = planar_correction(ref, m.g_T_obj, self.tcp_T_g)
-        # WORST_PIN: the worst measured deviation over its accept limit (limit minus guard band): > 1 rejects
-        worst = max((p.tip_deviation_mm / max(p.limit_mm - self.guard_band_mm, 1e-9) for p in pins
-                     if p.tip_deviation_mm is not None and p.limit_mm), default=0.0)
+        dx, dy, dth = planar_correction(self._reference(reference_g_T_obj), m.g_T_obj, self.tcp_T_g)
         code = ResultCode.PIN_DEFECT if failed else ResultCode.ACCEPT
         message = "; ".join(
             f"pin {p.index} tip deviation {p.tip_deviation_mm:.3f} mm, limit {p.limit_mm:.3f} mm "
@@ -117,11 +147,11 @@ class Inspector:
         timings["total"] = _ms(t0)
         return InspectionResult(
             code=code,
-            dx_mm=dx,
-            dy_mm=dy,
-            dtheta_deg=dth,
+            correction_dx_mm=dx,
+            correction_dy_mm=dy,
+            correction_dtheta_deg=dth,
             match_score=m.score,
-            worst_pin_score=float(worst),
+            worst_pin_score=worst_pin(pins, self.guard_band_mm),
             pins=tuple(pins),
             timings_ms=timings,
             message=message,

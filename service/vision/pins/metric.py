@@ -521,7 +521,7 @@ def check_pins(image: np.ndarray, camera: CameraModel, cam_T_obj: np.ndarray, pi
     verdicts = []
     for pin in pins:
         if not pin.inspect:
-            verdicts.append(PinVerdict(index=pin.index, ok=True, observable=False, limit_mm=pin.limit_mm,
+            verdicts.append(PinVerdict(index=pin.index, ok=True, observable=False, checked=False, limit_mm=pin.limit_mm,
                                        scores={"note": "excluded at set-up: no inspection pose sees this pin"}))
             continue
         m, sc = metric[pin.index], scores[pin.index]

@@ -21,10 +21,11 @@ function renderLast(doc) {
   const pairs = last ? [
     ["result", `#${last.result_id} (tag ${last.tag})`],
     ["code", `${last.code_name} (${last.code})`],
-    ["dx / dy / dθ", `${fmt(last.dx_mm)} mm / ${fmt(last.dy_mm)} mm / ${fmt(last.dtheta_deg)} °`],
+    ["dx / dy / dθ", `${fmt(last.correction_dx_mm)} mm / ${fmt(last.correction_dy_mm)} mm / ${fmt(last.correction_dtheta_deg)} °`],
     ["match score", fmt(last.match_score)],
     ["WORST_PIN", fmt(last.worst_pin_score, 2)],
     ["failed pins", (last.failed_pins || []).join(", ") || "none"],
+    ["checked pins", (last.checked_pins || []).join(", ") || "none"],  // PIN_CHECKED: the rest were not inspected
     ["cycle", `${fmt(last.cycle_ms, 1)} ms`],
     ["message", last.message || ""],
   ] : [["result", "none yet"]];
@@ -35,7 +36,7 @@ function renderLast(doc) {
   fill($("#history"), doc.history, (row, r) => {
     for (const v of [r.result_id, r.tag]) cell(row, v);
     cell(row, r.code_name, r.accept ? "accept" : "reject");
-    for (const v of [fmt(r.dx_mm), fmt(r.dy_mm), fmt(r.dtheta_deg), fmt(r.match_score), fmt(r.worst_pin_score, 2),
+    for (const v of [fmt(r.correction_dx_mm), fmt(r.correction_dy_mm), fmt(r.correction_dtheta_deg), fmt(r.match_score), fmt(r.worst_pin_score, 2),
                      (r.failed_pins || []).join(","), fmt(r.cycle_ms, 1), (r.at || "").slice(11, 23)]) cell(row, v);
   });
   $("#counts").textContent = Object.entries(doc.counts).filter(([, n]) => n).map(([k, n]) => `${k} ${n}`).join(", ");

@@ -300,7 +300,7 @@ class _BadInspector:
 @pytest.mark.parametrize(
     "bad",
     [
-        InspectionResult(ResultCode.ACCEPT, dx_mm=float("nan")),
+        InspectionResult(ResultCode.ACCEPT, correction_dx_mm=float("nan")),
         InspectionResult(ResultCode.ACCEPT, pins=("pin 0 ok",)),
         InspectionResult(ResultCode.ACCEPT, g_T_obj=(1.0,) * 15),
         "accept",

@@ -64,7 +64,7 @@ def test_replayed_set_through_the_handshake_matches_the_truth(led, tmp_path):
         # the daemon's part: frame i reached the inspector unchanged and its result reached the PLC
         frame = cv2.imread(str(led / "set" / f"frame_{i:04d}.png"), cv2.IMREAD_UNCHANGED)
         assert direct.inspect(frame).code == result.code and cycle["result_code"] == int(result.code), i
-        assert cycle["dx_mm"] == pytest.approx(result.dx_mm, abs=1e-5)  # float32 on the wire
+        assert cycle["dx_mm"] == pytest.approx(result.correction_dx_mm, abs=1e-5)  # float32 on the wire
         # the inspection's part: the verdict and the pose match the simulated truth
         truth = json.loads((led / "set" / f"frame_{i:04d}.json").read_text())
         # a part with a lead bent 8-15 deg and pushed deep into the fingers may not be localised at all:

@@ -164,7 +164,7 @@ def test_a_master_that_does_not_read_its_answers_is_not_read_from_either(tmp_pat
 _EXCEPTIONS = [
     (read_pdu(100, 0), 3), (read_pdu(100, 126), 3), (read_pdu(100, 0, fc=4), 3), (read_pdu(100, 1) + b"\x00", 3),
     (struct.pack(">BHHB", 16, 0, 0, 0), 3), (struct.pack(">BHHBH", 16, 0, 2, 2, 1), 3), (struct.pack(">BHH", 16, 0, 1), 3),
-    (struct.pack(">BHH", 6, 0, 1) + b"\x00", 3), (read_pdu(50, 1), 2), (read_pdu(148, 9), 2), (read_pdu(4, 2), 2),
+    (struct.pack(">BHH", 6, 0, 1) + b"\x00", 3), (read_pdu(50, 1), 2), (read_pdu(160, 9), 2), (read_pdu(4, 2), 2),
     (struct.pack(">BHH", 6, 100, 1), 2), (write_pdu(4, [0, 0]), 2),
     *((bytes([fc]) + b"\x00\x00\x00\x01", 1) for fc in (1, 2, 5, 7, 8, 11, 12, 15, 17, 20, 22, 23, 24, 43, 0x80, 0x83, 0xFF)),
 ]

@@ -33,7 +33,7 @@ def test_trigger_sets_ack_and_busy_in_the_same_request_and_latches_the_tag(img):
 def test_result_publication_then_ack(img):
     img.plc_write(0, [Control.TRIGGER])
     pins = (PinVerdict(0, True), PinVerdict(1, False), PinVerdict(2, True))
-    result = InspectionResult(ResultCode.PIN_DEFECT, dx_mm=0.25, dy_mm=-1.5, dtheta_deg=2.0, pins=pins)
+    result = InspectionResult(ResultCode.PIN_DEFECT, correction_dx_mm=0.25, correction_dy_mm=-1.5, correction_dtheta_deg=2.0, pins=pins)
     assert img.publish_result(result, tag=7, cycle_ms=12.4) == 1
     s = img.status
     assert Status.RESULT_VALID in s and Status.DONE_TOGGLE in s and Status.READY in s

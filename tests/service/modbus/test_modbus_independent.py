@@ -51,7 +51,7 @@ def _raw_handshake(port: int) -> dict:
             "write_status": c.exception_of(struct.pack(">BHH", 6, 100, 1)),
             "write_across_block": c.exception_of(struct.pack(">BHHBHH", 16, 4, 2, 4, 0, 0)),
             "read_gap": c.exception_of(struct.pack(">BHH", 3, 50, 1)),
-            "read_past_end": c.exception_of(struct.pack(">BHH", 3, 148, 9)),
+            "read_past_end": c.exception_of(struct.pack(">BHH", 3, 160, 9)),
             "write_coil": c.exception_of(struct.pack(">BHH", 5, 0, 0xFF00)),
         }
         return {"test": test, "test_fc4": test_fc4, "block": block, "after_ack": after_ack, "refused": refused}

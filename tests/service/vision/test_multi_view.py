@@ -81,7 +81,7 @@ def test_the_joint_pose_measures_a_tilt_that_one_view_cannot_see(bundle, state, 
     one = Inspector(bundle).inspect(frames[0])
     assert _tip_error_mm(one, state) > 0.1, "one view misses the tilt by far more"
     # a 6-axis robot's correction turns the tilt back: about the TCP x and y axes, the tilt's own size
-    assert np.hypot(r.tilt_rx_deg, r.tilt_ry_deg) == pytest.approx(r.tilt_deg, abs=0.05)
+    assert np.hypot(r.correction_rx_deg, r.correction_ry_deg) == pytest.approx(r.tilt_deg, abs=0.05)
 
 
 def test_a_part_tilted_beyond_the_limit_is_rejected(bundle):

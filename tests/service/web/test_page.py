@@ -59,6 +59,7 @@ def test_the_page_shows_what_the_device_saw(led, tmp_path):
         assert page["code"] == f"{last['code_name']} ({last['result_code']})"
         assert page["result"].startswith(f"#{last['result_id']} ")
         assert page["dx"].startswith(f"{last['dx_mm']:.3f} mm")
+        assert page["checked"] == ", ".join(map(str, last["pins_checked"])) != ""  # PIN_CHECKED
         assert page["history_ids"] == [str(c["result_id"]) for c in reversed(cycles[: len(page["history_ids"])])]
     assert len(before["history_ids"]) == 2 and len(after["history_ids"]) == len(cycles)
     # the overlay shown is the daemon's picture of the last result, its band coloured by the verdict
@@ -86,7 +87,7 @@ async def _read_page(b) -> dict:
       const g = c.getContext('2d'); g.drawImage(img, 0, 0);
       const px = g.getImageData(c.width - 5, 5, 1, 1).data;
       return {
-        result: t('#last-result'), code: t('#last-code'), dx: t('#last-dx'),
+        result: t('#last-result'), code: t('#last-code'), dx: t('#last-dx'), checked: t('#last-checked'),
         history_ids: [...document.querySelectorAll('#history tbody tr')].map((r) => r.cells[0].textContent),
         counts: t('#counts'), overlay_w: img.naturalWidth, overlay_h: img.naturalHeight,
         band_rgb: [px[0], px[1], px[2]], actions_hidden: document.querySelector('#actions').hidden,
