@@ -30,6 +30,7 @@ import numpy as np
 
 from service.core.config_schema import ConfigError, ListOf, Section, Value, non_negative, positive, validate
 from service.core.transforms import is_rigid
+from service.vision.pins.scores import METHODS
 
 SCHEMA_VERSION = 3
 READABLE_SCHEMAS = (2, 3)  # a schema 2 bundle is a one-view bundle of schema 3
@@ -176,7 +177,13 @@ MANIFEST = Section({
         "guard_band_mm": Value("number", check=non_negative),
         "guard_band_rule": _TEXT,
         "setup": Value("any", None, doc="the set-up simulation's figures (for a person)"),
-        "cutoffs": Value("any", None, doc="cut-offs of the reported scores, per method"),
+        "cutoffs": Section({
+            "metric": Section({"accept_at_most_mm": Value("any", None, doc="per pin index: limit minus guard band (for a person)")},
+                              optional=True),
+            **{m: Section({"cutoff": Value("number", None, doc="a score below it would reject (None: the set-up found none)"),
+                           "separated_at_setup": Value("bool", False), "margin": Value("number", None)}, optional=True)
+               for m in METHODS},
+        }, optional=True, none_if_absent=True, doc="cut-offs of the reported scores, per method (None: none)"),
         "vector_guard_band_mm": Value("number", None, check=non_negative,
                                       doc="several views: the guard band of the tip's deviation vector (circle rule)"),
         "max_tilt_deg": Value("number", None, check=positive,

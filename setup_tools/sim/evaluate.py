@@ -84,7 +84,7 @@ def pin_rows(manifest: dict, truth: dict, result) -> list[dict]:
     """Per pin: the truth (tip deviation; its part seen across the pin in the image, ``in_view_mm``; the angle
     between the bend and the line of sight, deg, 0 = straight along it) beside what the device measured and scored."""
     cam_T_obj = np.asarray(truth["cam_T_g"]) @ np.asarray(truth["g_T_obj"])
-    cutoffs = manifest.get("inspection", {}).get("cutoffs", {})
+    inspection = manifest["inspection"]  # a manifest the contract validated: every key is there
     verdicts = {v.index: v for v in result.pins}
     out = []
     for model, t in zip(manifest["pins"], truth["pins"]):
@@ -98,13 +98,13 @@ def pin_rows(manifest: dict, truth: dict, result) -> list[dict]:
         n /= np.linalg.norm(n)
         across, along = abs(float(lateral @ n)), abs(float(lateral @ np.cross(axis, n)))
         v = verdicts[model["index"]]
-        accept = model["allowed_deviation_mm"] - manifest.get("inspection", {}).get("guard_band_mm", 0.0)
+        accept = model["allowed_deviation_mm"] - inspection["guard_band_mm"]
         scores = {"metric": (v.tip_deviation_mm or 0.0) / max(accept, 1e-9) if v.observable else None}
         rejects = {"metric": not v.ok}
         for m in METHODS:
             value = v.scores.get(m)
             scores[m] = None if value is None else float(value)
-            cut = cutoffs.get(m, {}).get("cutoff")
+            cut = None if inspection["cutoffs"] is None else inspection["cutoffs"][m]["cutoff"]
             rejects[m] = None if cut is None else (value is None or value < cut)
         out.append({
             "index": model["index"],
@@ -112,7 +112,7 @@ def pin_rows(manifest: dict, truth: dict, result) -> list[dict]:
             "in_view_mm": across,
             "sight_angle_deg": float(np.degrees(np.arctan2(across, along))) if across + along > 1e-9 else None,
             "allowed_mm": float(model["allowed_deviation_mm"]),
-            "inspected": bool(model.get("inspect", True)),
+            "inspected": bool(model["inspect"]),
             "observable": bool(v.observable),
             "ok": bool(v.ok),
             "scores": scores,
