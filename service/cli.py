@@ -296,7 +296,7 @@ def _bundle_install(args) -> Report:
 
 def _bundle_list(args) -> Report:
     parts = _store(args).listing()
-    lines = [f"{p['part']}: " + ", ".join(f"v{v['version']}{' (active)' if v['version'] == p['active'] else ''}"
+    lines = [f"{p['part']}: " + ", ".join(f"v{v['version']} (tool {v['tool_version']}{', active' if v['version'] == p['active'] else ''})"
                                           for v in p["versions"]) for p in parts]
     return Report({"parts": parts}, "\n".join(lines) or "no bundles installed")
 

@@ -172,6 +172,20 @@ def read_bundle(path: str | Path, *, trusted_keys: tuple[bytes, ...] = (), requi
     return Bundle(path=path, manifest=manifest, arrays=arrays, preview_png=members.get(PREVIEW), signed_by=signed_by)
 
 
+def read_manifest(path: str | Path) -> dict:
+    """The validated manifest alone (no checksums, signature or arrays): for listings of bundles already
+    verified, e.g. at install; raises ``BundleError``."""
+    path = Path(path)
+    try:
+        with zipfile.ZipFile(path) as z:
+            if z.getinfo(MANIFEST).file_size > MAX_MEMBER_BYTES:
+                raise BundleError(f"{path}: {MANIFEST} over the {MAX_MEMBER_BYTES} bytes a member may take")
+            data = z.read(MANIFEST)
+    except (KeyError, zipfile.BadZipFile, OSError) as e:
+        raise BundleError(f"{path}: no readable {MANIFEST} ({e})") from None
+    return _parse_manifest(path, data)
+
+
 def _parse_manifest(path: Path, data: bytes) -> dict:
     """The manifest, validated against the contract (defaults filled in)."""
     try:

@@ -30,7 +30,7 @@ from pathlib import Path
 from typing import Callable
 
 from service.core.atomic_file import atomic_write
-from service.bundle.archive import SUFFIX, Bundle, BundleError, read_bundle
+from service.bundle.archive import SUFFIX, Bundle, BundleError, read_bundle, read_manifest
 from service.bundle.contract import part_id_problem
 from service.core.errors import UserError
 
@@ -119,7 +119,8 @@ class BundleStore:
                 "active": self.active_version(part),
                 "loaded": self.loaded_version(part),
                 "versions": [
-                    {"version": v, "bytes": self.bundle_path(part, v).stat().st_size, "path": str(self.bundle_path(part, v))}
+                    {"version": v, "bytes": self.bundle_path(part, v).stat().st_size, "path": str(self.bundle_path(part, v)),
+                     "tool_version": _tool_version(self.bundle_path(part, v))}
                     for v in self.versions(part)
                 ],
             }
@@ -237,6 +238,14 @@ class BundleStore:
 
     def _installed_text(self, part_id: str) -> str:
         return ", ".join(f"v{v}" for v in self.versions(part_id)) or "none"
+
+
+def _tool_version(path: Path) -> str | None:
+    """The pinspect version that built the bundle (``service.__version__`` at build: names the commit)."""
+    try:
+        return read_manifest(path)["tool_version"]
+    except BundleError:
+        return None
 
 
 def store_for(config: dict) -> BundleStore:

@@ -104,7 +104,7 @@ async function refreshDevice() {
     });
     fill($("#store"), d.store, (row, p) => {
       cell(row, p.part || p.error);
-      cell(row, (p.versions || []).map((v) => `v${v.version}${v.version === p.active ? " (active)" : ""}`).join(", "));
+      cell(row, (p.versions || []).map((v) => `v${v.version} (tool ${v.tool_version}${v.version === p.active ? ", active" : ""})`).join(", "));
     });
     const rejects = await (await fetch("api/rejects")).json();
     const g = $("#gallery");
