@@ -14,7 +14,7 @@ from __future__ import annotations
 import asyncio
 import functools
 import logging
-from typing import Callable
+from typing import Awaitable, Callable
 
 import numpy as np
 
@@ -26,8 +26,11 @@ _GRAB_SLACK_S = 0.5  # beyond the camera's own timeout before the loop gives up 
 
 
 class CameraRunner:
-    def __init__(self, camera: Camera, *, initial_s: float, max_s: float, on_change: Callable[[bool, str], None]):
+    def __init__(self, camera: Camera, *, initial_s: float, max_s: float, on_change: Callable[[bool, str], None],
+                 sleep: Callable[[float], Awaitable] = asyncio.sleep):
+        """``sleep``: how the backoff waits (a test passes one that records the delays instead of timing them)."""
         self.camera = camera
+        self._sleep = sleep
         self.ok = False
         self.fault = f"{camera.name}: not opened yet"
         self.open_attempts = 0
@@ -70,7 +73,7 @@ class CameraRunner:
                     log.warning("camera %s: close after loss failed: %s", self.camera.name, e)
                 continue
             self.first_attempt.set()
-            await asyncio.sleep(delay)
+            await self._sleep(delay)
             delay = min(2 * delay, self._max_s)
 
     async def grab(self, *, after_ns: int, timeout_s: float) -> np.ndarray:

@@ -137,10 +137,14 @@ class _Flaky(Camera):
 
 def test_runner_reconnects_with_doubling_backoff_and_keeps_the_loop_free():
     cam = _Flaky(failures=3)
-    changes = []
+    changes, waits = [], []
+
+    async def sleep(s):  # the backoff's waits, recorded (no wall-clock bound a loaded machine could miss)
+        waits.append(s)
+        await asyncio.sleep(0.01)
 
     async def main():
-        runner = CameraRunner(cam, initial_s=0.05, max_s=0.1, on_change=lambda ok, m: changes.append(ok))
+        runner = CameraRunner(cam, initial_s=0.05, max_s=0.1, on_change=lambda ok, m: changes.append(ok), sleep=sleep)
         runner.start()
         ticks = 0
         while not runner.ok:  # the loop keeps running while the camera is retried
@@ -151,14 +155,13 @@ def test_runner_reconnects_with_doubling_backoff_and_keeps_the_loop_free():
         return ticks, frame
 
     ticks, frame = asyncio.run(main())
-    gaps = np.diff(cam.opens)
-    assert len(cam.opens) == 4 and ticks > 10
-    assert gaps[0] == pytest.approx(0.05, abs=0.04) and gaps[1] == pytest.approx(0.1, abs=0.04)
-    assert gaps[2] == pytest.approx(0.1, abs=0.04)  # capped at max_s
+    assert len(cam.opens) == 4 and ticks > 1
+    assert waits == [0.05, 0.1, 0.1]  # doubling, capped at max_s
     assert changes == [False, True]  # each change reported once, not every retry
     assert frame.shape == (2, 2)
 
 
+@pytest.mark.wallclock
 def test_runner_grab_that_hangs_times_out_without_blocking():
     async def main():
         runner = CameraRunner(_Flaky(hang_s=0.8), initial_s=0.05, max_s=0.1, on_change=lambda ok, m: None)

@@ -78,7 +78,20 @@ def test_replayed_set_through_the_handshake_matches_the_truth(led, tmp_path):
         if not truth["any_bent"]:
             measured = np.array(result.g_T_obj).reshape(4, 4)
             assert np.allclose(measured[:3, 3], np.array(truth["g_T_obj"])[:3, 3], atol=0.1), i
-        assert cycle["trigger_to_valid_ms"] < 1000
+
+
+@pytest.mark.wallclock
+def test_each_replayed_cycle_answers_within_a_second(led, tmp_path):
+    cfg = write_config(tmp_path, {"recipes": [{"number": 1, "bundle": str(led / "led5mm.pinb")}], "startup_recipe": 1,
+                                  "camera": {"source": "replay", "path": str(led / "set"), "loop": False},
+                                  "timeouts": {"grab_s": 2, "inspect_s": 5, "recipe_load_s": 60}}, frames=None)
+
+    async def main():
+        async with running(cfg) as d:
+            return await run_plc_sim("127.0.0.1", port_of(d), cycles=FRAMES, timeout_s=10)
+
+    out = asyncio.run(main())
+    assert out["ok"] and max(c["trigger_to_valid_ms"] for c in out["cycles"]) < 1000, out
 
 
 def _frames(led, *, bent: bool) -> list:

@@ -39,6 +39,7 @@ def _drain(sock) -> list[bytes]:
             return out
 
 
+@pytest.mark.wallclock
 def test_a_stuck_inspection_stops_the_watchdog_withholds_ready_and_answers_triggers_at_once(tmp_path):
     path = str(tmp_path / "notify.sock")
     sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
@@ -118,6 +119,7 @@ def _png_of_zeros(path, width: int, height: int) -> None:
     path.write_bytes(b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", ihdr) + chunk(b"IDAT", b"".join(idat)) + chunk(b"IEND", b""))
 
 
+@pytest.mark.wallclock
 def test_a_png_larger_than_the_recipe_camera_is_refused_from_its_header_before_decoding(tmp_path):
     small = tmp_path / "small.png"
     _png_of_zeros(small, 81, 60)

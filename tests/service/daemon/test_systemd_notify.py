@@ -126,6 +126,7 @@ def test_watchdog_pings_only_while_the_command_loop_lives(tmp_path, notify_socke
     assert healthy and not later and pings_after == 0
 
 
+@pytest.mark.wallclock
 def test_pinspect_run_notifies_and_stops_on_sigterm_within_2_s(tmp_path, notify_socket):
     path, sock = notify_socket
     cfg = write_config(tmp_path)

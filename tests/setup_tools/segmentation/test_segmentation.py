@@ -54,7 +54,12 @@ def test_paper_parts_exact_pins_with_geometry(name):
     labels = set(np.unique(seg.part.face_labels).tolist())
     assert labels == {BODY, *range(1, part.pin_count + 1)}
     assert np.all(seg.part.face_materials[seg.part.face_labels > 0] == METAL)
-    assert seg.seconds < 10
+
+
+@pytest.mark.wallclock
+def test_segmenting_a_paper_part_takes_under_10_s():
+    part = make_part("dsub9")
+    assert segment_part(replace(part, face_labels=np.full(len(part.faces), UNLABELLED), pins=())).seconds < 10
 
 
 def test_bent_and_long_leads():
