@@ -179,10 +179,7 @@ def _inspect(args) -> Report:
     for group in parts:
         images = []
         for f in group:
-            image = cv2.imread(str(f), cv2.IMREAD_UNCHANGED)
-            if image is None or image.ndim != 2:
-                raise UserError(f"{f}: not a readable grey image")
-            images.append(image)
+            images.append(_frame(f))
         r = inspector.inspect(images[0] if views == 1 else images)
         rows.append({"image": str(group[0]), **r.to_dict(), **({} if views == 1 else {"view_images": [str(f) for f in group]})})
         if overlays is not None:  # several views: the last view's frame with the combined result's band
@@ -237,9 +234,7 @@ def _teach_offline(cfg: dict, number: int, frame_file: str) -> Report:
                         f"{', '.join(str(r['number']) for r in cfg['recipes']) or 'none'})")
     store = store_for(cfg)
     bundle = store.read(recipe["bundle"] or store.active_path(recipe["part"]))
-    image = cv2.imread(frame_file, cv2.IMREAD_UNCHANGED)
-    if image is None or image.ndim != 2:
-        raise UserError(f"--frame {frame_file}: not a readable grey image")
+    image = _frame(frame_file)
     result = Inspector(with_min_score(bundle, recipe["min_score"])).inspect(image)
     refused = teach_refusal(bundle, result, cfg["teach"])
     data = {"mode": "offline", "recipe": number, "frame": frame_file, "result": result.to_dict()}
@@ -358,6 +353,17 @@ def _add_bundle_commands(sub) -> None:
     p.add_argument("part")
     p = action("verify", _bundle_verify, "check a bundle file: names, sizes, checksums, schema, signature")
     p.add_argument("file", help="part bundle (.pinb)")
+
+
+def _frame(path) -> np.ndarray:
+    """An image file as the camera would deliver it (colour converted to grey); a one-line error otherwise."""
+    from service.cameras.base import CameraError
+    from service.cameras.images import read_frame
+
+    try:
+        return read_frame(path)
+    except CameraError as e:
+        raise UserError(str(e)) from None
 
 
 def _port(text: str) -> int:

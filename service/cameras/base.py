@@ -70,11 +70,13 @@ def as_gray(image: np.ndarray, source: str) -> np.ndarray:
     import cv2
 
     if image is None or not isinstance(image, np.ndarray) or image.size == 0:
-        raise CameraError(f"{source}: unreadable frame", lost=False)
+        raise CameraError(f"{source}: cannot be decoded as an image", lost=False)
     if image.ndim == 3 and image.shape[2] in (3, 4):
         image = cv2.cvtColor(image, cv2.COLOR_BGR2GRAY if image.shape[2] == 3 else cv2.COLOR_BGRA2GRAY)
     elif image.ndim == 3 and image.shape[2] == 1:
         image = image[:, :, 0]
     if image.ndim != 2 or image.dtype not in (np.uint8, np.uint16):
-        raise CameraError(f"{source}: frame must be 8/16-bit grayscale, got {image.dtype} {image.shape}", lost=False)
+        shape = "x".join(map(str, (image.shape[1::-1] if image.ndim >= 2 else image.shape))) + \
+            (f"x{image.shape[2]} channels" if image.ndim == 3 else "")
+        raise CameraError(f"{source}: frame must be 8/16-bit grey or colour, got {image.dtype} {shape} px", lost=False)
     return np.ascontiguousarray(image)

@@ -38,6 +38,12 @@ def png_size(path: Path) -> tuple[int, int] | None:
     return struct.unpack(">II", head[16:24])
 
 
+def read_frame(path: str | Path) -> np.ndarray:
+    """An image file as the camera's grey (H, W) uint8/uint16 frame: colour converted to grey (as a camera's
+    frame is); ``CameraError(lost=False)`` only when the file cannot be decoded at all."""
+    return as_gray(cv2.imread(str(path), cv2.IMREAD_UNCHANGED), str(path))
+
+
 class _FileListCamera(Camera):
     def __init__(self, path: str | Path, *, loop: bool = True):
         self.path = Path(path)
@@ -73,7 +79,7 @@ class _FileListCamera(Camera):
         if size is not None and (size != want if want else max(size) > MAX_IMAGE_SIDE):
             expected = f"the recipe's camera is {want[0]}x{want[1]}" if want else f"at most {MAX_IMAGE_SIDE} px a side"
             raise CameraError(f"{self.name}: {f} is {size[0]}x{size[1]} px, {expected}; not decoded", lost=False)
-        return as_gray(cv2.imread(str(f), cv2.IMREAD_UNCHANGED), str(f))
+        return read_frame(f)
 
     def grab(self, *, after_ns: int, timeout_s: float) -> np.ndarray:
         # files have no exposure time: the next file in order stands for the frame taken after the trigger

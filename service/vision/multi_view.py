@@ -33,7 +33,7 @@ from service.vision.joint_pose import JointPose, label_residuals, refine_joint
 from service.vision.matching import MatchFailure, MatchResult
 from service.vision.pins.circle import deviation_vector
 from service.vision.pins.metric import deviation_directions
-from service.vision.pipeline import Inspector, correction_angles_deg, out_of_range_reason, planar_correction, tcp_correction
+from service.vision.pipeline import Inspector, correction_angles_deg, frame_size_problem, out_of_range_reason, planar_correction, tcp_correction
 from service.vision.result import InspectionResult, PinVerdict, ResultCode, worst_pin
 from service.vision.search import SearchFrame
 
@@ -83,9 +83,9 @@ class MultiViewInspector:
         insp = self.views[view]
         cam = insp.model.camera
         where = f"view {view} ({self.names[view]})"
-        if image.ndim != 2 or image.shape != (cam.height, cam.width):
-            return ViewMeasurement(view, image, problem=InspectionResult(
-                ResultCode.CAMERA_FAULT, message=f"{where}: frame {image.shape}, bundle expects {cam.height}x{cam.width}"))
+        problem = frame_size_problem(image, cam)
+        if problem:
+            return ViewMeasurement(view, image, problem=InspectionResult(ResultCode.CAMERA_FAULT, message=f"{where}: {problem}"))
         frame = insp.model.prepare(image)
         return ViewMeasurement(view, image, frame, insp.model.match(frame), {"measure": _ms(t0)})
 

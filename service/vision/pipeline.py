@@ -60,6 +60,15 @@ def planar_correction(g_T_obj_ref: np.ndarray, g_T_obj_cur: np.ndarray, tcp_T_g:
     return float(c[0, 3]), float(c[1, 3]), correction_angles_deg(c)[2]
 
 
+def frame_size_problem(image: np.ndarray, cam) -> str | None:
+    """Why ``image`` is not a grey frame of the bundle's camera, sizes as width x height px; None when it is."""
+    if image.ndim == 2 and image.shape == (cam.height, cam.width):
+        return None
+    size = f"{image.shape[1]}x{image.shape[0]}" if image.ndim >= 2 else str(image.shape)
+    grey = "" if image.ndim == 2 else f" with {image.shape[2] if image.ndim == 3 else '?'} channels"
+    return f"frame {size} px{grey}, the bundle's camera is {cam.width}x{cam.height}"
+
+
 def out_of_range_reason(model: MatchModel, pose) -> str:
     """What lies outside ``model.in_range`` for ``pose`` (dx mm, dy mm, dtheta rad: the in-hand offset,
     grasp frame), with the figures: "in-hand offset dx -3.34 mm outside ±2.85 mm"."""
@@ -104,8 +113,9 @@ class Inspector:
         """Inspect one grey frame; every failure is a reject with its ResultCode (never an exception)."""
         t0 = time.perf_counter()
         cam = self.model.camera
-        if image.ndim != 2 or image.shape != (cam.height, cam.width):
-            return InspectionResult(ResultCode.CAMERA_FAULT, message=f"frame {image.shape}, bundle expects {cam.height}x{cam.width}")
+        problem = frame_size_problem(image, cam)
+        if problem:
+            return InspectionResult(ResultCode.CAMERA_FAULT, message=problem)
         frame = self.model.prepare(image)  # one pyramid for the search, the second opinion and the refit
         m = self.model.match(frame)
         timings = {"match_pyramid": frame.prepare_ms,

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import sys
 from pathlib import Path
 
 from service.core.cli_support import Report, add_json_flag
@@ -100,10 +101,17 @@ def _calibrate_hand_eye(args) -> Report:
     return Report(data, "\n".join(lines + notes))
 
 
+def _no_action(cal) -> Report:
+    """``calibrate`` alone: its own help (the actions), not the top-level one, and exit status 2."""
+    cal.print_help(sys.stderr)
+    raise UserError("calibrate needs an ACTION: intrinsics or hand-eye")
+
+
 def add_commands(sub) -> None:
     """Register this group's commands on the ``pinspect-setup`` sub-parser."""
     cal = sub.add_parser("calibrate", help="cell calibration: camera intrinsics, camera-to-robot (hand-eye)")
     csub = cal.add_subparsers(metavar="ACTION")
+    cal.set_defaults(func=lambda args: _no_action(cal))
     board_help = ("board: charuco:squares=11x8,square_mm=8,marker_mm=6,dict=DICT_5X5_100 | "
                   "chessboard:inner=9x6,square_mm=20 | a board YAML file")
     p = csub.add_parser("intrinsics", help="camera matrix and distortion from board images")

@@ -86,7 +86,7 @@ def test_a_corrupt_frame_is_a_bad_frame_not_a_lost_camera(tmp_path):
     cam.open()
     with pytest.raises(CameraError) as e:
         _grab(cam)
-    assert not e.value.lost and "unreadable" in str(e.value)
+    assert not e.value.lost and "cannot be decoded as an image" in str(e.value)
 
 
 def test_depthai_package_missing_is_a_clear_fault(monkeypatch):
@@ -175,3 +175,29 @@ def test_runner_grab_that_hangs_times_out_without_blocking():
         return elapsed
 
     assert asyncio.run(main()) < 0.75  # grab timeout + the runner's 0.5 s slack for a hung driver
+
+
+def test_a_colour_frame_is_read_as_grey_and_the_cli_inspects_it(led, tmp_path):
+    """Issue 26 case 9: a colour PNG is a frame like the camera's (converted to grey), not "not readable";
+    a frame of another size is named width x height, as the bundle's camera is."""
+    import json
+    import subprocess
+
+    grey = cv2.imread(str(led / "set" / "frame_0000.png"), cv2.IMREAD_UNCHANGED)
+    grey8 = grey if grey.dtype == np.uint8 else (grey >> 8).astype(np.uint8)
+    cv2.imwrite(str(tmp_path / "colour.png"), cv2.cvtColor(grey8, cv2.COLOR_GRAY2BGR))
+    cv2.imwrite(str(tmp_path / "small.png"), grey8[:100, :300])
+    cam = FolderCamera(tmp_path / "colour.png")
+    cam.open()
+    frame = cam.grab(after_ns=0, timeout_s=1)
+    assert frame.ndim == 2 and frame.shape == grey.shape
+
+    def inspect(name):
+        out = subprocess.run([sys.executable, "-m", "service.cli", "inspect", str(led / "led5mm.pinb"), str(tmp_path / name),
+                              "--json"], capture_output=True, text=True, timeout=300)
+        assert out.returncode == 0, out.stderr
+        return json.loads(out.stdout)["results"][0]
+
+    assert inspect("colour.png")["code_name"] != "camera_fault"
+    h, w = grey.shape
+    assert inspect("small.png")["message"] == f"frame 300x100 px, the bundle's camera is {w}x{h}"
