@@ -110,7 +110,7 @@ class MultiViewInspector:
         if not found:  # no view found the part: the first view's reason
             m = measured[0].match
             if m.failure is MatchFailure.OUT_OF_RANGE:  # a pose was measured: its correction (result.py's rule)
-                dx, dy, dth = planar_correction(self.views[0]._reference(reference_g_T_obj), m.g_T_obj, self.tcp_T_g)
+                dx, dy, dth = planar_correction(self.views[0].reference_pose(reference_g_T_obj), m.g_T_obj, self.tcp_T_g)
                 reason = out_of_range_reason(self.views[0].model, (m.dx_mm, m.dy_mm, np.radians(m.dtheta_deg)))
                 return InspectionResult(ResultCode.POSE_OUT_OF_RANGE, correction_dx_mm=dx, correction_dy_mm=dy,
                                         correction_dtheta_deg=dth, match_score=m.score, views=self.view_count,
@@ -125,7 +125,7 @@ class MultiViewInspector:
         if not joint.found:
             return InspectionResult(ResultCode.PART_NOT_FOUND, match_score=first.score, views=self.view_count,
                                     timings_ms={**timings, "total": _ms(t0)}, message="joint fit lost the part")
-        c = tcp_correction(self.views[0]._reference(reference_g_T_obj), joint.g_T_obj, self.tcp_T_g)
+        c = tcp_correction(self.views[0].reference_pose(reference_g_T_obj), joint.g_T_obj, self.tcp_T_g)
         rx, ry, dth = correction_angles_deg(c)
         common = dict(correction_dx_mm=float(c[0, 3]), correction_dy_mm=float(c[1, 3]), correction_dz_mm=float(c[2, 3]),
                       correction_dtheta_deg=dth, correction_rx_deg=rx, correction_ry_deg=ry,

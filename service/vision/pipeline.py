@@ -105,7 +105,7 @@ class Inspector:
         return check_pins(image, self.model.camera, self.model.cam_T_g @ m.g_T_obj, self.pins, edges=edges,
                           unseen=self.model.finger_mask, guard_band_mm=self.guard_band_mm)
 
-    def _reference(self, reference_g_T_obj) -> np.ndarray:
+    def reference_pose(self, reference_g_T_obj) -> np.ndarray:
         """The reference in-hand pose of the correction: the taught one, or the bundle's nominal grasp."""
         return self.model.g_T_nominal if reference_g_T_obj is None else np.asarray(reference_g_T_obj, dtype=np.float64)
 
@@ -121,7 +121,7 @@ class Inspector:
         timings = {"match_pyramid": frame.prepare_ms,
                    **{f"match_{k}": v for k, v in m.timings_ms.items() if k != "total"}, "match": _ms(t0)}
         if m.failure is MatchFailure.OUT_OF_RANGE:  # a pose was measured: its correction (result.py's rule)
-            dx, dy, dth = planar_correction(self._reference(reference_g_T_obj), m.g_T_obj, self.tcp_T_g)
+            dx, dy, dth = planar_correction(self.reference_pose(reference_g_T_obj), m.g_T_obj, self.tcp_T_g)
             return InspectionResult(ResultCode.POSE_OUT_OF_RANGE, correction_dx_mm=dx, correction_dy_mm=dy,
                                     correction_dtheta_deg=dth, match_score=m.score,
                                     timings_ms={**timings, "total": _ms(t0)},
@@ -147,7 +147,7 @@ class Inspector:
                 m, pins = second, again
         timings["pins"] = _ms(t)
         failed = [p for p in pins if not p.ok]
-        dx, dy, dth = planar_correction(self._reference(reference_g_T_obj), m.g_T_obj, self.tcp_T_g)
+        dx, dy, dth = planar_correction(self.reference_pose(reference_g_T_obj), m.g_T_obj, self.tcp_T_g)
         code = ResultCode.PIN_DEFECT if failed else ResultCode.ACCEPT
         message = "; ".join(
             f"pin {p.index} tip deviation {p.tip_deviation_mm:.3f} mm, limit {p.limit_mm:.3f} mm "
