@@ -62,8 +62,8 @@ def test_compiled_and_numpy_kernels_give_the_same_pose_and_verdicts(led):
         assert bool(a.g_T_obj) == bool(b.g_T_obj)
         if a.g_T_obj:  # found: the pose in the grasp frame
             np.testing.assert_allclose(np.reshape(a.g_T_obj, (4, 4))[:3, 3], np.reshape(b.g_T_obj, (4, 4))[:3, 3], atol=1e-6)
-        np.testing.assert_allclose((a.dx_mm, a.dy_mm), (b.dx_mm, b.dy_mm), atol=1e-6)
-        assert abs(a.dtheta_deg - b.dtheta_deg) < 1e-6
+        np.testing.assert_allclose((a.correction_dx_mm, a.correction_dy_mm), (b.correction_dx_mm, b.correction_dy_mm), atol=1e-6)
+        assert abs(a.correction_dtheta_deg - b.correction_dtheta_deg) < 1e-6
         assert abs(a.match_score - b.match_score) < 1e-9
         # the whole-pin search directly (the second opinion's path)
         wa, wb = compiled.model.match(image, whole_pins=True), reference.model.match(image, whole_pins=True)

@@ -73,7 +73,8 @@ def test_same_frame_same_answer(header):
     inspector = Inspector(header["bundle"])
     _, image = next(_frames(header["root"] / "noisy"))
     a, b = inspector.inspect(image), inspector.inspect(image.copy())
-    assert (a.dx_mm, a.dy_mm, a.dtheta_deg, a.match_score, a.code) == (b.dx_mm, b.dy_mm, b.dtheta_deg, b.match_score, b.code)
+    answer = lambda r: (r.correction_dx_mm, r.correction_dy_mm, r.correction_dtheta_deg, r.match_score, r.code)  # noqa: E731
+    assert answer(a) == answer(b)
     # one prepared frame serves several searches: the pyramid and responses it caches change no answer
     model = inspector.model
     frame = model.prepare(image)
