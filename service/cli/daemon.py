@@ -104,8 +104,8 @@ def _status(args) -> Report:
     r = s["last_result"]
     if r:
         lines.append(
-            f"last result #{r['result_id']} ({r['at']}): {r['code_name']}, dx {r['dx_mm']:+.3f} mm, "
-            f"dy {r['dy_mm']:+.3f} mm, dθ {r['dtheta_deg']:+.3f}°, failed pins {r['failed_pins']}"
+            f"last result #{r['result_id']} ({r['at']}): {r['code_name']}, dx {r['correction_dx_mm']:+.3f} mm, "
+            f"dy {r['correction_dy_mm']:+.3f} mm, dθ {r['correction_dtheta_deg']:+.3f}°, failed pins {r['failed_pins']}"
         )
     for number, t in s["teach_references"].items():
         lines.append(f"recipe {number}: reference taught {t['taught_at']} ({t['part_id']} v{t['part_version']})")

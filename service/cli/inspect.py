@@ -11,11 +11,9 @@ def _inspect(args) -> Report:
     (as simulate writes)."""
     from pathlib import Path
 
-    import cv2
-
     from service.bundle.archive import read_bundle
     from service.bundle.contract import view_count
-    from service.cameras.images import view_groups
+    from service.cameras.images import read_frame_file, view_groups
     from service.core.atomic_file import atomic_write
     from service.vision.multi_view import MultiViewInspector
     from service.vision.overlay import draw_overlay, encode
@@ -39,12 +37,7 @@ def _inspect(args) -> Report:
     parts = [[f] for f in files] if views == 1 else view_groups(files, views)
     rows, lines = [], []
     for group in parts:
-        images = []
-        for f in group:
-            image = cv2.imread(str(f), cv2.IMREAD_UNCHANGED)
-            if image is None or image.ndim != 2:
-                raise UserError(f"{f}: not a readable grey image")
-            images.append(image)
+        images = [read_frame_file(f) for f in group]
         r = inspector.inspect(images[0] if views == 1 else images)
         rows.append({"image": str(group[0]), **r.to_dict(), **({} if views == 1 else {"view_images": [str(f) for f in group]})})
         if overlays is not None:  # several views: the last view's frame with the combined result's band
@@ -53,7 +46,7 @@ def _inspect(args) -> Report:
             rows[-1]["overlay"] = str(picture)
         verdict = "ACCEPT" if r.accept else f"REJECT {r.code.name.lower()}"
         tilt = f"  tilt {r.tilt_deg:.2f} deg" if views > 1 else ""
-        lines.append(f"{group[0].name}: {verdict}  dx {r.dx_mm:+.3f} mm  dy {r.dy_mm:+.3f} mm  dtheta {r.dtheta_deg:+.3f} deg{tilt}  "
+        lines.append(f"{group[0].name}: {verdict}  dx {r.correction_dx_mm:+.3f} mm  dy {r.correction_dy_mm:+.3f} mm  dtheta {r.correction_dtheta_deg:+.3f} deg{tilt}  "
                      f"score {r.match_score:.2f}  {r.timings_ms.get('total', 0):.0f} ms" + (f"  ({r.message})" if r.message else ""))
     accepted = sum(r["accept"] for r in rows)
     lines.append(f"{accepted}/{len(rows)} accepted")

@@ -82,9 +82,8 @@ async def teach_from_gripper(recipe: ActiveRecipe | None, grab_and_inspect: Call
 def teach_from_frame(cfg: dict, number: int, frame_file: str) -> dict:
     """Teach recipe ``number`` offline from an image file into the config's state folder, without the daemon
     (a running one takes it at its next recipe load): ``{"ok", "result", "path" | "error_code", "reason"}``."""
-    import cv2
-
     from service.bundle.store import store_for
+    from service.cameras.images import read_frame_file
     from service.vision.pipeline import Inspector
 
     recipe = next((r for r in cfg["recipes"] if r["number"] == number), None)
@@ -93,9 +92,7 @@ def teach_from_frame(cfg: dict, number: int, frame_file: str) -> dict:
                         f"{', '.join(str(r['number']) for r in cfg['recipes']) or 'none'})")
     store = store_for(cfg)
     bundle = store.read(recipe["bundle"] or store.active_path(recipe["part"]))
-    picture = cv2.imread(frame_file, cv2.IMREAD_UNCHANGED)
-    if picture is None or picture.ndim != 2:
-        raise UserError(f"--frame {frame_file}: not a readable grey image")
+    picture = read_frame_file(frame_file, "--frame")
     result = Inspector(with_min_score(bundle, recipe["min_score"])).inspect(picture)
     refused = teach_refusal(bundle, result, cfg["teach"])
     data = {"mode": "offline", "recipe": number, "frame": frame_file, "result": result.to_dict()}

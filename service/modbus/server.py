@@ -1,7 +1,7 @@
 """The daemon's Modbus servers around one ``RegisterImage``: TCP (``service.modbus.tcp``) and optionally RTU.
 
 RTU runs on pymodbus 3.16's serial server: a ``SimDevice`` with two register
-blocks (0-4, 100-155; other addresses answer ILLEGAL_ADDRESS) and one async
+blocks (0-4, 100-165; other addresses answer ILLEGAL_ADDRESS) and one async
 ``action`` that pymodbus awaits before it applies any request (FACTS.md:
 subclassed data blocks are silently bypassed in 3.16).  The action hands writes
 to the image (which refuses anything outside the PLC block: the master gets an
@@ -78,8 +78,8 @@ class ModbusEndpoint:
         await self.tcp.start()
         self.tcp_address = self.tcp.address
         t = self.tcp.settings
-        log.info("modbus tcp listening on %s:%d (unit %d, writes from %s, read-only from %s, at most %d connections)",
-                 *self.tcp_address, t.unit_id, _networks(t.write_allow), _networks(t.read_allow), t.max_connections)
+        log.info("modbus tcp listening on %s:%d (units %s, writes from %s, read-only from %s, at most %d connections)",
+                 *self.tcp_address, ", ".join(map(str, sorted(t.unit_ids))), _networks(t.write_allow), _networks(t.read_allow), t.max_connections)
         if self._rtu is not None:
             if not await self._open_rtu(report=True):
                 self._rtu_task = asyncio.create_task(self._retry_rtu(), name="modbus-rtu-retry")

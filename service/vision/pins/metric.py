@@ -121,7 +121,7 @@ def check_pins(crop: Crop, camera: CameraModel, cam_T_obj: np.ndarray, pins: lis
     verdicts = []
     for pin in pins:
         if not pin.inspect:
-            verdicts.append(PinVerdict(index=pin.index, ok=True, observable=False, limit_mm=pin.limit_mm,
+            verdicts.append(PinVerdict(index=pin.index, ok=True, observable=False, checked=False, limit_mm=pin.limit_mm,
                                        scores={"note": "excluded at set-up: no inspection pose sees this pin"}))
             continue
         m = metric[pin.index]

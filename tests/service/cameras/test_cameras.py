@@ -86,7 +86,7 @@ def test_a_corrupt_frame_is_a_bad_frame_not_a_lost_camera(tmp_path):
     cam.open()
     with pytest.raises(CameraError) as e:
         _grab(cam)
-    assert not e.value.lost and "unreadable" in str(e.value)
+    assert not e.value.lost and "cannot be decoded as an image" in str(e.value)
 
 
 def test_depthai_package_missing_is_a_clear_fault(monkeypatch):
@@ -137,10 +137,14 @@ class _Flaky(Camera):
 
 def test_runner_reconnects_with_doubling_backoff_and_keeps_the_loop_free():
     cam = _Flaky(failures=3)
-    changes = []
+    changes, waits = [], []
+
+    async def sleep(s):  # the backoff's waits, recorded (no wall-clock bound a loaded machine could miss)
+        waits.append(s)
+        await asyncio.sleep(0.01)
 
     async def main():
-        runner = CameraRunner(cam, initial_s=0.05, max_s=0.1, on_change=lambda ok, m: changes.append(ok))
+        runner = CameraRunner(cam, initial_s=0.05, max_s=0.1, on_change=lambda ok, m: changes.append(ok), sleep=sleep)
         runner.start()
         ticks = 0
         while not runner.ok:  # the loop keeps running while the camera is retried
@@ -151,14 +155,13 @@ def test_runner_reconnects_with_doubling_backoff_and_keeps_the_loop_free():
         return ticks, frame
 
     ticks, frame = asyncio.run(main())
-    gaps = np.diff(cam.opens)
-    assert len(cam.opens) == 4 and ticks > 10
-    assert gaps[0] == pytest.approx(0.05, abs=0.04) and gaps[1] == pytest.approx(0.1, abs=0.04)
-    assert gaps[2] == pytest.approx(0.1, abs=0.04)  # capped at max_s
+    assert len(cam.opens) == 4 and ticks > 1
+    assert waits == [0.05, 0.1, 0.1]  # doubling, capped at max_s
     assert changes == [False, True]  # each change reported once, not every retry
     assert frame.shape == (2, 2)
 
 
+@pytest.mark.wallclock
 def test_runner_grab_that_hangs_times_out_without_blocking():
     async def main():
         runner = CameraRunner(_Flaky(hang_s=0.8), initial_s=0.05, max_s=0.1, on_change=lambda ok, m: None)
@@ -172,3 +175,29 @@ def test_runner_grab_that_hangs_times_out_without_blocking():
         return elapsed
 
     assert asyncio.run(main()) < 0.75  # grab timeout + the runner's 0.5 s slack for a hung driver
+
+
+def test_a_colour_frame_is_read_as_grey_and_the_cli_inspects_it(led, tmp_path):
+    """Issue 26 case 9: a colour PNG is a frame like the camera's (converted to grey), not "not readable";
+    a frame of another size is named width x height, as the bundle's camera is."""
+    import json
+    import subprocess
+
+    grey = cv2.imread(str(led / "set" / "frame_0000.png"), cv2.IMREAD_UNCHANGED)
+    grey8 = grey if grey.dtype == np.uint8 else (grey >> 8).astype(np.uint8)
+    cv2.imwrite(str(tmp_path / "colour.png"), cv2.cvtColor(grey8, cv2.COLOR_GRAY2BGR))
+    cv2.imwrite(str(tmp_path / "small.png"), grey8[:100, :300])
+    cam = FolderCamera(tmp_path / "colour.png")
+    cam.open()
+    frame = cam.grab(after_ns=0, timeout_s=1)
+    assert frame.ndim == 2 and frame.shape == grey.shape
+
+    def inspect(name):
+        out = subprocess.run([sys.executable, "-m", "service.cli", "inspect", str(led / "led5mm.pinb"), str(tmp_path / name),
+                              "--json"], capture_output=True, text=True, timeout=300)
+        assert out.returncode == 0, out.stderr
+        return json.loads(out.stdout)["results"][0]
+
+    assert inspect("colour.png")["code_name"] != "camera_fault"
+    h, w = grey.shape
+    assert inspect("small.png")["message"] == f"frame 300x100 px, the bundle's camera is {w}x{h}"

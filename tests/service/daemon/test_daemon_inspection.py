@@ -64,7 +64,7 @@ def test_replayed_set_through_the_handshake_matches_the_truth(led, tmp_path):
         # the daemon's part: frame i reached the inspector unchanged and its result reached the PLC
         frame = cv2.imread(str(led / "set" / f"frame_{i:04d}.png"), cv2.IMREAD_UNCHANGED)
         assert direct.inspect(frame).code == result.code and cycle["result_code"] == int(result.code), i
-        assert cycle["dx_mm"] == pytest.approx(result.dx_mm, abs=1e-5)  # float32 on the wire
+        assert cycle["dx_mm"] == pytest.approx(result.correction_dx_mm, abs=1e-5)  # float32 on the wire
         # the inspection's part: the verdict and the pose match the simulated truth
         truth = json.loads((led / "set" / f"frame_{i:04d}.json").read_text())
         # a part with a lead bent 8-15 deg and pushed deep into the fingers may not be localised at all:
@@ -78,7 +78,20 @@ def test_replayed_set_through_the_handshake_matches_the_truth(led, tmp_path):
         if not truth["any_bent"]:
             measured = np.array(result.g_T_obj).reshape(4, 4)
             assert np.allclose(measured[:3, 3], np.array(truth["g_T_obj"])[:3, 3], atol=0.1), i
-        assert cycle["trigger_to_valid_ms"] < 1000
+
+
+@pytest.mark.wallclock
+def test_each_replayed_cycle_answers_within_a_second(led, tmp_path):
+    cfg = write_config(tmp_path, {"recipes": [{"number": 1, "bundle": str(led / "led5mm.pinb")}], "startup_recipe": 1,
+                                  "camera": {"source": "replay", "path": str(led / "set"), "loop": False},
+                                  "timeouts": {"grab_s": 2, "inspect_s": 5, "recipe_load_s": 60}}, frames=None)
+
+    async def main():
+        async with running(cfg) as d:
+            return await run_plc_sim("127.0.0.1", port_of(d), cycles=FRAMES, timeout_s=10)
+
+    out = asyncio.run(main())
+    assert out["ok"] and max(c["trigger_to_valid_ms"] for c in out["cycles"]) < 1000, out
 
 
 def _frames(led, *, bent: bool) -> list:

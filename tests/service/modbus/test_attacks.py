@@ -164,7 +164,7 @@ def test_a_master_that_does_not_read_its_answers_is_not_read_from_either(tmp_pat
 _EXCEPTIONS = [
     (read_pdu(100, 0), 3), (read_pdu(100, 126), 3), (read_pdu(100, 0, fc=4), 3), (read_pdu(100, 1) + b"\x00", 3),
     (struct.pack(">BHHB", 16, 0, 0, 0), 3), (struct.pack(">BHHBH", 16, 0, 2, 2, 1), 3), (struct.pack(">BHH", 16, 0, 1), 3),
-    (struct.pack(">BHH", 6, 0, 1) + b"\x00", 3), (read_pdu(50, 1), 2), (read_pdu(148, 9), 2), (read_pdu(4, 2), 2),
+    (struct.pack(">BHH", 6, 0, 1) + b"\x00", 3), (read_pdu(50, 1), 2), (read_pdu(160, 9), 2), (read_pdu(4, 2), 2),
     (struct.pack(">BHH", 6, 100, 1), 2), (write_pdu(4, [0, 0]), 2),
     *((bytes([fc]) + b"\x00\x00\x00\x01", 1) for fc in (1, 2, 5, 7, 8, 11, 12, 15, 17, 20, 22, 23, 24, 43, 0x80, 0x83, 0xFF)),
 ]
@@ -199,6 +199,23 @@ def test_other_unit_ids_get_no_answer(tmp_path):
             c.close()
 
     assert _serve(_cfg(tmp_path), body) == [0]  # the broadcast write to unit 0 was not applied either
+
+
+def test_unit_255_is_answered_beside_the_configured_unit_unless_configured_away(tmp_path):
+    """The TCP guide's 0xFF (a device addressed by IP) is answered, with 255 in the reply; ``accept_unit_ids: []`` drops it."""
+    def body(d, port):
+        c = RawModbusTcp(port, unit=255)
+        try:
+            c.sock.settimeout(0.5)
+            try:
+                return c.read(132, 2)
+            except socket.timeout:
+                return None
+        finally:
+            c.close()
+
+    assert _serve(_cfg(tmp_path / "default"), body) == [0x3F80, 0]
+    assert _serve(_cfg(tmp_path / "off", accept_unit_ids=[]), body) is None
 
 
 # --- who may do what -------------------------------------------------------------------------------
