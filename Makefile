@@ -9,7 +9,7 @@ comma  := ,
 stamp   = $(VENV)/.bootstrap-$(subst $(comma),-,$(1))
 DEMO_OUT ?= .cache/demo
 
-.PHONY: demo test lint bench clean kicad-models
+.PHONY: demo test test-wallclock lint bench clean kicad-models
 
 $(call stamp,$(EXTRAS)) $(call stamp,$(DEMO_EXTRAS)): pyproject.toml scripts/bootstrap.sh
 	bash scripts/bootstrap.sh $(VENV) $(subst -,$(comma),$(patsubst $(VENV)/.bootstrap-%,%,$@))
@@ -20,7 +20,11 @@ demo: $(call stamp,$(DEMO_EXTRAS))
 
 test: $(call stamp,$(EXTRAS))
 	$(PY) -m ruff check .
-	PINSPECT_EXTRAS=$(EXTRAS) $(PY) -m pytest -q
+	PINSPECT_EXTRAS=$(EXTRAS) $(PY) -m pytest -q -m "not wallclock"
+
+# the tests that assert wall-clock bounds: run them where the machine is quiet
+test-wallclock: $(call stamp,$(EXTRAS))
+	PINSPECT_EXTRAS=$(EXTRAS) $(PY) -m pytest -q -m wallclock
 
 lint: $(call stamp,$(EXTRAS))
 	$(PY) -m ruff check .
