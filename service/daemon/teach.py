@@ -32,7 +32,7 @@ def teach_refusal(bundle: Bundle, result: InspectionResult, limits: dict) -> tup
     teaches, and only at most ``limits`` (the config's ``teach:``) from the bundle's nominal grasp."""
     if not result.accept or result.g_T_obj is None:
         return ErrorCode.TEACH_FAILED, result.message or result.code.name.lower()
-    shift_mm, turn_deg = _offset_from_nominal(bundle, np.asarray(result.g_T_obj, dtype=np.float64).reshape(4, 4))
+    shift_mm, turn_deg = offset_from_nominal(bundle, np.asarray(result.g_T_obj, dtype=np.float64).reshape(4, 4))
     if shift_mm > limits["max_offset_mm"] or abs(turn_deg) > limits["max_offset_deg"]:
         return ErrorCode.TEACH_OUT_OF_RANGE, (
             f"the part lies {shift_mm:.3f} mm and {turn_deg:.2f} deg from the nominal grasp (teach.max_offset_mm "
@@ -40,7 +40,7 @@ def teach_refusal(bundle: Bundle, result: InspectionResult, limits: dict) -> tup
     return None
 
 
-def _offset_from_nominal(bundle: Bundle, g_T_obj: np.ndarray) -> tuple[float, float]:
+def offset_from_nominal(bundle: Bundle, g_T_obj: np.ndarray) -> tuple[float, float]:
     """(shift in the finger plane mm, turn about the closing axis deg) of ``g_T_obj`` from the bundle's grasp."""
     d = g_T_obj @ T.invert(np.asarray(bundle.manifest["grasp"]["g_T_obj"], dtype=np.float64))
     return math.hypot(d[0, 3], d[1, 3]), math.degrees(math.atan2(d[1, 0], d[0, 0]))

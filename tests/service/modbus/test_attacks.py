@@ -22,7 +22,7 @@ import pytest
 from bundle_support import make_bundle
 from daemon_support import factory, port_of, running, wait_until, write_config
 from modbus_support import RawModbusTcp, frame, read_pdu, write_pdu
-from service.daemon.app import _offset_from_nominal
+from service.daemon.teach import offset_from_nominal
 from service.core.errors import UserError
 from service.modbus.client import PlcClient
 from service.modbus.events import ProtocolEvents
@@ -273,7 +273,7 @@ def test_the_teach_offset_is_measured_in_the_finger_plane_and_about_the_closing_
     bundle = types.SimpleNamespace(manifest={"grasp": {"g_T_obj": nominal.tolist()}})
     c, s = np.cos(np.radians(3.5)), np.sin(np.radians(3.5))
     taught = np.array([[c, -s, 0, 0.6], [s, c, 0, -0.8], [0, 0, 1, 0], [0, 0, 0, 1]]) @ nominal
-    shift_mm, turn_deg = _offset_from_nominal(bundle, taught)
+    shift_mm, turn_deg = offset_from_nominal(bundle, taught)
     assert shift_mm == pytest.approx(1.0) and turn_deg == pytest.approx(3.5)
 
 
