@@ -342,9 +342,9 @@ class Daemon:
                  ", taught reference" if r.reference_g_T_obj is not None else "")
         if self.started.is_set():
             self._status_changed()
-        cam = r.bundle.manifest["camera"]
-        for c in self.cameras.values():
-            c.camera.frame_size = (cam["width"], cam["height"])  # file sources check headers against it
+        sizes = r.camera_sizes(self.cfg["camera"]["id"])
+        for camera_id, c in self.cameras.items():
+            c.camera.frame_size = sizes.get(camera_id)  # each camera's own view size: file sources check headers
         return None
 
     async def _recipe_command(self, args: dict) -> None:

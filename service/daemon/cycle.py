@@ -80,10 +80,11 @@ class Cycle:
             return Outcome(InspectionResult(ResultCode.CAMERA_FAULT, message=str(e)), error=code)
         self.image.frame_acquired()
         frame = frames[0]
-        cam = r.bundle.manifest["camera"]
-        for f in frames:
-            if f.shape != (cam["height"], cam["width"]):
-                message = f"frame {f.shape[1]}x{f.shape[0]} px, the bundle's camera is {cam['width']}x{cam['height']}"
+        views = range(len(frames)) if r.cameras is not None else [view or 0]
+        for k, f in zip(views, frames):  # each frame against its own view's camera
+            width, height = r.view_size(k)
+            if f.shape != (height, width):
+                message = f"view {k}: frame {f.shape[1]}x{f.shape[0]} px, the bundle's camera is {width}x{height} px"
                 return Outcome(InspectionResult(ResultCode.CAMERA_FAULT, message=message), f, ErrorCode.BAD_FRAME)
         t1 = time.perf_counter()
         timings = {"grab": 1000 * (t1 - t0)}

@@ -19,7 +19,7 @@ from typing import Any, Callable
 import numpy as np
 
 from service.bundle.archive import Bundle, BundleError
-from service.bundle.contract import view_count
+from service.bundle.contract import view_count, view_manifest
 from service.core.errors import UserError
 from service.daemon.state import StateDir
 from service.daemon.worker import Worker
@@ -40,6 +40,20 @@ class ActiveRecipe:
     cameras: tuple | None = None  # views of different cameras: each view's camera id, all grabbed at one trigger
     pending: list = field(default_factory=list)  # the current part's views measured so far (several views)
     fallback: str = ""  # why the part's active version did not load (the last good one serves), "" when it did
+
+    def view_size(self, view: int) -> tuple[int, int]:
+        """(width, height) px of view ``view``'s own camera in the bundle."""
+        cam = view_manifest(self.bundle.manifest, view)["camera"]
+        return cam["width"], cam["height"]
+
+    def camera_sizes(self, main_camera: str) -> dict[str, tuple[int, int] | None]:
+        """Per camera id, the frame size this recipe takes from it: the size of the views it serves (None where
+        they differ); a recipe of one camera takes every view from ``main_camera``."""
+        ids = self.cameras or (main_camera,) * self.views
+        sizes: dict[str, set] = {}
+        for view, camera in enumerate(ids):
+            sizes.setdefault(camera, set()).add(self.view_size(view))
+        return {camera: next(iter(s)) if len(s) == 1 else None for camera, s in sizes.items()}
 
 
 def with_min_score(bundle: Bundle, min_score: float | None) -> Bundle:

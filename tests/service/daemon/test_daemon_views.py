@@ -139,3 +139,27 @@ def test_a_bundle_naming_a_camera_the_config_lacks_is_refused(tmp_path):
     cfg = write_config(tmp_path, {"recipes": [{"number": 1, "bundle": str(bundle)}]}, frames=(10, 30))
     out = _plc_sim(cfg, views_factory(), cycles=0, recipe=1)
     assert not out["ok"] and out["recipe_load"]["error_code"] == ErrorCode.BUNDLE_INVALID
+
+
+def test_two_cameras_of_different_sizes_each_sized_by_its_own_view(tmp_path):
+    """Each camera's frames are checked against its own view's camera (issue 26, 5): a 100x70 second camera
+    beside the 80x60 first one is inspected, and a frame of the first camera's size from it is a bad frame."""
+    import cv2
+    import numpy as np
+
+    manifest = two_view_manifest()
+    manifest["views"][0].update(camera_id="cam1", camera={**manifest["camera"], "width": 100, "height": 70,
+                                                          "cx": 49.5, "cy": 34.5})
+    arrays = {**two_view_arrays(), "view1_finger_mask_bits": np.packbits(np.zeros(100 * 70, bool))}
+    bundle = write_bundle(tmp_path / "two_sizes.pinb", manifest, arrays)
+    (tmp_path / "frames1").mkdir()
+    for i, (value, shape) in enumerate([(70, (70, 100)), (90, (70, 100)), (50, (60, 80))]):
+        cv2.imwrite(str(tmp_path / "frames1" / f"frame_{i:04d}.png"), np.full(shape, value, np.uint8))
+    cfg = write_config(tmp_path, {"recipes": [{"number": 1, "bundle": str(bundle)}], "startup_recipe": 1,
+                                  "more_cameras": [{"id": "cam1", "source": "replay", "path": "frames1"}]},
+                       frames=(10, 30, 40))
+    make = views_factory()
+    out = _plc_sim(cfg, make, cycles=3)
+    assert [c["code_name"] for c in out["cycles"]] == ["accept", "accept", "camera_fault"], out
+    assert [c["dx_mm"] for c in out["cycles"][:2]] == [pytest.approx(0.4), pytest.approx(0.6)]
+    assert make.made[-1].calls == [(0, 10.0), (1, 70.0), (0, 30.0), (1, 90.0)]
