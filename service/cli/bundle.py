@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from service.cli.common import add_config_flag
+from service.cli.common import add_config_flag, needs_action
 from service.core.cli_support import Report, add_json_flag
 from service.daemon.config import DEFAULT_PATH, load_config
 
@@ -73,6 +73,7 @@ def add_commands(sub) -> None:
     """Register this group's commands on the ``pinspect`` sub-parser."""
     bundle = sub.add_parser("bundle", help="the device's bundle store: install, list, activate, rollback, remove, verify")
     commands = bundle.add_subparsers(metavar="ACTION")
+    needs_action(bundle, commands)
 
     def action(name, func, help):
         p = commands.add_parser(name, help=help)

@@ -7,10 +7,10 @@ import asyncio
 import importlib.util
 import logging
 
-from service.cli.common import add_config_flag
+from service.cli.common import add_config_flag, quiet_pymodbus
 from service.core.cli_support import Report, add_json_flag, extra_needed
 from service.core.errors import UserError
-from service.daemon.config import load_config
+from service.daemon.config import check_files, load_config
 
 
 def _run(args) -> Report:
@@ -22,6 +22,7 @@ def _run(args) -> Report:
         # refuse at start: the camera runner would retry a camera that can never open
         raise extra_needed("oak", f"{args.config}: camera.source depthai")
     if args.validate_config:
+        check_files(cfg)  # the daemon starts without them (a state the PLC sees); a check says they are missing
         return Report({"config": str(args.config), "valid": True}, f"{args.config}: valid")
     handler = configure_logging()
     try:
@@ -46,7 +47,7 @@ def _view_order(text: str | None) -> list[int] | None:
 def _plc_sim(args) -> Report:
     from service.modbus.plc_sim import run_plc_sim
 
-    logging.getLogger("pymodbus").setLevel(logging.ERROR)  # its connect warnings repeat our one-line errors
+    quiet_pymodbus()
     if args.poll_ms < 0:
         raise UserError(f"--poll-ms {args.poll_ms}: must be >= 0")
     out = asyncio.run(
@@ -96,11 +97,15 @@ def _status(args) -> Report:
     if d is None:
         lines = [f"{state_dir}: the daemon has not run here"]
     else:
-        running = f"running (pid {d['pid']})" if d.get("running") else "not running"
+        modbus = f"modbus {d['modbus'][0]}:{d['modbus'][1]}" if d.get("modbus") else "modbus not open"
         recipe = f"recipe {d['active_recipe']} ({d['part']['id']} v{d['part']['version']})" if d.get("part") else "no recipe"
-        camera = "camera ok" if d.get("camera_ok") else f"camera fault: {d.get('camera_fault')}"
-        kernels = f", {kernels_line(d['kernels'])}" if d.get("kernels") else ""  # a state folder of an older version has none
-        lines = [f"pinspect: {running}, modbus {d.get('modbus')}, {recipe}, {camera}{kernels}"]
+        if d.get("running"):
+            camera = "camera ok" if d.get("camera_ok") else f"camera fault: {d.get('camera_fault')}"
+            kernels = f", {kernels_line(d['kernels'])}" if d.get("kernels") else ""  # a state folder of an older version has none
+            lines = [f"pinspect: running (pid {d['pid']}), {modbus}, {recipe}, {camera}{kernels}"]
+        else:  # what a stopped daemon last served; its camera state is not known now
+            at = f" {d['updated_at']}" if d.get("updated_at") else ""
+            lines = [f"pinspect: not running (its last status{at}: {modbus}, {recipe})"]
     r = s["last_result"]
     if r:
         lines.append(

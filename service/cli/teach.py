@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import asyncio
 
-from service.cli.common import add_config_flag
+from service.cli.common import add_config_flag, quiet_pymodbus
 from service.core.cli_support import Report, add_json_flag
 from service.daemon.config import load_config
 
@@ -24,6 +24,7 @@ def _teach(args) -> Report:
         return Report(out, text, ok=out["ok"])
     from service.modbus.plc_sim import teach_reference
 
+    quiet_pymodbus()
     m = cfg["modbus"]
     host = "127.0.0.1" if m["host"] in ("0.0.0.0", "::") else m["host"]
     out = asyncio.run(teach_reference(host, m["port"], recipe=args.recipe, unit_id=m["unit_id"], word_order=m["word_order"],

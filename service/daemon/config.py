@@ -217,7 +217,7 @@ def load_config(path: str | Path) -> dict:
         return str((base / p)) if p and not Path(p).is_absolute() else p
 
     ids = set()
-    for where, cam in [("camera", cfg["camera"])] + [(f"more_cameras[{i}]", c) for i, c in enumerate(cfg["more_cameras"])]:
+    for where, cam in _cameras(cfg):
         if cam["source"] in ("replay", "folder") and not cam["path"]:
             raise ConfigError(f"{path}: {where}.path: required for the {cam['source']} source")
         if cam["id"] in ids:
@@ -245,3 +245,21 @@ def load_config(path: str | Path) -> dict:
     cfg["state"]["dir"] = resolve(cfg["state"]["dir"])
     cfg["source"] = str(path)
     return cfg
+
+
+def _cameras(cfg: dict) -> list[tuple[str, dict]]:
+    """(key, section) of every camera: ``camera`` and each of ``more_cameras``."""
+    return [("camera", cfg["camera"])] + [(f"more_cameras[{i}]", c) for i, c in enumerate(cfg["more_cameras"])]
+
+
+def check_files(cfg: dict) -> None:
+    """``ConfigError`` for the first file a loaded config names that does not exist (a recipe's bundle, a file
+    camera's frames): the daemon starts without them, as a state the PLC sees; ``--validate-config`` says so."""
+    for i, r in enumerate(cfg["recipes"]):
+        if r["bundle"] and not Path(r["bundle"]).is_file():
+            raise ConfigError(f"{cfg['source']}: recipes[{i}].bundle: {r['bundle']}: no such file")
+    for where, cam in _cameras(cfg):
+        path = Path(cam["path"])
+        if cam["source"] == "replay" and not path.is_dir() or cam["source"] == "folder" and not path.exists():
+            kind = "folder" if cam["source"] == "replay" else "file or folder"
+            raise ConfigError(f"{cfg['source']}: {where}.path: {cam['path']}: no such {kind}")

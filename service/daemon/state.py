@@ -171,8 +171,9 @@ class StateDir:
     def summary(self) -> dict:
         """What a technician asks first: is it running, which recipe, last result, last rejected frame."""
         status = _read_json(self.path / STATUS)
-        if status and not _pid_alive(status.get("pid")):
-            status = {**status, "running": False}
+        if status and not (status.get("running") and _pid_alive(status.get("pid"))):
+            # stopped, or gone without saying so: what it last said of its camera is not true now
+            status = {**status, "running": False, "camera_ok": None, "camera_fault": None}
         teach = {}
         for f in sorted((self.path / TEACH).glob("recipe-*.json")):
             doc = _read_json(f)

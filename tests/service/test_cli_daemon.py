@@ -76,8 +76,43 @@ def test_plc_sim_and_status_against_a_running_daemon(tmp_path, capsys):
             time.sleep(0.02)
         assert main(["status", "--config", cfg["source"]]) == 0
         text = capsys.readouterr().out
-        assert f"running (pid {proc.pid})" in text and "last result #4" in text and "last rejected image: none" in text
+        assert f"running (pid {proc.pid}), modbus 127.0.0.1:{port}, no recipe, camera ok" in text
+        assert "last result #4" in text and "last rejected image: none" in text
     finally:
         proc.send_signal(signal.SIGTERM)
         assert proc.wait(timeout=5) == 0, proc.stderr.read()
         proc.stderr.close()
+    # stopped: what it last served, never "camera ok" for a camera nobody holds now
+    assert main(["status", "--config", cfg["source"]]) == 0
+    first = capsys.readouterr().out.splitlines()[0]
+    assert first.startswith("pinspect: not running (its last status ") and f"modbus 127.0.0.1:{port}, no recipe)" in first
+    assert "camera" not in first
+
+
+def test_validate_config_refuses_a_missing_bundle_or_camera_folder(tmp_path, capsys):
+    cfg = write_config(tmp_path, {"recipes": [{"number": 1, "bundle": "gone.pinb"}]})
+    err = _one_line_error(capsys, ["run", "--config", cfg["source"], "--validate-config"])
+    assert err.endswith(f"pinspect.yaml: recipes[0].bundle: {tmp_path / 'gone.pinb'}: no such file")
+    cfg = write_config(tmp_path, {"camera": {"path": "no-frames"}}, name="cam.yaml")
+    err = _one_line_error(capsys, ["run", "--config", cfg["source"], "--validate-config"])
+    assert err.endswith(f"cam.yaml: camera.path: {tmp_path / 'no-frames'}: no such folder")
+    cfg = write_config(tmp_path, name="good.yaml")
+    assert main(["run", "--config", cfg["source"], "--validate-config"]) == 0
+    assert capsys.readouterr().out.strip().endswith("good.yaml: valid")
+
+
+def test_teach_against_a_stopped_daemon_is_one_line(tmp_path):
+    """Only our line on stderr: pymodbus' own "Failed to connect" warning is not repeated before it."""
+    cfg = write_config(tmp_path)
+    out = subprocess.run([sys.executable, "-m", "service.cli", "teach", "--config", cfg["source"], "--timeout", "1"],
+                         capture_output=True, text=True, timeout=60)
+    assert out.returncode == 2
+    assert out.stderr.splitlines() == [f"pinspect: error: cannot connect to a Modbus server at 127.0.0.1:{cfg['modbus']['port']}"]
+
+
+def test_bundle_without_an_action_shows_its_own_help(capsys):
+    assert main(["bundle"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("usage: pinspect bundle") and "rollback" in err and "plc-sim" not in err
+    assert err.strip().splitlines()[-1] == ("pinspect: error: pinspect bundle: give an action: install, list, activate, "
+                                            "remove, rollback, verify")
