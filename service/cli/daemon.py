@@ -85,6 +85,7 @@ def _plc_sim(args) -> Report:
 
 
 def _status(args) -> Report:
+    from service.cli.capture import capture_line
     from service.daemon.state import StateDir
     from service.daemon.status import kernels_line
 
@@ -114,6 +115,8 @@ def _status(args) -> Report:
         )
     for number, t in s["teach_references"].items():
         lines.append(f"recipe {number}: reference taught {t['taught_at']} ({t['part_id']} v{t['part_version']})")
+    if s["capture"]:
+        lines.append(capture_line(s["capture"]))
     lines.append(f"last rejected image: {s['last_rejected_image'] or 'none'}")
     return Report(s, "\n".join(lines))
 

@@ -40,7 +40,7 @@ from service.bundle.store import store_for
 from service.cameras import Camera, make_camera
 from service.cameras.runner import CameraRunner
 from service.core.errors import UserError
-from service.daemon import status
+from service.daemon import capture, status
 from service.daemon.cycle import Cycle
 from service.daemon.health import Health
 from service.daemon.recipes import ActiveRecipe, RecipeBook
@@ -119,6 +119,7 @@ class Daemon:
         self._saved_result: dict | None = None
         self._result_pending = asyncio.Event()
         self._switch_interval = sys.getswitchinterval()
+        self.capture = capture.Capture(self.state.path, spawn=self._spawn)
         from service.web.board import Board  # the web modules need the `device` extra (aiohttp, prometheus_client)
         from service.web.metrics import Metrics
 
@@ -130,7 +131,7 @@ class Daemon:
         self.cycle = Cycle(image=self.image, camera=self.camera, cameras=self.cameras, worker=self._inspect,
                            timeouts=config["timeouts"], metrics=self.metrics, board=self.board, state=self.state,
                            background=self._background, spawn=self._spawn, overlay_shown=lambda: self.web is not None,
-                           on_result=self._result_ready)
+                           on_result=self._result_ready, capture=self.capture)
         self.health = Health(image=self.image, worker=self._inspect, notifier=self.notifier, config=config,
                              status_line=self._status_line, changed=self._status_changed)
 
@@ -178,6 +179,7 @@ class Daemon:
                 asyncio.create_task(self._command_loop(), name="commands"),
                 asyncio.create_task(self.health.heartbeat(), name="heartbeat"),
                 asyncio.create_task(self._result_writer(), name="last-result"),
+                asyncio.create_task(self._capture_requests(), name="capture-requests"),
             ]
             if self.notifier.watchdog_interval_s:
                 self._tasks.append(asyncio.create_task(self.health.watchdog(self.healthy), name="watchdog"))
@@ -216,6 +218,7 @@ class Daemon:
         if self.endpoint is not None:
             await self.endpoint.stop()
         await asyncio.gather(*(c.stop(timeout_s=1.0) for c in self.cameras.values()))
+        await self.capture.stop()
         try:
             if self._latest_result is not self._saved_result:
                 await asyncio.wait_for(self._io.run(self.state.save_last_result, self._latest_result), 0.25)
@@ -291,6 +294,26 @@ class Daemon:
             await self._background(self.state.save_last_result, doc)
             self._saved_result = doc
             await asyncio.sleep(_LAST_RESULT_PERIOD_S)
+
+    # --- capture (service.daemon.capture) -------------------------------------------------------
+    async def start_capture(self, folder, frames: int, *, source: str, request_id: str = "") -> dict:
+        """The next ``frames`` triggers' frames into ``folder``; ``CaptureError`` (one line) when it cannot."""
+        return await self.capture.start(folder, frames, recipe=self.recipe, source=source, request_id=request_id)
+
+    async def _capture_requests(self) -> None:
+        """Takes ``pinspect capture``'s request file from the state folder (it reads the answer in capture.json)."""
+        while True:
+            await asyncio.sleep(capture.REQUEST_POLL_S)
+            request = await self._background(capture.take_request, self.state.path)
+            if request is None:
+                continue
+            try:
+                await self.start_capture(request["dir"], request["frames"], source="pinspect capture",
+                                         request_id=request["id"])
+            except capture.CaptureError:
+                pass  # logged and written to capture.json for the command line
+            except Exception:  # a bug must not end the requests' task (nor the daemon's health)
+                log.exception("capture: the request %s failed", request)
 
     # --- commands ------------------------------------------------------------------------------
     def _on_command(self, command: Command, args: dict) -> None:

@@ -40,6 +40,7 @@ class Outcome:
     error: ErrorCode | None = None
     timings_ms: dict = field(default_factory=dict)
     measurement: Any = None  # a non-final view's ``ViewMeasurement`` (no result yet: VIEW_DONE)
+    frames: tuple = ()  # every frame the trigger grabbed (one per camera), as grabbed
 
 
 class Cycle:
@@ -47,16 +48,19 @@ class Cycle:
 
     ``background(fn, *args)`` runs a state write on the I/O thread (failures logged), ``spawn(coro)``
     keeps a task referenced until done, ``overlay_shown()`` says whether the page shows overlays, and
-    ``on_result(doc)`` takes each published result's document (last_result.json).
+    ``on_result(doc)`` takes each published result's document (last_result.json); ``capture``
+    (``service.daemon.capture``) is offered each published result's frames.
     """
 
     def __init__(self, *, image: RegisterImage, camera: CameraRunner, cameras: dict, worker: Worker, timeouts: dict,
                  metrics, board, state: StateDir, background: Callable, spawn: Callable, overlay_shown: Callable[[], bool],
-                 on_result: Callable[[dict], None]):
+                 on_result: Callable[[dict], None], capture):
         self.image, self.camera, self.cameras, self._inspect, self.timeouts = image, camera, cameras, worker, timeouts
         self.metrics, self.board, self.state = metrics, board, state
         self._background, self._spawn, self._overlay_shown, self._on_result = background, spawn, overlay_shown, on_result
+        self.capture = capture
         self.count = 0
+        self._view_frames: list = []  # the current part's earlier views' frames (one camera, several views)
 
     async def grab_and_inspect(self, r: ActiveRecipe | None, trigger_ns: int, reference, *, view: int | None = None) -> Outcome:
         """Grab a frame exposed after the trigger and inspect it; every failure becomes a reject.
@@ -79,6 +83,13 @@ class Cycle:
             code = ErrorCode.CAMERA_FAULT if e.lost or not all(c.ok for c in runners) else ErrorCode.BAD_FRAME
             return Outcome(InspectionResult(ResultCode.CAMERA_FAULT, message=str(e)), error=code)
         self.image.frame_acquired()
+        out = await self._inspect_grabbed(r, frames, reference, view, t0)
+        out.frames = tuple(frames)
+        return out
+
+    async def _inspect_grabbed(self, r: ActiveRecipe, frames: list, reference, view: int | None, t0: float) -> Outcome:
+        """The grabbed frames, each checked against its view's camera, inspected; every failure a reject."""
+        t = self.timeouts
         frame = frames[0]
         views = range(len(frames)) if r.cameras is not None else [view or 0]
         for k, f in zip(views, frames):  # each frame against its own view's camera
@@ -132,16 +143,19 @@ class Cycle:
             self.publish(r, args, out, view=view)
             return
         out = await self.grab_and_inspect(r, args["trigger_ns"], r.reference_g_T_obj, view=view)
+        frames = self._view_frames[:view] + list(out.frames)
         if out.measurement is not None:
             r.pending.append(out.measurement)
+            self._view_frames = frames
             self.image.view_done(view)
             log.info("cycle: view %d of %d measured (%.0f ms), VIEW_DONE", view, r.views, out.timings_ms.get("inspect", 0))
             return
         r.pending.clear()
-        self.publish(r, args, out, view=view)
+        self.publish(r, args, out, view=view, frames=frames)
 
-    def publish(self, r: ActiveRecipe | None, args: dict, out: Outcome, *, view: int = 0) -> None:
-        """The result block for the PLC, the cycle's log line, and its state files (in the background)."""
+    def publish(self, r: ActiveRecipe | None, args: dict, out: Outcome, *, view: int = 0, frames: list | None = None) -> None:
+        """The result block for the PLC, the cycle's log line, and its state files and capture (in the
+        background); ``frames`` the part's frames of every view (default the trigger's own)."""
         if out.error is not None:
             self.image.set_error(out.error)
         cycle_ms = (time.monotonic_ns() - args["trigger_ns"]) / 1e6
@@ -160,7 +174,7 @@ class Cycle:
             "daemon_timings_ms": out.timings_ms,
             "error_code": error,
         }
-        self._spawn(self._after(doc, out, r.inspector if r else None))
+        self._spawn(self._after(doc, out, r, list(out.frames) if frames is None else frames))
 
     def abort(self, r: ActiveRecipe | None, args: dict, message: str) -> None:
         """A trigger whose handler raised (a bug): INTERNAL_ERROR to the PLC, so it never waits on BUSY forever."""
@@ -174,12 +188,14 @@ class Cycle:
         self.board.post({**result.to_dict(), "result_id": result_id, "tag": args["tag"], "cycle_ms": cycle_ms,
                          "error_code": "inspection_error", "at": now_iso()})
 
-    async def _after(self, doc: dict, out: Outcome, inspector) -> None:
-        """After a result is published: to the page at once, then on the I/O thread (off the PLC's critical
-        path) its overlay, drawn and encoded once where the page or a kept reject shows it, and for a reject
-        the kept frame, overlay and result."""
+    async def _after(self, doc: dict, out: Outcome, r: ActiveRecipe | None, frames: list) -> None:
+        """After a result is published: to the page and a capture in progress at once, then on the I/O thread
+        (off the PLC's critical path) its overlay, drawn and encoded once where the page or a kept reject shows
+        it, and for a reject the kept frame, overlay and result."""
         doc["at"] = now_iso()
         self.board.post(doc)
+        self.capture.offer(r, frames, doc)
+        inspector = r.inspector if r else None
         serial = self.board.serial
         reject = not out.result.accept and out.frame is not None
         # drawn only for someone to see it: the page (web.enabled) or a kept reject

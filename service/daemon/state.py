@@ -5,6 +5,7 @@ Layout (``state.dir`` in the config, default ``/var/lib/pinspect``)::
     teach/recipe-<N>.json   taught in-hand pose g_T_obj (4x4, mm) per recipe; survives restarts
     status.json             the running daemon: pid, start time, active recipe and bundle, camera state
     last_result.json        the last cycle's result (code, dx/dy/dθ, pins, timings)
+    capture.json            the latest capture's state (service.daemon.capture); capture_request.json its request
     rejected/<time>-r<RESULT_ID>-<code>.png           the frame of a rejected part (lossless, 8/16-bit)
     rejected/<time>-r<RESULT_ID>-<code>.overlay.jpg   what the device saw on it (service.vision.overlay)
     rejected/<time>-r<RESULT_ID>-<code>.json          the result (code, correction, pins, timings)
@@ -32,6 +33,7 @@ TEACH = "teach"
 REJECTED = "rejected"
 STATUS = "status.json"
 LAST_RESULT = "last_result.json"
+CAPTURE = "capture.json"
 OVERLAY_SUFFIX = ".overlay.jpg"
 
 
@@ -184,6 +186,7 @@ class StateDir:
             "state_dir": str(self.path),
             "daemon": status,
             "last_result": _read_json(self.path / LAST_RESULT),
+            "capture": _read_json(self.path / CAPTURE),
             "teach_references": teach,
             "last_rejected_image": str(rejected) if rejected else None,
             "rejected_images": len(self._rejected_files()) if rejected else 0,

@@ -54,4 +54,4 @@ def device_doc(d) -> dict:
                 "min_score": r["min_score"]} for r in d.cfg["recipes"]]
     return {**status_doc(d), "status_line": status_line(d), "recipes": recipes, "store": store,
             "camera": {k: v for k, v in d.cfg["camera"].items() if k != "path"},
-            "actions": d.cfg["web"]["actions"], "cycles": d.cycles}
+            "actions": d.cfg["web"]["actions"], "cycles": d.cycles, "capture": d.capture.doc()}

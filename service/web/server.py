@@ -13,6 +13,8 @@ Routes (``web.host:web.port``, 127.0.0.1:8080 by default)::
     GET  /api/rejects       the kept rejects, newest first; GET /rejects/NAME one of their files
     GET  /metrics           Prometheus text format
     POST /api/action/trigger|teach|recipe   only with web.actions: true and ``Authorization: Bearer TOKEN``
+    POST /api/action/capture   {"frames": N, "folder": NAME}: the next N triggers' frames into state.dir/captures/NAME
+                               (``service.daemon.capture``), under the same rule
 
 Never a stall for an inspection: handlers on the loop only hand out bytes prepared elsewhere or
 decode a few registers; file reads, the live view's focus figure and JPEG run on the page's own
@@ -34,6 +36,7 @@ import numpy as np
 from aiohttp import web
 
 from service.cameras import CameraError
+from service.daemon.capture import CaptureError, page_folder
 from service.daemon.state import dumps
 from service.daemon.worker import Worker
 from service.modbus import registers as R
@@ -184,20 +187,36 @@ class PageServer:
             log.warning("web: refused %s from %s: wrong or missing token", request.path, request.remote)
             raise web.HTTPUnauthorized(text="wrong or missing token", headers={"WWW-Authenticate": "Bearer"})
         action = request.match_info["action"]
+        source = f"web {request.remote}"
+        if action == "capture":
+            return await self._capture(request, source)
         commands = {"trigger": Command.TRIGGER, "teach": Command.TEACH, "recipe": Command.RECIPE_LOAD}
         if action not in commands:
-            raise web.HTTPNotFound(text=f"no action {action!r} (trigger, teach, recipe)")
+            raise web.HTTPNotFound(text=f"no action {action!r} (trigger, teach, recipe, capture)")
         recipe = None
         if action == "recipe":
             try:
                 recipe = int((await request.json())["recipe"])
             except (ValueError, KeyError, TypeError):
                 raise web.HTTPBadRequest(text='recipe: send {"recipe": N}') from None
-        source = f"web {request.remote}"
         log.info("web: %s requested by %s", action, source)
         if not self.d.image.request(commands[action], source=source, recipe=recipe):
             raise web.HTTPConflict(text="the device is busy or offline")
         return web.json_response({"ok": True, "action": action})
+
+    async def _capture(self, request: web.Request, source: str) -> web.Response:
+        """The page's capture: N triggers into a folder under the state folder (never a path of the sender's)."""
+        try:
+            body = await request.json()
+            frames, folder = int(body["frames"]), page_folder(self.d.state.path, body["folder"])
+        except (ValueError, KeyError, TypeError, CaptureError) as e:
+            why = str(e) if isinstance(e, CaptureError) else 'send {"frames": N, "folder": "NAME"}'
+            raise web.HTTPBadRequest(text=f"capture: {why}") from None
+        try:
+            doc = await self.d.start_capture(folder, frames, source=source)
+        except CaptureError as e:
+            raise web.HTTPConflict(text=f"capture: {e}") from None
+        return web.json_response({"ok": True, "action": "capture", "capture": doc}, dumps=dumps)
 
 
 def _live_picture(frame: np.ndarray) -> tuple[bytes, dict]:

@@ -96,6 +96,7 @@ async function refreshDevice() {
     const d = await (await fetch("api/device")).json();
     $("#status-line").textContent = d.status_line;
     $("#actions").hidden = !d.actions;
+    renderCapture(d.capture);
     fill($("#recipes"), d.recipes, (row, r) => {
       cell(row, `recipe ${r.number}${r.number === d.active_recipe ? " (active)" : ""}`);
       cell(row, r.part ? `part ${r.part}` : r.bundle);
@@ -121,12 +122,24 @@ async function refreshDevice() {
   setTimeout(refreshDevice, 3000);
 }
 
+function renderCapture(c) {  // service/daemon/capture.py's doc(): idle, or the latest capture
+  $("#capture-state").textContent = !c || c.state === "idle" ? "" :
+    `capture ${c.state}: ${c.frames_saved} of ${c.frames_wanted} frames in ${c.dir}${c.error ? ": " + c.error : ""}`;
+}
+
+const actionBodies = {
+  recipe: () => ({ recipe: Number($("#recipe-number").value) }),
+  capture: () => ({ frames: Number($("#capture-frames").value), folder: $("#capture-folder").value }),
+};
+
 for (const b of document.querySelectorAll("#actions button")) {
   b.onclick = async () => {
-    const body = b.dataset.action === "recipe" ? JSON.stringify({ recipe: Number($("#recipe-number").value) }) : "{}";
+    const body = JSON.stringify((actionBodies[b.dataset.action] || (() => ({})))());
     const r = await fetch(`api/action/${b.dataset.action}`, {
       method: "POST", body, headers: { "Authorization": "Bearer " + $("#token").value, "Content-Type": "application/json" },
     });
+    const answer = r.ok ? await r.json() : null;
+    if (answer && answer.capture) renderCapture(answer.capture);
     $("#action-result").textContent = r.ok ? `${b.dataset.action}: sent` : `${b.dataset.action}: ${r.status} ${await r.text()}`;
   };
 }

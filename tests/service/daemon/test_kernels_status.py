@@ -31,10 +31,14 @@ def test_the_kernel_form_is_said_in_the_log_the_status_the_page_and_the_metrics(
                 async with s.get(f"{base}/metrics") as r:
                     metrics = {(m.name, frozenset(m.labels.items())): m.value
                                for f in text_string_to_metric_families(await r.text()) for m in f.samples}
-            return device, metrics
+            capsys.readouterr()
+            as_json = await asyncio.to_thread(cli, ["status", "--state-dir", str(tmp_path / "state"), "--json"])
+            status_json = capsys.readouterr().out
+            as_text = await asyncio.to_thread(cli, ["status", "--state-dir", str(tmp_path / "state")])  # while it runs
+            return device, metrics, (as_json, status_json), (as_text, capsys.readouterr().out)
 
     with caplog.at_level(logging.INFO, logger="pinspect"):
-        device, metrics = asyncio.run(main())
+        device, metrics, status_json, status_text = asyncio.run(main())
     started = [r.getMessage() for r in caplog.records if r.getMessage().startswith("started: ")]
     assert len(started) == 1 and ", kernels compiled, " in started[0]
     assert device["kernels"] == {"form": "compiled", "state": "ready", "error": None}
@@ -42,11 +46,8 @@ def test_the_kernel_form_is_said_in_the_log_the_status_the_page_and_the_metrics(
     assert metrics[("pinspect_kernels_compiled", frozenset())] == 1.0
     assert metrics[("pinspect_kernels_state", frozenset({("pinspect_kernels_state", "ready")}))] == 1.0
     assert metrics[("pinspect_kernels_state", frozenset({("pinspect_kernels_state", "compiling")}))] == 0.0
-    capsys.readouterr()
-    assert cli(["status", "--state-dir", str(tmp_path / "state"), "--json"]) == 0
-    assert json.loads(capsys.readouterr().out)["daemon"]["kernels"]["form"] == "compiled"
-    assert cli(["status", "--state-dir", str(tmp_path / "state")]) == 0
-    assert "camera ok, kernels compiled" in capsys.readouterr().out
+    assert status_json[0] == 0 and json.loads(status_json[1])["daemon"]["kernels"]["form"] == "compiled"
+    assert status_text[0] == 0 and "camera ok, kernels compiled" in status_text[1]
 
 
 @pytest.mark.parametrize("status, line", [
