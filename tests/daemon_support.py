@@ -162,3 +162,18 @@ def views_factory():
 
     make.made = made
     return make
+
+
+def two_camera_config(tmp_path: Path, frames=(10, 30), frames1=(70, 90)) -> dict:
+    """A config whose recipe 1 is a two-view bundle of two cameras (view 1 seen by ``cam1``, a second replay
+    camera serving ``frames1``), loaded at start."""
+    from bundle_support import two_view_arrays, two_view_manifest
+
+    from service.bundle.archive import write_bundle
+
+    manifest = two_view_manifest()
+    manifest["views"][0]["camera_id"] = "cam1"
+    bundle = write_bundle(tmp_path / "two_cams.pinb", manifest, two_view_arrays())
+    write_frames(tmp_path / "frames1", frames1)
+    return write_config(tmp_path, {"recipes": [{"number": 1, "bundle": str(bundle)}], "startup_recipe": 1,
+                                   "more_cameras": [{"id": "cam1", "source": "replay", "path": "frames1"}]}, frames=frames)

@@ -8,9 +8,9 @@ import json
 import cv2
 import numpy as np
 import pytest
-
 from bundle_support import make_bundle, two_view_arrays, two_view_manifest
-from daemon_support import factory, port_of, running, views_factory, wait_until, write_config
+from daemon_support import factory, port_of, running, two_camera_config, views_factory, wait_until, write_config
+
 from service.bundle.archive import write_bundle
 from service.cameras.images import view_groups
 from service.cli import main
@@ -65,7 +65,8 @@ def test_capture_saves_the_next_n_triggers_as_grabbed(tmp_path, capsys):
     assert len(doc["bundle"]["sha256"]) == 64
     assert [(t["name"], t["files"], t["result_id"], t["code_name"]) for t in doc["triggers"]] == [
         (f"frame_000{i}", [f"frame_000{i}.png"], i + 1, plc["cycles"][i]["code_name"]) for i in (0, 1)]
-    assert [t["dx_mm"] for t in doc["triggers"]] == [pytest.approx(c["dx_mm"], abs=1e-4) for c in plc["cycles"][:2]]  # float32 registers
+    # the registers carry float32
+    assert [t["dx_mm"] for t in doc["triggers"]] == [pytest.approx(c["dx_mm"], abs=1e-4) for c in plc["cycles"][:2]]
     assert status_rc == 0 and f"capture done: 2 of 2 frames in {out_dir}" in status
 
 
@@ -91,14 +92,7 @@ def test_a_part_of_two_views_is_name_and_name_view1(tmp_path):
 
 
 def test_two_cameras_at_one_trigger_give_both_views(tmp_path):
-    manifest = two_view_manifest()
-    manifest["views"][0]["camera_id"] = "cam1"
-    bundle = write_bundle(tmp_path / "two_cams.pinb", manifest, two_view_arrays())
-    from daemon_support import write_frames
-
-    write_frames(tmp_path / "frames1", (70, 90))
-    cfg = write_config(tmp_path, {"recipes": [{"number": 1, "bundle": str(bundle)}], "startup_recipe": 1,
-                                  "more_cameras": [{"id": "cam1", "source": "replay", "path": "frames1"}]}, frames=(10, 30))
+    cfg = two_camera_config(tmp_path)
 
     async def run():
         async with running(cfg, inspector_factory=views_factory()) as d:
@@ -130,7 +124,7 @@ def test_a_bad_folder_or_a_stopped_daemon_is_one_line(tmp_path, capsys):
             return bad, used, full, too_many, plc, d.capture.doc()
 
     bad, used, full, too_many, plc, doc = asyncio.run(run())
-    for rc, out, err in (bad, used, too_many):
+    for rc, _, err in (bad, used, too_many):
         assert rc == 2 and len(err.strip().splitlines()) == 1 and "Traceback" not in err
     assert bad[2].strip() == f"pinspect: error: {tmp_path / 'a-file' / 'cap'}: not a writable folder (Not a directory)"
     assert used[2].strip().endswith("holds frames already (frame_*.png); capture into an empty folder")

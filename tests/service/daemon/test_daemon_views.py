@@ -10,7 +10,7 @@ import struct
 import pytest
 
 from bundle_support import two_view_arrays, two_view_manifest
-from daemon_support import port_of, running, views_factory, write_config, write_frames
+from daemon_support import port_of, running, two_camera_config, views_factory, write_config
 from modbus_support import RawModbusTcp
 from service.bundle.archive import write_bundle
 from service.modbus.client import PlcClient
@@ -117,12 +117,7 @@ def test_an_independent_master_drives_two_views_at_the_documented_addresses(tmp_
 
 
 def test_two_cameras_see_both_views_at_one_trigger_one_handshake(tmp_path):
-    manifest = two_view_manifest()
-    manifest["views"][0]["camera_id"] = "cam1"
-    bundle = write_bundle(tmp_path / "two_cams.pinb", manifest, two_view_arrays())
-    write_frames(tmp_path / "frames1", (70, 90))
-    cfg = write_config(tmp_path, {"recipes": [{"number": 1, "bundle": str(bundle)}], "startup_recipe": 1,
-                                  "more_cameras": [{"id": "cam1", "source": "replay", "path": "frames1"}]}, frames=(10, 30))
+    cfg = two_camera_config(tmp_path)
     make = views_factory()
     out = _plc_sim(cfg, make, cycles=2)
     assert out["ok"], out

@@ -4,10 +4,10 @@ its progress shown on the page; a folder name with a path in it, or no token, is
 import asyncio
 
 import aiohttp
-
 from browser_support import Browser
 from bundle_support import make_bundle
 from daemon_support import factory, port_of, running, wait_until, write_config
+
 from service.modbus.plc_sim import run_plc_sim
 
 TOKEN = "s3cret-token-for-the-cell"
