@@ -23,8 +23,10 @@ import asyncio
 import hashlib
 import json
 import logging
+import os
 import re
 import shutil
+import threading
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
@@ -108,6 +110,7 @@ class Capture:
         self.max_frames, self.max_bytes, self.min_free_bytes = MAX_FRAMES, MAX_MB * 2**20, MIN_FREE_MB * 2**20
         self._spawn = spawn
         self._worker = Worker("capture")
+        self._worker.submit(_lowest_priority)  # encoding takes only CPU the cycle leaves
         self._pending = 0
         self.session: _Session | None = None
 
@@ -272,3 +275,11 @@ class Capture:
         except OSError as e:
             log.warning("capture: %s not written: %s", self.state_dir / STATE_FILE, e)
 
+
+
+def _lowest_priority() -> None:
+    """Run on the writer thread: nice 19 for this thread alone (Linux: a thread's id is a process id to setpriority)."""
+    try:
+        os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), 19)
+    except (OSError, AttributeError) as e:  # another system: the writer runs at the daemon's priority
+        log.info("capture: the writer's priority not lowered (%s)", e)

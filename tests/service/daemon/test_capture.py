@@ -4,6 +4,7 @@ bundle and each trigger's result beside them; a bad folder or a full disk is one
 
 import asyncio
 import json
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -35,6 +36,9 @@ def _cfg(tmp_path, extra=None, frames=(10, 20, 30)):
 
 
 async def _cli(capsys, *argv) -> tuple[int, str, str]:
+    """``pinspect ARGV`` beside the in-process daemon, once it has written its first status.json (the CLI reads it)."""
+    status = Path(argv[argv.index("--config") + 1]).parent / "state" / "status.json"
+    await wait_until(status.exists)
     rc = await asyncio.to_thread(main, list(argv))
     out = capsys.readouterr()
     return rc, out.out, out.err
@@ -49,7 +53,8 @@ def test_capture_saves_the_next_n_triggers_as_grabbed(tmp_path, capsys):
         async with running(cfg, inspector_factory=factory()) as d:
             asked = await _cli(capsys, "capture", "--frames", "2", str(out_dir), "--config", cfg["source"], "--json")
             plc = await run_plc_sim("127.0.0.1", port_of(d), cycles=3)
-            await wait_until(lambda: d.capture.doc()["state"] == "done")
+            state_file = tmp_path / "state" / "capture.json"  # written by the capture's thread after it ends
+            await wait_until(lambda: json.loads(state_file.read_text())["state"] == "done")
             status = await _cli(capsys, "status", "--config", cfg["source"])
             return asked, plc, status
 
