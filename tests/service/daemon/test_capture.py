@@ -71,7 +71,7 @@ def test_capture_saves_the_next_n_triggers_as_grabbed(tmp_path, capsys):
     assert [(t["name"], t["files"], t["result_id"], t["code_name"]) for t in doc["triggers"]] == [
         (f"frame_000{i}", [f"frame_000{i}.png"], i + 1, plc["cycles"][i]["code_name"]) for i in (0, 1)]
     # the registers carry float32
-    assert [t["dx_mm"] for t in doc["triggers"]] == [pytest.approx(c["dx_mm"], abs=1e-4) for c in plc["cycles"][:2]]
+    assert [t["correction_dx_mm"] for t in doc["triggers"]] == [pytest.approx(c["dx_mm"], abs=1e-4) for c in plc["cycles"][:2]]
     assert status_rc == 0 and f"capture done: 2 of 2 frames in {out_dir}" in status
 
 
