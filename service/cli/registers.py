@@ -18,6 +18,6 @@ def add_commands(sub) -> None:
     p = sub.add_parser("registers", help="the Modbus register map (from service/modbus/registers.py)")
     form = p.add_mutually_exclusive_group()
     form.add_argument("--csv", action="store_true", help="as CSV (address, count, name, access, type, scale, unit, content)")
-    form.add_argument("--markdown", action="store_true", help="as the README's table")
+    form.add_argument("--markdown", action="store_true", help="as the table in docs/integrator.md")
     add_json_flag(p)
     p.set_defaults(func=_registers)

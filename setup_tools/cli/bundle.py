@@ -189,7 +189,7 @@ def add_commands(sub) -> None:
     p.add_argument("--hole-diameter", type=float, help="hole diameter for every pin, mm (default pin + 0.4 mm)")
     p.add_argument("--units", choices=["m", "mm", "in"], help="units of a CAD file that does not state them")
     p.add_argument("--pins", help="pins by hand instead of the network, used as given: YAML with 'pins' (base_mm, "
-                                  "tip_mm, diameter_mm each) or 'solids' (STEP solids that are leads); see the README")
+                                  "tip_mm, diameter_mm each) or 'solids' (STEP solids that are leads); see docs/setup.md")
     p.add_argument("--part-id", help="part id (default: the part name)")
     p.add_argument("--version", type=int, help="part version (default: the existing OUTPUT's + 1 for the same part, else 1)")
     p.add_argument("--sign-key", help="ed25519 private key file (hex from 'keygen', or PEM) to sign the bundle")

@@ -77,7 +77,7 @@ def test_a_view_the_inspector_cannot_use_ends_the_part_at_once(tmp_path):
 
 
 def _raw_part(port: int) -> dict:
-    """Two views by hand with a raw master, addresses as the README's table lists them."""
+    """Two views by hand with a raw master, addresses as docs/integrator.md's table lists them."""
     c = RawModbusTcp(port)
     try:
         steps = []

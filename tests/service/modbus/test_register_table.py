@@ -39,8 +39,8 @@ def test_registers_json_and_text(capsys):
     assert len(text.strip().splitlines()) == len(R.FIELDS) and "TEST_F32" in text
 
 
-def test_the_readme_table_is_the_generated_one():
-    table = register_table.readme_table(INTEGRATOR_DOC.read_text())
-    assert table, f"docs/integrator.md has no register table between {register_table.README_BEGIN!r} and its end marker"
+def test_the_doc_table_is_the_generated_one():
+    table = register_table.doc_table(INTEGRATOR_DOC.read_text())
+    assert table, f"docs/integrator.md has no register table between {register_table.TABLE_BEGIN!r} and its end marker"
     assert table == register_table.markdown(), \
         "docs/integrator.md's register table is stale: paste `pinspect registers --markdown`"
