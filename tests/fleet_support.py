@@ -17,8 +17,8 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import yaml
-
 from daemon_support import free_port
+
 from service.bundle.archive import read_bundle, write_bundle
 from service.modbus.plc_sim import run_plc_sim
 
@@ -52,8 +52,9 @@ class Box:
 
     def pinspect(self, *args: str) -> subprocess.CompletedProcess:
         """The box's own `pinspect` (its staged venv) on its own config."""
-        return subprocess.run([str(self.python), "-m", "service.cli", *args, "--config", str(self.root / "etc/pinspect/pinspect.yaml")],
-                              capture_output=True, text=True, timeout=60, env=clean_env())
+        config = self.root / "etc/pinspect/pinspect.yaml"
+        return subprocess.run([str(self.python), "-m", "service.cli", *args, "--config", str(config)], capture_output=True,
+                              text=True, timeout=60, env=clean_env())
 
 
 def make_boxes(folder: Path, names: tuple[str, ...]) -> list[Box]:
@@ -62,9 +63,10 @@ def make_boxes(folder: Path, names: tuple[str, ...]) -> list[Box]:
 
 def write_inventory(path: Path, boxes: list[Box], *, wheelhouses: Path, frames: Path, trusted_key: str,
                     plc_address: str) -> Path:
-    """The boxes as one `pinspect` group of local hosts, configured the way a plant's inventory would be."""
-    hosts = {b.name: {"pinspect_destdir": str(b.root), "pinspect_modbus_port": b.modbus_port, "pinspect_web_port": b.web_port}
-             for b in boxes}
+    """The boxes as one `pinspect` group of local hosts, configured the way a plant's inventory would be, and
+    this machine as the Prometheus host (group pinspect_monitoring)."""
+    hosts = {b.name: {"ansible_host": "127.0.0.1", "pinspect_destdir": str(b.root), "pinspect_modbus_port": b.modbus_port,
+                      "pinspect_web_port": b.web_port} for b in boxes}
     group_vars = {
         "ansible_connection": "local",
         "ansible_python_interpreter": "{{ ansible_playbook_python }}",
@@ -79,7 +81,9 @@ def write_inventory(path: Path, boxes: list[Box], *, wheelhouses: Path, frames: 
         "pinspect_rollout_cycles": 4,
         "pinspect_rollout_timeout_s": 180,
     }
-    path.write_text(yaml.safe_dump({"pinspect": {"vars": group_vars, "hosts": hosts}}, sort_keys=False))
+    local = {k: group_vars[k] for k in ("ansible_connection", "ansible_python_interpreter")}
+    doc = {"pinspect": {"vars": group_vars, "hosts": hosts}, "pinspect_monitoring": {"hosts": {"prometheus": local}}}
+    path.write_text(yaml.safe_dump(doc, sort_keys=False))
     return path
 
 
@@ -93,8 +97,9 @@ def clean_env() -> dict[str, str]:
 
 def playbook(inventory: Path, name: str, *extra: str, home: Path) -> subprocess.CompletedProcess:
     """Run deploy/ansible/NAME with ``ansible-playbook`` on the inventory; never raises on its exit status."""
-    env = {**clean_env(), "ANSIBLE_HOME": str(home), "ANSIBLE_LOCAL_TEMP": str(home / "tmp"), "ANSIBLE_REMOTE_TEMP": str(home / "remote-tmp"), "ANSIBLE_NOCOLOR": "1",
-           "ANSIBLE_FORCE_COLOR": "0", "ANSIBLE_RETRY_FILES_ENABLED": "0"}
+    env = {**clean_env(), "ANSIBLE_HOME": str(home), "ANSIBLE_LOCAL_TEMP": str(home / "tmp"),
+           "ANSIBLE_REMOTE_TEMP": str(home / "remote-tmp"), "ANSIBLE_NOCOLOR": "1", "ANSIBLE_FORCE_COLOR": "0",
+           "ANSIBLE_RETRY_FILES_ENABLED": "0"}
     return subprocess.run([ansible_playbook_command(), "-i", str(inventory), str(ANSIBLE / name), *extra],
                           capture_output=True, text=True, timeout=900, env=env, cwd=ANSIBLE)
 
@@ -118,20 +123,23 @@ def derived_bundle(src: Path, dst: Path, version: int, signing_key: bytes, *, al
 
 
 class Plc(threading.Thread):
-    """A cell's PLC: trigger handshakes one after another until ``stop``; a daemon that is down or
-    restarting is tried again."""
+    """A cell's PLC: trigger handshakes one after another until ``stop``, loading recipe 1 first and again
+    whenever the daemon answers without one (a box new to the part); a daemon that is down or restarting is
+    tried again."""
 
     def __init__(self, port: int):
         super().__init__(daemon=True, name=f"plc-{port}")
         self.port, self.stopped, self.runs = port, threading.Event(), 0
 
     def run(self) -> None:
+        load = True
         while not self.stopped.is_set():
             try:
-                asyncio.run(run_plc_sim("127.0.0.1", self.port, cycles=5, timeout_s=30))
+                out = asyncio.run(run_plc_sim("127.0.0.1", self.port, cycles=5, recipe=1 if load else None, timeout_s=30))
+                load = not out["ok"] or any(c.get("code_name") == "no_recipe" for c in out["cycles"])
                 self.runs += 1
             except OSError:
-                pass
+                load = True
             self.stopped.wait(0.2)
 
     def stop(self) -> None:

@@ -27,3 +27,6 @@ pinspect:
           - {number: 1, part: de9}
       hosts:
         cell-11: {ansible_host: 10.20.11.11, pinspect_modbus_host: 10.20.11.11, pinspect_plc_addresses: [10.20.11.5]}
+pinspect_monitoring:   # the Prometheus host: monitoring.yml writes its targets file from the group above
+  hosts:
+    monitor-01: {ansible_host: 10.20.0.10}

@@ -10,14 +10,25 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import subprocess
 import sys
 import time
-from pathlib import Path
+import urllib.request
 
 import pytest
-from fleet_support import (REPO, Plc, ansible_playbook_command, clean_env, derived_bundle, make_boxes, playbook, recap,
-                           write_inventory)
+import yaml
+from fleet_support import (
+    REPO,
+    Plc,
+    ansible_playbook_command,
+    clean_env,
+    derived_bundle,
+    make_boxes,
+    playbook,
+    recap,
+    write_inventory,
+)
 
 from setup_tools.build.bundle_builder import load_signing_key
 
@@ -113,7 +124,8 @@ def test_a_canary_that_rejects_good_parts_is_rolled_back_and_the_rest_keep_the_o
     canary = run("rollout.yml", "-e", f"pinspect_bundle={bad}")
     print(f"canary roll-out: {time.monotonic() - t0:.1f} s")
     assert canary.returncode != 0, canary.stdout[-5000:]
-    assert "led5mm v2: 4 of 4 cycles rejected" in canary.stdout and "worse, rolled back to v1" in canary.stdout, canary.stdout[-5000:]
+    verdict = r"led5mm v2: (\d+) of \1 cycles rejected, READY; v1 before: 0 of \d+: worse, rolled back to v1"
+    assert re.search(verdict, canary.stdout), canary.stdout[-5000:]
     assert _active(boxes[0]) == {"led5mm": (1, [1, 2])}  # the canary: v2 installed, v1 active again
     assert _active(boxes[1]) == {"led5mm": (1, [1])}  # never reached
     summary = recap(canary)
@@ -123,7 +135,40 @@ def test_a_canary_that_rejects_good_parts_is_rolled_back_and_the_rest_keep_the_o
     everywhere = run("rollout.yml", "-e", f"pinspect_bundle={good}")
     assert everywhere.returncode == 0, everywhere.stdout[-5000:]
     assert [_active(b)["led5mm"][0] for b in boxes] == [3, 3]
-    assert everywhere.stdout.count("led5mm v3: 0 of 4 cycles rejected") == 2, everywhere.stdout[-5000:]
+    assert len(re.findall(r"led5mm v3: 0 of \d+ cycles rejected, READY; v1 before: 0 of \d+: kept", everywhere.stdout)) == 2, \
+        everywhere.stdout[-5000:]
     again = run("rollout.yml", "-e", f"pinspect_bundle={good}")
     assert again.returncode == 0 and {h: r["changed"] for h, r in recap(again).items()} == {b.name: 0 for b in boxes}, \
         again.stdout[-3000:]
+
+
+def test_prometheus_targets_from_the_inventory_and_a_dashboard_of_what_the_boxes_serve(fleet):
+    boxes, top, run, _ = fleet
+    targets_file = top / "pinspect-targets.yml"
+    out = run("monitoring.yml", "-e", f"prometheus_targets_file={targets_file}")
+    assert out.returncode == 0, out.stdout[-3000:]
+    targets = yaml.safe_load(targets_file.read_text())
+    assert targets == [{"targets": [f"127.0.0.1:{b.web_port}"], "labels": {"cell": b.name, "line": "pinspect"}} for b in boxes]
+    scrape = yaml.safe_load((REPO / "deploy/monitoring/prometheus.yml").read_text())
+    (job,) = scrape["scrape_configs"]
+    assert job["metrics_path"] == "/metrics" and job["file_sd_configs"][0]["files"] == ["/etc/prometheus/pinspect-targets.yml"]
+    assert "prometheus_targets_file: /etc/prometheus/pinspect-targets.yml" in (REPO / "deploy/ansible/monitoring.yml").read_text()
+
+    served = set()
+    for line in urllib.request.urlopen(f"http://127.0.0.1:{boxes[0].web_port}/metrics", timeout=10).read().decode().splitlines():
+        if not line.startswith("#"):
+            served.add(re.match(r"[a-zA-Z_:][a-zA-Z0-9_:]*", line)[0])
+    dashboard = json.loads((REPO / "deploy/monitoring/grafana-dashboard.json").read_text())
+    (cell,) = [v for v in dashboard["templating"]["list"] if v["name"] == "cell"]
+    assert cell["definition"] == "label_values(pinspect_info, cell)" and cell["multi"] and cell["includeAll"]
+    panels = dashboard["panels"]
+    assert len({p["id"] for p in panels}) == len(panels)
+    exprs = {p["title"]: [t["expr"] for t in p["targets"]] for p in panels}
+    for title, queries in exprs.items():
+        for q in queries:
+            assert 'cell=~"$cell"' in q, (title, q)
+            named = set(re.findall(r"\bpinspect_[a-z_]+", q))
+            assert named and named <= served, (title, named - served)
+    used = {n for queries in exprs.values() for q in queries for n in re.findall(r"\bpinspect_[a-z_]+", q)}
+    assert {"pinspect_cycles_total", "pinspect_results_total", "pinspect_cycle_seconds_bucket", "pinspect_camera_ok",
+            "pinspect_bundle_version", "pinspect_ready"} <= used

@@ -34,3 +34,4 @@ pinspect_config_extra: {}          # any further config keys (timeouts, teach, w
 pinspect_rollout_cycles: 20        # cycles measured before and after the activation, per box
 pinspect_rollout_max_reject_increase: 0.02  # reject rate (0..1) the new version may add before it is rolled back
 pinspect_rollout_timeout_s: 600    # at most this long waiting for each window's cycles
+pinspect_rollout_ready_timeout_s: 30  # ... and for READY after them (it is off during each cycle)

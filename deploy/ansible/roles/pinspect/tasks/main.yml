@@ -44,12 +44,6 @@
   loop: [install.sh, ip_filter.py, pinspect.service, 60-pinspect-oak.rules, pinspect.example.yaml]
   register: _pinspect_kit_copy
 
-- name: Copy the wheelhouse
-  ansible.builtin.copy:
-    src: "{{ pinspect_wheelhouses }}/{{ ansible_facts.architecture }}/"
-    dest: "{{ _pinspect_wheelhouse }}/"
-    mode: "0644"
-
 - name: Read what the venv was installed from
   ansible.builtin.slurp:
     src: "{{ _pinspect_marker }}"
@@ -62,13 +56,24 @@
       {{ _pinspect_wheel.files[0].path | basename }} sha256:{{ _pinspect_wheel_stat.stat.checksum }}
       extras={{ pinspect_extras }} journald={{ pinspect_journald | bool }} prefix={{ pinspect_prefix }}
 
+- name: Does the venv need installing (a new wheel, extras or kit)?
+  ansible.builtin.set_fact:
+    _pinspect_install: "{{ _pinspect_kit_copy.changed or (_pinspect_installed.content | default('') | b64decode) != _pinspect_want }}"
+
+- name: Copy the wheelhouse (only to install from it)
+  ansible.builtin.copy:
+    src: "{{ pinspect_wheelhouses }}/{{ ansible_facts.architecture }}/"
+    dest: "{{ _pinspect_wheelhouse }}/"
+    mode: "0644"
+  when: _pinspect_install
+
 - name: Install or upgrade pinspect (deploy/install.sh --wheelhouse, offline)
   ansible.builtin.command:
     argv: "{{ ['bash', _pinspect_kit + '/install.sh', '--wheelhouse', _pinspect_wheelhouse, '--extras', pinspect_extras,
                '--prefix', pinspect_prefix]
               + (['--journald'] if pinspect_journald | bool else [])
               + (['--destdir', pinspect_destdir] if pinspect_destdir else []) }}"
-  when: _pinspect_kit_copy.changed or (_pinspect_installed.content | default('') | b64decode) != _pinspect_want
+  when: _pinspect_install
   notify: restart pinspect
 
 - name: Remember what the venv was installed from

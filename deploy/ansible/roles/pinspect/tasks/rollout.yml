@@ -59,10 +59,11 @@
       ansible.builtin.set_fact:
         _pinspect_verdict: >-
           {{ pinspect_new.part }} v{{ pinspect_new.version }}: {{ _pinspect_window.rejects }} of
-          {{ _pinspect_window.cycles }} cycles rejected, READY {{ _pinspect_window.ready | int }};
-          v{{ _pinspect_part.active | default('(none)') }} before: {{ _pinspect_old.rejects }} of {{ _pinspect_old.cycles }}
+          {{ _pinspect_window.cycles }} cycles rejected, {{ 'READY' if _pinspect_window.ready else 'never READY' }};
+          {{ ('v' ~ _pinspect_part.active ~ ' before: ' ~ _pinspect_old.rejects ~ ' of ' ~ _pinspect_old.cycles)
+             if _pinspect_part.active is defined else 'new to this box' }}
         _pinspect_worse: >-
-          {{ _pinspect_window.ready != 1
+          {{ not _pinspect_window.ready
              or _pinspect_window.reject_rate > _pinspect_old.reject_rate + pinspect_rollout_max_reject_increase | float }}
 
     - name: Roll back where it got worse
@@ -74,7 +75,9 @@
 
     - name: Stop the roll-out where it got worse
       ansible.builtin.fail:
-        msg: "{{ _pinspect_verdict }}: worse, rolled back to v{{ _pinspect_part.active | default('(none)') }}; the roll-out stops here"
+        msg: >-
+          {{ _pinspect_verdict }}: worse, {{ ('rolled back to v' ~ _pinspect_part.active) if _pinspect_part.active is defined
+          else 'no older version to go back to' }}; the roll-out stops here
       when: _pinspect_worse | bool
 
     - name: Report
