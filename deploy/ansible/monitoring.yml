@@ -13,7 +13,7 @@
         dest: "{{ prometheus_targets_file }}"
         mode: "0644"
         content: |
-          # {{ ansible_managed }}: deploy/ansible/monitoring.yml from the inventory's pinspect group
+          # Written by deploy/ansible/monitoring.yml from the inventory's pinspect group: edit the inventory
           {% set targets = [] %}
           {% for cell in groups['pinspect'] %}
           {%   set box = hostvars[cell] %}
