@@ -171,6 +171,9 @@ MANIFEST = Section({
         "window": Value("vector", length=4, check=_window, doc="search window [u0, v0, u1, v1], px"),
     }),
     "pins": ListOf(PIN, min_items=1),
+    "body_outline": ListOf(ListOf(Value("vector", length=3), min_items=4), default=None,
+                           doc="the body as convex pieces, each its points (object frame, mm): a pin station inside a "
+                               "piece's projected hull at the measured pose is not measured (None: the fingers only)"),
     "inspection": Section({
         "method": Value("str", choices=("metric",)),
         "rule": _TEXT,

@@ -38,6 +38,7 @@ from service.bundle.archive import Bundle
 from service.vision.matching import MatchFailure, MatchModel, MatchResult
 from service.vision.pins.metric import check_pins, pins_agree
 from service.vision.pins.model import PinModel, inspection_crop
+from service.vision.pins.occlusion import BodyOutline
 from service.vision.pins.scores import score_pins, with_scores
 from service.vision.result import InspectionResult, PinVerdict, ResultCode, worst_pin
 
@@ -88,6 +89,7 @@ class Inspector:
         self.bundle = bundle
         self.model = MatchModel(bundle.manifest, bundle.arrays)
         self.pins = [PinModel.from_manifest(p) for p in bundle.manifest["pins"]]
+        self.body = BodyOutline.from_manifest(bundle.manifest.get("body_outline"))  # hides pins per frame, with the fingers
         self.guard_band_mm = float(bundle.manifest["inspection"]["guard_band_mm"])
         # per template: each pin's model edge rows (the paper's scores look at the whole pin)
         labels, offsets = self.model.labels, self.model.offsets
@@ -105,7 +107,7 @@ class Inspector:
         edges = {i: (self.model.model_points(rows, pose), self.model.tangents[rows])
                  for i, rows in self._pin_rows[self.model.template_of(pose[2])].items()}
         cam_T_obj = self.model.cam_T_g @ m.g_T_obj
-        crop = inspection_crop(image, self.model.camera, cam_T_obj, self.pins, unseen=self.model.finger_mask)
+        crop = inspection_crop(image, self.model.camera, cam_T_obj, self.pins, unseen=self.model.finger_mask, body=self.body)
         verdicts = check_pins(crop, self.model.camera, cam_T_obj, self.pins, guard_band_mm=self.guard_band_mm)
         active = [p for p in self.pins if p.inspect]
         return with_scores(verdicts, score_pins(crop, self.model.camera, cam_T_obj, active, edges))

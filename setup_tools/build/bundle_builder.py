@@ -29,7 +29,7 @@ from setup_tools.cell.description import Cell, InspectionPose
 from setup_tools.cell.grasp import Grasp, finger_mesh
 from setup_tools.cad.mesh import PartMesh
 from setup_tools.sim.render import RenderItem, Renderer
-from setup_tools.build.pin_models import pins_with_limits
+from setup_tools.build.pin_models import body_outline, pins_with_limits
 from setup_tools.build.pose_selection import PoseSelection, png_bytes, select_pose, write_sheet
 from setup_tools.progress import progress
 from setup_tools.sim.scene import range_corners
@@ -288,6 +288,7 @@ def build_bundle(
                 "window": first.window,
             },
             "pins": first.pins,
+            "body_outline": [piece.tolist() for piece in body_outline(part)] or None,
             "inspection": inspection,
         }
         arrays = {view_array_name(k, name): a for k, v in enumerate(built) for name, a in v.arrays.items()}

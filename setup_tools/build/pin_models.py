@@ -22,11 +22,13 @@ here is derived from the part's own renders, so no cut-off is tuned by hand:
 from __future__ import annotations
 
 import numpy as np
+import trimesh
 
 from service.core import transforms as T
 from service.core.errors import UserError
 from service.vision.pins.metric import check_pins
 from service.vision.pins.model import PinModel, inspection_crop, pin_crop
+from service.vision.pins.occlusion import BodyOutline
 from service.vision.pins.scores import METHODS, score_pins, with_scores
 from service.vision.pins.stations import VIEW_ANGLES, bar_centres
 from setup_tools.build.pin_look import calibrate_pin_look
@@ -61,6 +63,29 @@ def pins_with_limits(part: PartMesh, hole_diameter_mm) -> list[dict]:
             raise UserError(f"pin {p.index}: hole diameter {hole:.3f} mm is not larger than the pin ({p.diameter_mm:.3f} mm)")
         out.append({**p.to_dict(), "hole_diameter_mm": float(hole), "allowed_deviation_mm": float((hole - p.diameter_mm) / 2)})
     return out
+
+
+def body_outline(part: PartMesh) -> list[np.ndarray]:
+    """The body as convex pieces for the device's per-frame visibility (``pins.occlusion.BodyOutline``): per
+    connected piece of the body mesh, its convex hull's vertices ((K, 3) float64, object frame, mm).  A
+    concave piece is covered by its hull: the device then leaves a little more of a pin unmeasured."""
+    body = part.face_labels < 1
+    if not body.any():
+        return []
+    mesh = trimesh.Trimesh(part.vertices_mm, part.faces[body], process=True)  # merged vertices join a piece's faces
+    pieces = []
+    for piece in mesh.split(only_watertight=False):
+        points = np.unique(np.round(piece.vertices, 3), axis=0)
+        if len(points) >= 4 and np.linalg.matrix_rank(points - points.mean(axis=0), tol=1e-6) == 3:
+            pieces.append(np.asarray(piece.convex_hull.vertices, dtype=np.float64))
+        elif len(points) >= 4:  # a flat piece (a plate of zero thickness): its points are its outline
+            pieces.append(points)
+    return pieces
+
+
+def device_outline(part: PartMesh) -> BodyOutline | None:
+    """``body_outline`` as the device reads it from the bundle."""
+    return BodyOutline.from_manifest([p.tolist() for p in body_outline(part)])
 
 
 def _pin_looks(part: PartMesh, cell: Cell, pose: InspectionPose, grasp: Grasp, pins: list[dict],
@@ -125,6 +150,7 @@ def bar_model(part: PartMesh, cell: Cell, pose: InspectionPose, grasp: Grasp, pi
     3 robust sigmas; an angle the range does not move gets no slope (ridge).
     """
     models = [PinModel.from_manifest(p) for p in pins if p.get("inspect", True)]
+    body = device_outline(part)
     r = cell.in_hand_range
     steps = [(0, 0, 0)] + [tuple(v * s for v in e) for e in np.eye(3) for s in (-1, 1)] + \
         [(a, b, c) for a in (-1, 1) for b in (-1, 1) for c in (-1, 1)]
@@ -134,7 +160,8 @@ def bar_model(part: PartMesh, cell: Cell, pose: InspectionPose, grasp: Grasp, pi
         g_T_obj = InHandState(BAR_STATES * a * r.dx_mm, BAR_STATES * b * r.dy_mm, BAR_STATES * c * r.dtheta_deg).g_T_obj(grasp)
         image = renderer.render(scene.items(part, g_T_obj), lighting=cell.lighting).gray * np.float32(FULL_SCALE_GREY)
         cam_T_obj = pose.cam_T_g @ g_T_obj
-        crop = pin_crop(image, cell.camera, cam_T_obj, models, reach_mm=SEARCH_MM + max(p.width_mm for p in models))
+        crop = pin_crop(image, cell.camera, cam_T_obj, models, reach_mm=SEARCH_MM + max(p.width_mm for p in models),
+                        body=body)
         st, centre = bar_centres(crop, cell.camera, cam_T_obj, models, search_mm=SEARCH_MM)
         ok = np.isfinite(centre)
         rows.append(st.pin_row[ok]), angles.append(np.degrees(st.angles[ok])), centres.append(centre[ok])
@@ -198,11 +225,12 @@ def build_pin_models(part: PartMesh, cell: Cell, pose: InspectionPose, grasp: Gr
     pins, bar_rms = bar_model(part, cell, pose, grasp, pins, renderer)
     models = [PinModel.from_manifest(p) for p in pins if p.get("inspect", True)]
     edges = pin_edges(part, cell, pose, grasp, renderer)
+    body = device_outline(part)  # the stations the device leaves out, left out here too
 
     def verdicts(frames, guard_mm):
         out = []
         for image, cam_T_obj in frames:
-            crop = inspection_crop(image, camera, cam_T_obj, models, search_mm=SEARCH_MM)
+            crop = inspection_crop(image, camera, cam_T_obj, models, body=body, search_mm=SEARCH_MM)
             out += with_scores(check_pins(crop, camera, cam_T_obj, models, guard_band_mm=guard_mm, search_mm=SEARCH_MM),
                                score_pins(crop, camera, cam_T_obj, models, edges))
         return out

@@ -12,6 +12,7 @@ import numpy as np
 from service.core import transforms as T
 from service.core.camera_model import CameraModel
 from service.core.imaging import levels8
+from service.vision.pins.occlusion import BodyOutline
 
 PROFILE_STEP_MM = 0.02  # sampling of the bar's template across the pin
 SEARCH_MM = 1.5  # the check's search across each pin (mm beyond its width)
@@ -33,7 +34,8 @@ class PinModel:
     ``bar_profile``: the bar's template across the pin (polarity applied, background 0, grey levels,
     ``PROFILE_STEP_MM`` apart, centred on the projected axis), taken on the part's own clean render at
     the inspection pose; the stations find it by matched filtering.
-    ``inspect`` False: the set-up found no pose that sees the pin; it is not checked.
+    ``inspect`` False: no in-hand state of the chosen pose shows the pin (set-up); it is not checked.
+    Every other pin is checked in every frame; a frame that hides it (``pins.occlusion``) cannot observe it.
     """
 
     index: int
@@ -96,12 +98,13 @@ class Crop:
     image: np.ndarray
     u0: int
     v0: int
-    unseen: np.ndarray | None = None  # same crop of the unseen (finger) mask, True = unseen
+    unseen: np.ndarray | None = None  # same crop, True where the fingers or the body hide the pins (``pins.occlusion``)
 
 
 def pin_crop(image: np.ndarray, camera: CameraModel, cam_T_obj: np.ndarray, pins: list[PinModel], *,
-             reach_mm: float, unseen: np.ndarray | None = None) -> Crop:
-    """Crop around the projected pins plus ``reach_mm`` (and a smoothing margin), smoothed."""
+             reach_mm: float, unseen: np.ndarray | None = None, body: BodyOutline | None = None) -> Crop:
+    """Crop around the projected pins plus ``reach_mm`` (and a smoothing margin), smoothed; its unseen mask
+    is ``unseen`` (the finger mask, (H, W) bool) with the ``body`` at ``cam_T_obj`` filled in."""
     ends = np.concatenate([np.stack([p.base_mm, p.tip_mm]) for p in pins]) if pins else np.zeros((1, 3))
     cam = T.apply(cam_T_obj, ends)
     uv = camera.project(cam)
@@ -111,12 +114,16 @@ def pin_crop(image: np.ndarray, camera: CameraModel, cam_T_obj: np.ndarray, pins
     u1, v1 = (int(min(m, np.ceil(x + reach_px) + 1)) for x, m in zip(uv.max(axis=0), (w, h)))
     u1, v1 = max(u1, u0 + 1), max(v1, v0 + 1)
     crop = cv2.GaussianBlur(levels8(image[v0:v1, u0:u1]), (0, 0), _SMOOTH_PX)
-    return Crop(crop, u0, v0, None if unseen is None else unseen[v0:v1, u0:u1])
+    hidden = None if unseen is None else unseen[v0:v1, u0:u1].copy()
+    if body is not None:
+        hidden = body.fill(np.zeros((v1 - v0, u1 - u0), bool) if hidden is None else hidden, camera, cam_T_obj, (u0, v0))
+    return Crop(crop, u0, v0, hidden)
 
 
 def inspection_crop(image: np.ndarray, camera: CameraModel, cam_T_obj: np.ndarray, pins: list[PinModel], *,
-                    unseen: np.ndarray | None = None, search_mm: float = SEARCH_MM) -> Crop:
+                    unseen: np.ndarray | None = None, body: BodyOutline | None = None,
+                    search_mm: float = SEARCH_MM) -> Crop:
     """The crop the pin check and the scores share: the pins to inspect plus ``search_mm`` beyond their width."""
     active = [p for p in pins if p.inspect]
     return pin_crop(image, camera, cam_T_obj, active, reach_mm=search_mm + max((p.width_mm for p in active), default=0.0),
-                    unseen=unseen)
+                    unseen=unseen, body=body)

@@ -13,6 +13,7 @@ import numpy as np
 from service.core import transforms as T
 from service.core.camera_model import CameraModel
 from service.vision.pins.model import PROFILE_STEP_MM, Crop, PinModel
+from service.vision.pins.occlusion import crossed_stations
 
 FRACTIONS = np.linspace(0.15, 0.95, 48)  # stations along the pin, share of its length from the base (~3-8 px apart)
 _MIN_AMPLITUDE = 0.4  # a station's bar must show at least this share of its pin's contrast in the frame
@@ -30,7 +31,7 @@ class Stations:
     mm_per_px: np.ndarray  # (R,) mm across the line of sight at the station's depth per pixel across the projected pin
     t: np.ndarray  # (S,)
     profiles: np.ndarray  # (R, S) polarity * grey (the bar is a bump upwards), NaN off the crop
-    valid: np.ndarray  # (R,) whole profile in the crop, station not on an unseen region
+    valid: np.ndarray  # (R,) whole profile in the crop, station not hidden (``pins.occlusion``)
     angles: np.ndarray  # (R, 5) the station's view angles, radians (``view_angles``)
     centres_cam: np.ndarray  # (R, 3) the straight pin's point at the station, camera frame, mm
     axis_cam: np.ndarray  # (R, 3) its axis
@@ -56,11 +57,12 @@ def sample_stations(crop: Crop, camera: CameraModel, cam_T_obj: np.ndarray, pins
     h, w = crop.image.shape
     ends = pts[:, [0, -1]]  # a profile is a segment: inside the (convex) crop when both its ends are
     valid = np.all((ends >= 1) & (ends < (w - 2, h - 2)), axis=(1, 2))
-    if crop.unseen is not None:
+    if crop.unseen is not None:  # behind a finger or the body, or seen against it
         c = np.clip(np.round(uv - (crop.u0, crop.v0)).astype(int), 0, (w - 1, h - 1))
         valid &= ~crop.unseen[c[:, 1], c[:, 0]]
     polarity = np.repeat([p.bar_polarity or 1 for p in pins], len(fr)).astype(np.float32)
     pin_row = np.repeat(np.arange(len(pins)), len(fr))
+    valid &= ~crossed_stations(camera, cam_T_obj, pins, uv, pin_row, mm_per_px)
     return Stations(pin_row, s, mm_per_px, t, prof * polarity[:, None], valid, view_angles(axis_cam, e1_cam, centres, along),
                      centres, axis_cam, e1_cam, n_cam)
 
