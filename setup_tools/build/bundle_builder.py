@@ -30,7 +30,7 @@ from setup_tools.cell.grasp import Grasp, finger_mesh
 from setup_tools.cad.mesh import PartMesh
 from setup_tools.sim.render import RenderItem, Renderer
 from setup_tools.build.pin_models import body_outline, pins_with_limits
-from setup_tools.build.pose_selection import PoseSelection, png_bytes, select_pose, write_sheet
+from setup_tools.build.pose_selection import MOSTLY_SEEN, PoseSelection, png_bytes, select_pose, write_sheet
 from setup_tools.progress import progress
 from setup_tools.sim.scene import range_corners
 from setup_tools.build.templates import angle_step_deg, build_templates
@@ -338,19 +338,35 @@ def _build_view(part: PartMesh, cell: Cell, grasp: Grasp, pose: InspectionPose, 
 
 def _check_visibility(selection: PoseSelection, part: PartMesh, grasp: Grasp, sheet: Path, allow_occluded: bool,
                       warnings: list) -> set[int]:
-    """The pins left uninspected (``allow_occluded``), or a UserError for a pose that can't show them all."""
+    """The pins left uninspected (``allow_occluded``: those no in-hand state shows), or a UserError for a
+    pose that hides a pin over most of the in-hand range (also with ``allow_occluded`` when some state
+    shows that pin: it would reject most parts).  Pins hidden only in some states stay inspected: the
+    device finds them hidden in those frames and rejects the part as not observable (a warning says so)."""
+    partly = [p for p in selection.partly_hidden() if p.seen >= MOSTLY_SEEN]
+    if partly:
+        warnings.append("pins hidden in part of the in-hand range, checked wherever seen (a frame that hides one "
+                        "rejects the part as not observable): " + ", ".join(
+                            f"pin {p.index} seen in {100 * p.seen:.0f} %" for p in partly))
     problem = selection.problem()
     if problem is None:
         return set()
-    occluded = set(selection.occluded_pins())
     if selection.chosen is None:
         raise UserError(f"grasp {grasp.source}: {problem} (preview {sheet})")
+    never = set(selection.unseen_pins())
+    rarely = sorted(set(selection.occluded_pins()) - never)
     if not allow_occluded:
-        raise UserError(f"{part.name}: {problem}; preview {sheet}; --allow-occluded builds anyway without inspecting those pins")
-    if len(occluded) == len(part.pins):
-        raise UserError(f"{part.name}: {problem}; no pin is fully visible, and a bundle that inspects none would accept every part")
-    warnings.append(f"{problem}: pins {', '.join(map(str, sorted(occluded)))} are not inspected (inspect: false)")
-    return occluded
+        raise UserError(f"{part.name}: {problem}; preview {sheet}; --allow-occluded builds anyway"
+                        + (" if only pins that no in-hand state shows are hidden, and leaves those uninspected" if rarely
+                           else ", without inspecting those pins"))
+    if rarely:
+        raise UserError(f"{part.name}: {problem}; preview {sheet}; --allow-occluded leaves out only pins that no in-hand "
+                        f"state shows, and pin{'s' if len(rarely) > 1 else ''} {', '.join(map(str, rarely))} "
+                        f"{'are' if len(rarely) > 1 else 'is'} seen in some: such a bundle would reject most parts")
+    if len(never) == len(part.pins):
+        raise UserError(f"{part.name}: {problem}; no pin is seen in any in-hand state, and a bundle that inspects none "
+                        "would accept every part")
+    warnings.append(f"{problem}: pins {', '.join(map(str, sorted(never)))} are not inspected (inspect: false)")
+    return never
 
 
 def _check_quality(selection: PoseSelection, part: PartMesh, sheet: Path, allow_poor_pins: bool,

@@ -14,6 +14,14 @@ pin's visibility is the share of its front-facing samples that are seen against
 background at its worst turn, or at its worst slip corner where that covers
 more than a quarter of it; a pose's score is its worst pin.
 
+The device decides per frame which pins it can see (``service.vision.pins.occlusion``), so a pin a
+finger covers at one corner of the range is still inspected in every other frame.  For a pose
+that does not show every pin whole everywhere, the selection measures each pin's coverage: the
+share of a grid of in-hand states over the cell's range (``COVERAGE_STEPS``, bin centres, so each
+stands for an equal share of uniformly drawn frames) in which the pin is seen well enough to be
+measured (``SLIP_VISIBLE``).  A pin seen in less than ``MOSTLY_SEEN`` of the range makes the build
+refuse the pose; only a pin no state shows may be left uninspected (``--allow-occluded``).
+
 The best pose wins; poses that show every pin fully tie, and among them the
 pin models' predicted guard band (``pin_quality``: the bundle's own, computed
 only for the poses that can still win, in the order below) rules out a pose
@@ -24,6 +32,7 @@ the cell's order.
 
 from __future__ import annotations
 
+import itertools
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
@@ -56,6 +65,8 @@ RENDER_SCALE = 0.5  # visibility renders at half resolution: 2x faster, the same
 FINGER_REACH_MARGIN_MM = 5.0
 TIE_VISIBILITY = 0.005
 TIE_PIN_IMAGE = 0.05  # pin images within 5 % count as equal: the cell's order decides
+MOSTLY_SEEN = 0.5  # a pin seen in less of the in-hand range than this: the build refuses the pose
+COVERAGE_STEPS = (3, 3, 5)  # coverage grid: in-hand states per axis (dx, dy, dtheta), at the centres of equal bins
 
 # classes of a pin sample, as in the report
 CAUSES = ("occluded_body", "occluded_fingers", "occluded_pins", "in_front_of_body", "in_front_of_fingers", "in_front_of_pins",
@@ -68,7 +79,8 @@ _BACKGROUND_CODE = -1
 class PinVisibility:
     """One pin in one pose, at the in-hand state that decides it (``state``: dx mm, dy mm, dtheta deg):
     the share of its front-facing surface seen against background, and where the rest went (shares
-    of the same surface, ``CAUSES``); ``slip_visible`` / ``slip_state``: its worst slip corner."""
+    of the same surface, ``CAUSES``); ``slip_visible`` / ``slip_state``: its worst slip corner;
+    ``seen``: its coverage, the share of the in-hand range where it is seen (None: not measured)."""
 
     index: int
     visible: float
@@ -76,10 +88,12 @@ class PinVisibility:
     causes: dict
     slip_visible: float = 1.0
     slip_state: tuple = (0.0, 0.0, 0.0)
+    seen: float | None = None
 
     def to_dict(self) -> dict:
         return {"index": self.index, "visible": round(self.visible, 4), "worst_at": _state_dict(self.state),
                 "slip_visible": round(self.slip_visible, 4), "slip_at": _state_dict(self.slip_state),
+                "seen": None if self.seen is None else round(self.seen, 4),
                 **{k: round(v, 4) for k, v in self.causes.items()}}
 
 
@@ -126,10 +140,11 @@ class PoseCandidate:
                 "pins": [p.to_dict() for p in self.pins]}
 
     def models_input(self, pins: list[dict]) -> list[dict]:
-        """``pins`` (``pins_with_limits``) with this pose's ``inspect`` flag (fully visible) and visibility:
-        what the pin models are built from, for the prediction and for the bundle alike."""
-        visible = {p.index: p.visible for p in self.pins}
-        return [{**p, "inspect": visible[p["index"]] >= FULLY_VISIBLE, "visibility": round(visible[p["index"]], 4)}
+        """``pins`` (``pins_with_limits``) with this pose's ``inspect`` flag (some in-hand state shows the pin:
+        the device checks it in every frame that does) and visibility: what the pin models are built from,
+        for the prediction and for the bundle alike."""
+        by_index = {p.index: p for p in self.pins}
+        return [{**p, "inspect": _seen(by_index[p["index"]]) > 0, "visibility": round(by_index[p["index"]].visible, 4)}
                 for p in pins]
 
 
@@ -153,32 +168,46 @@ class PoseSelection:
     def chosen_pair(self):
         return next((p for p in self.pairs if p.names == self.views), None)
 
-    def occluded_pins(self) -> list[int]:
-        """Pins of the chosen pose(s) that are not fully visible over the turn range."""
+    def _chosen_pins(self, below: float) -> list[int]:
         names = self.views or (self.chosen,)
-        return sorted({p.index for c in self.candidates if c.name in names for p in c.pins if p.visible < FULLY_VISIBLE})
+        return sorted({p.index for c in self.candidates if c.name in names for p in c.pins if _seen(p) < below})
+
+    def occluded_pins(self) -> list[int]:
+        """Pins of the chosen pose(s) seen in less than ``MOSTLY_SEEN`` of the in-hand range: the build refuses."""
+        return self._chosen_pins(MOSTLY_SEEN)
+
+    def unseen_pins(self) -> list[int]:
+        """Pins of the chosen pose(s) that no in-hand state shows: ``--allow-occluded`` leaves them uninspected."""
+        return self._chosen_pins(1e-9)
+
+    def partly_hidden(self) -> list[PinVisibility]:
+        """The chosen pose(s)' pins that some in-hand states hide (the device rejects those frames), worst first."""
+        names = self.views or (self.chosen,)
+        return sorted((p for c in self.candidates if c.name in names for p in c.pins if 0 < _seen(p) < 1),
+                      key=_seen)
 
     def problem(self) -> str | None:
-        """One line on what keeps the chosen pose(s) from showing every pin, or None when nothing does."""
+        """One line on the pins the chosen pose(s) hide over most of the in-hand range, or None when none."""
         for name in self.views[1:]:
             c = next(c for c in self.candidates if c.name == name)
-            if c.status != "ok":
-                w = c.worst
-                return (f"view '{c.name}' of the pair {' + '.join(self.views)} does not show pin {w.index} whole: "
-                        f"{100 * w.visible:.0f} % visible at {state_text(w.state)} ({_main_cause(w)})")
+            hidden = [p for p in c.pins if _seen(p) < MOSTLY_SEEN]
+            if hidden:
+                w = min(hidden, key=_seen)
+                return (f"view '{c.name}' of the pair {' + '.join(self.views)} hides pin {w.index} over most of the "
+                        f"in-hand range: {_coverage_text(w)}")
         c = self.chosen_candidate
         if c is None:
             first = self.candidates[0].reason if self.candidates else "no candidate poses"
             return first if self.forced else f"the part leaves the image in every candidate pose (first: {first})"
-        if c.status == "ok":
+        hidden = self.occluded_pins()
+        if not hidden:
             return None
-        w = c.worst
-        pins = ", ".join(str(k) for k in self.occluded_pins())
-        worst = f"pin {w.index} {100 * w.visible:.0f} % visible at {state_text(w.state)} ({_main_cause(w)})"
+        w = min((p for p in c.pins if p.index in hidden), key=_seen)
+        pins, many = ", ".join(map(str, hidden)), len(hidden) > 1
         if self.forced or len(self.candidates) == 1:
-            return f"pose '{c.name}' does not show pin{'s' if ',' in pins else ''} {pins} whole: {worst}"
-        return (f"every candidate pose occludes a pin; best: pose {c.name}, where pin{'s' if ',' in pins else ''} "
-                f"{pins} {'are' if ',' in pins else 'is'} not fully visible: {worst}")
+            return f"pose '{c.name}' hides pin{'s' if many else ''} {pins} over most of the in-hand range: {_coverage_text(w)}"
+        return (f"every candidate pose occludes a pin; best: pose {c.name}, where pin{'s' if many else ''} "
+                f"{pins} {'are' if many else 'is'} hidden over most of the in-hand range: {_coverage_text(w)}")
 
     def poor_pins(self) -> list:
         """The chosen pose's inspected pins whose predicted accept limit is under half their allowed deviation
@@ -241,6 +270,10 @@ class PoseSelection:
                 continue
             w = c.worst
             lost = _main_cause(w) if w.visible < 1.0 else "-"
+            covered = [p for p in c.pins if p.seen is not None and p.seen < 1]
+            if covered:
+                least = min(covered, key=_seen)
+                lost += f"; pin {least.index} seen in {100 * least.seen:.0f} % of the in-hand range"
             worst = ("" if c.complete else "<= ") + f"{100 * w.visible:.1f}%"
             lines.append(f"{mark} {c.name:<12} {c.status:<13} {worst:>8}  {w.index:>3} {state_text(w.state):<31} "
                          f"{c.pin_image_px:7.0f} {_guard_text(c.quality):>9}  {lost}")
@@ -267,6 +300,16 @@ def _guard_text(q: PoseQuality | None) -> str:
     if q.guard_band_mm is None:
         return "unmeasured"
     return f"{q.guard_band_mm:.3f}" + (" POOR" if q.poor else "")
+
+
+def _seen(p: PinVisibility) -> float:
+    """The pin's coverage; a pin whose coverage was not measured counts as seen where it is fully visible."""
+    return p.seen if p.seen is not None else float(p.visible >= FULLY_VISIBLE)
+
+
+def _coverage_text(p: PinVisibility) -> str:
+    return (f"pin {p.index} seen in {100 * _seen(p):.0f} % of it, under {100 * MOSTLY_SEEN:.0f} % "
+            f"(worst {100 * p.visible:.0f} % visible at {state_text(p.state)}, {_main_cause(p)})")
 
 
 def _main_cause(p: PinVisibility) -> str:
@@ -405,8 +448,6 @@ def _evaluate_pose(part: PartMesh, cell: Cell, grasp: Grasp, pose: InspectionPos
         scene.check_in_image(range_corners(r.dx_mm, r.dy_mm, r.dtheta_deg))
     except UserError as e:
         return PoseCandidate(pose.name, "out_of_image", reason=str(e).split(": ", 1)[-1], tile=preview[0])
-    codes = _winner_codes(part, scene.fingers)
-    body_faces = 0 if bare_part is None else len(bare_part.faces)
     worst: dict[bool, dict[int, tuple]] = {False: {}, True: {}}  # per pin (share, state, causes), turns / slip corners
     complete = True
     for state, slip in _scan_states(angles_deg, corners):
@@ -414,22 +455,52 @@ def _evaluate_pose(part: PartMesh, cell: Cell, grasp: Grasp, pose: InspectionPos
         if decisive and min(w[0] for w in decisive.values()) < stop_below:
             complete = False
             break
-        g_T_obj = InHandState(*state).g_T_obj(grasp)
-        full = renderer.render(scene.items(part, g_T_obj), lighting=cell.lighting)
-        bare_items = [RenderItem(scene.fingers, pose.cam_T_g)]
-        if bare_part is not None:
-            bare_items.insert(0, RenderItem(bare_part, pose.cam_T_g @ g_T_obj))
-        bare = renderer.render(bare_items, lighting=cell.lighting)
-        for k, (share, causes) in _classify(samples, pose.cam_T_g @ g_T_obj, renderer.camera, full, bare, codes,
-                                            body_faces).items():
+        for k, (share, causes) in _state_visibility(scene, bare_part, state, renderer, samples).items():
             if k not in worst[slip] or share < worst[slip][k][0]:
                 worst[slip][k] = (share, state, causes)
     decisive = _decisive(*worst.values())
     no_slip = (1.0, (0.0, 0.0, 0.0))
     pins = tuple(PinVisibility(k, *decisive[k], *worst[True].get(k, no_slip)[:2]) for k in samples.indices)
     status = "ok" if min(p.visible for p in pins) >= FULLY_VISIBLE else "occluded"
+    if status == "ok":  # whole at every turn and slip corner: seen everywhere
+        pins = tuple(replace(p, seen=1.0) for p in pins)
     image_px = _pin_image_px(part, cell.camera, pose.cam_T_g @ grasp.g_T_obj)
     return PoseCandidate(pose.name, status, pins, image_px, tile=_colour_pins(*preview, pins), complete=complete)
+
+
+def _state_visibility(scene: CellScene, bare_part: PartMesh | None, state: tuple, renderer: Renderer,
+                      samples: _PinSamples) -> dict:
+    """``_classify`` of the part at in-hand ``state`` (dx mm, dy mm, dtheta deg) in ``scene``'s pose."""
+    part, pose = scene.part, scene.pose
+    g_T_obj = InHandState(*state).g_T_obj(scene.grasp)
+    full = renderer.render(scene.items(part, g_T_obj), lighting=scene.cell.lighting)
+    bare_items = [RenderItem(scene.fingers, pose.cam_T_g)]
+    if bare_part is not None:
+        bare_items.insert(0, RenderItem(bare_part, pose.cam_T_g @ g_T_obj))
+    bare = renderer.render(bare_items, lighting=scene.cell.lighting)
+    return _classify(samples, pose.cam_T_g @ g_T_obj, renderer.camera, full, bare, _winner_codes(part, scene.fingers),
+                     0 if bare_part is None else len(bare_part.faces))
+
+
+def coverage_states(in_hand_range) -> tuple:
+    """The coverage grid (dx mm, dy mm, dtheta deg): ``COVERAGE_STEPS`` bin centres per axis of the range."""
+    r = in_hand_range
+    axes = [[0.0] if half == 0 else [float(half * ((2 * i + 1) / n - 1)) for i in range(n)]
+            for half, n in zip((r.dx_mm, r.dy_mm, r.dtheta_deg), COVERAGE_STEPS)]
+    return tuple(itertools.product(*axes))
+
+
+def _with_coverage(c: PoseCandidate, part: PartMesh, cell: Cell, grasp: Grasp, renderer: Renderer,
+                   samples: _PinSamples, bare_part: PartMesh | None) -> PoseCandidate:
+    """``c`` with every pin's coverage: the share of ``coverage_states`` where at least ``SLIP_VISIBLE``
+    of it is seen against background (what the device needs to measure it in that frame)."""
+    scene = CellScene(cell, part, grasp, cell.pose(c.name))
+    states = coverage_states(cell.in_hand_range)
+    seen = dict.fromkeys(samples.indices, 0)
+    for state in states:
+        for k, (share, _) in _state_visibility(scene, bare_part, state, renderer, samples).items():
+            seen[k] += share >= SLIP_VISIBLE
+    return replace(c, pins=tuple(replace(p, seen=seen[p.index] / len(states)) for p in c.pins))
 
 
 def _nominal_preview(renderer: Renderer, scene: CellScene, part: PartMesh, cell: Cell, *, margin_px: int = 12):
@@ -499,6 +570,11 @@ def select_pose(part: PartMesh, cell: Cell, grasp: Grasp, *, pose_name: str | No
             stop_below = max(done) - TIE_VISIBILITY if done and views == 1 else -np.inf  # below it a pose can't win any more
             candidates.append(_evaluate_pose(part, short, grasp, p, angles_deg, corners, half, samples,
                                              bare_part=bare_part, stop_below=stop_below))
+        # the coverage of the poses that may be chosen and hide a pin somewhere (the rest need none)
+        may_win = range(len(candidates)) if views == 2 else _tie_order(candidates)
+        for i in may_win:
+            if candidates[i].status == "occluded" and candidates[i].complete:
+                candidates[i] = _with_coverage(candidates[i], part, short, grasp, half, samples, bare_part)
     pins = pins_with_limits(part, None) if pins is None else pins
     with Renderer(cell.camera) as full:  # the pin models' own resolution and anti-aliasing
         if views == 2:

@@ -181,7 +181,8 @@ def add_commands(sub) -> None:
     p.add_argument("--turn-range-deg", type=float,
                    help="in-hand turn +- about the closing axis for the visibility check, deg (default 20 or the cell's range)")
     p.add_argument("--allow-occluded", action="store_true",
-                   help="build even when no pose shows every pin; those pins are marked inspect: false")
+                   help="build even when the pose hides a pin over most of the in-hand range; pins that no "
+                        "in-hand state shows are marked inspect: false (the others are checked wherever seen)")
     p.add_argument("--allow-poor-pins", action="store_true",
                    help="build even when the pose's predicted guard band leaves a pin under half its allowed "
                         "deviation (those pins are listed in the report)")

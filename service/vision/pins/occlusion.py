@@ -18,6 +18,7 @@ A pin left with too few stations is not observable (``pins.metric``): a reject, 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import cv2
 import numpy as np
@@ -46,14 +47,22 @@ class BodyOutline:
         """``mask`` (h, w) bool, a crop whose pixel (0, 0) is image pixel ``origin`` (u, v), with every
         piece's projected hull set True (in place; returned)."""
         canvas = mask.view(np.uint8)
-        for piece in self.pieces:
-            cam = T.apply(cam_T_obj, piece)
-            if np.any(cam[:, 2] <= 1.0):  # a piece at or behind the camera: nothing sensible to project
+        cam = T.apply(cam_T_obj, self._points)  # every piece in one projection: ~10 us a call
+        uv = np.round((camera.project(cam) - origin) * 16).astype(np.int32)  # 4 fractional bits, as cv2 draws them
+        for k in range(len(self.pieces)):
+            part = slice(self._starts[k], self._starts[k + 1])
+            if np.any(cam[part, 2] <= 1.0):  # a piece at or behind the camera: nothing sensible to project
                 continue
-            uv = camera.project(cam) - origin
-            hull = cv2.convexHull(np.round(uv * 16).astype(np.int32))  # 4 fractional bits, as cv2 draws them
-            cv2.fillConvexPoly(canvas, hull, 1, lineType=cv2.LINE_8, shift=4)
+            cv2.fillConvexPoly(canvas, cv2.convexHull(uv[part]), 1, lineType=cv2.LINE_8, shift=4)
         return mask
+
+    @cached_property
+    def _points(self) -> np.ndarray:
+        return np.concatenate(self.pieces)
+
+    @cached_property
+    def _starts(self) -> np.ndarray:
+        return np.cumsum([0] + [len(p) for p in self.pieces])
 
 
 def crossed_stations(camera: CameraModel, cam_T_obj: np.ndarray, pins, uv: np.ndarray, pin_row: np.ndarray,

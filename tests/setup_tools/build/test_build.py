@@ -23,7 +23,7 @@ from setup_tools.cell.description import CELL_SCHEMA, cell_from_dict, default_ce
 from setup_tools.cell.grasp import Grasp, default_grasp, finger_mesh
 from setup_tools.cad.mesh import BODY, METAL, Pin, PartMesh
 from setup_tools.parts import make_part
-from setup_tools.build.pose_selection import FULLY_VISIBLE, MEASURED_FROM, SLIP_VISIBLE, select_pose, slip_corners
+from setup_tools.build.pose_selection import FULLY_VISIBLE, MEASURED_FROM, MOSTLY_SEEN, SLIP_VISIBLE, select_pose, slip_corners
 from setup_tools.sim.render import RenderItem, Renderer
 from setup_tools.sim.scene import InHandState
 
@@ -139,7 +139,7 @@ def test_every_pose_occluding_a_pin_is_reported_and_refused(rows_along_sight, tm
     sel = select_pose(part, cell, grasp)
     assert all(c.status == "occluded" for c in sel.candidates), sel.table()
     assert sel.problem().startswith("every candidate pose occludes a pin; best: pose ")
-    for allow in (False, True):  # with allow_occluded too: no pin at all is fully visible here
+    for allow in (False, True):  # with allow_occluded too: pin 3 is seen in some in-hand states, so most parts would reject
         with pytest.raises(UserError, match="every candidate pose occludes a pin"):
             build_bundle(part, cell, grasp, tmp_path / "h.pinb", allow_occluded=allow)
     assert not (tmp_path / "h.pinb").exists()
@@ -147,17 +147,17 @@ def test_every_pose_occluding_a_pin_is_reported_and_refused(rows_along_sight, tm
     assert sorted(p.name for p in tmp_path.iterdir()) == ["h.poses.png"]  # no temp files left
 
 
-def test_allow_occluded_builds_with_those_pins_not_inspected(tmp_path):
-    part = make_part("header_2x5")  # default cell: 30 deg turns bring the rows within a pin width
+def test_pins_hidden_only_beyond_the_cells_range_are_inspected(tmp_path):
+    """header_2x5, default cell: the paper's +-20 deg turns and the slip corners bring the rows within a pin
+    width, the cell's in-hand range mostly does not: every pin is inspected, no flag needed."""
+    part = make_part("header_2x5")
     grasp = default_grasp(part, CELL.gripper)
-    with pytest.raises(UserError, match="occludes a pin.*--allow-occluded"):
-        build_bundle(part, CELL, grasp, tmp_path / "h.pinb")
-    report = build_bundle(part, CELL, grasp, tmp_path / "h.pinb", allow_occluded=True)
+    report = build_bundle(part, CELL, grasp, tmp_path / "h.pinb")
     pins = read_bundle(report.bundle).manifest["pins"]
-    skipped = [p["index"] for p in pins if not p["inspect"]]
-    assert skipped == report.uninspected_pins == report.selection.occluded_pins() and 0 < len(skipped) < len(pins)
-    assert all(p["visibility"] < FULLY_VISIBLE for p in pins if not p["inspect"])
-    assert any("not inspected" in w for w in report.warnings)
+    assert all(p["inspect"] for p in pins) and report.uninspected_pins == [] == report.selection.occluded_pins()
+    c = report.selection.chosen_candidate
+    assert c.status == "occluded" and min(p.visible for p in c.pins) < SLIP_VISIBLE, report.selection.table()
+    assert all(p.seen >= MOSTLY_SEEN for p in c.pins)
     assert not report.poor_pins  # the view-aware bar model measures the turned rows' pins well enough
 
 
