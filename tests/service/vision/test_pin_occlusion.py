@@ -2,8 +2,12 @@
 pose, and other pins' corridors, against their plain geometric meaning."""
 
 import numpy as np
+import pytest
 
+from bundle_support import manifest
+from service.bundle.contract import check_manifest
 from service.core import transforms as T
+from service.core.config_schema import ConfigError
 from service.core.camera_model import CameraModel
 from service.vision.pins.model import PinModel
 from service.vision.pins.occlusion import BodyOutline, crossed_stations
@@ -57,3 +61,11 @@ def test_stations_where_another_pin_crosses_are_hidden_and_only_there():
     # pin 2 ends 1 mm short of pin 3: its end keeps clear of pin 3's corridor
     assert not hidden[pin_row == 2].any()
     assert not crossed_stations(CAMERA, CAM_T_OBJ, pins[:1], uv[:21], pin_row[:21], mm_per_px[:21]).any()
+
+
+def test_the_manifest_carries_the_outline_optionally_and_refuses_a_malformed_one():
+    assert check_manifest(manifest(), "m.yaml")["body_outline"] is None  # a bundle without one: the fingers only
+    box = _box((-2, -1, -1), (2, 1, 1)).tolist()
+    assert check_manifest({**manifest(), "body_outline": [box]}, "m.yaml")["body_outline"] == [box]
+    with pytest.raises(ConfigError, match=r"m.yaml: body_outline\[0\]\[1\]: expected 3 numbers, got 2"):
+        check_manifest({**manifest(), "body_outline": [[box[0], [1.0, 2.0], *box[2:]]]}, "m.yaml")
