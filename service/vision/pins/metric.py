@@ -26,8 +26,10 @@ pins converging in perspective have equal ones), and the larger of the two devia
 The rule (ISO 14253-1 style): a pin passes when its measured deviation is at most its allowed
 deviation (hole clearance, (hole - pin) / 2) minus the guard band, the measurement uncertainty the
 set-up derived from simulated straight pins of this part; a bend just above the limit is then
-never accepted.  A pin the set-up excluded (``inspect: false``: no pose sees it) is reported, never
-checked; a pin this frame cannot observe fails.  The paper's four scores come from
+never accepted.  A pin the set-up excluded (``inspect: false``: no in-hand state of the pose shows it)
+is reported, never checked; a pin this frame cannot observe fails: stations hidden at this pose by a
+finger, the body or another pin (``pins.occlusion``) are not measured, and a pin left with fewer than
+``MIN_STATIONS`` of them, or none beyond 60 % of its length, is not observable.  The paper's four scores come from
 ``service.vision.pins.scores`` at the same pose, reported beside the verdict, never part of it.
 Stations and bars: ``pins.stations``; the pin and the crop: ``pins.model``.
 """
@@ -122,7 +124,7 @@ def check_pins(crop: Crop, camera: CameraModel, cam_T_obj: np.ndarray, pins: lis
     for pin in pins:
         if not pin.inspect:
             verdicts.append(PinVerdict(index=pin.index, ok=True, observable=False, checked=False, limit_mm=pin.limit_mm,
-                                       scores={"note": "excluded at set-up: no inspection pose sees this pin"}))
+                                       scores={"note": "excluded at set-up: no in-hand state of the inspection pose shows this pin"}))
             continue
         m = metric[pin.index]
         accept_mm = pin.limit_mm - guard_band_mm
