@@ -124,7 +124,7 @@ def check_pins(crop: Crop, camera: CameraModel, cam_T_obj: np.ndarray, pins: lis
     for pin in pins:
         if not pin.inspect:
             verdicts.append(PinVerdict(index=pin.index, ok=True, observable=False, checked=False, limit_mm=pin.limit_mm,
-                                       scores={"note": "excluded at set-up: no in-hand state of the inspection pose shows this pin"}))
+                                       scores={"note": "excluded at set-up: no in-hand state of the pose shows this pin"}))
             continue
         m = metric[pin.index]
         accept_mm = pin.limit_mm - guard_band_mm
