@@ -383,7 +383,8 @@ class Daemon:
         log.info("teach: requested by %s", args["source"])
         r = self.recipe
         grab = functools.partial(self.cycle.grab_and_inspect, r, args["trigger_ns"], None)
-        if await teach_from_gripper(r, grab, image=self.image, state=self.state, io=self._io, limits=self.cfg["teach"]):
+        if await teach_from_gripper(r, grab, image=self.image, state=self.state, io=self._io, limits=self.cfg["teach"],
+                                    source=args["source"]):
             self._save_status()
 
 

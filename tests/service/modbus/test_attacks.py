@@ -8,6 +8,7 @@ Other hosts are other loopback addresses (127.0.0.2, ...): Linux routes all of
 """
 
 import asyncio
+import json
 import logging
 import resource
 import socket
@@ -19,7 +20,7 @@ import types
 import numpy as np
 import pytest
 
-from bundle_support import make_bundle
+from bundle_support import arrays, make_bundle, manifest, write_bundle
 from daemon_support import factory, port_of, running, wait_until, write_config
 from modbus_support import RawModbusTcp, frame, read_pdu, write_pdu
 from service.daemon.teach import offset_from_nominal
@@ -265,6 +266,42 @@ def test_teach_and_recipe_load_are_logged_with_their_source_and_a_far_teach_is_r
     text = "\n".join(log_bytes.lines)
     assert "recipe load: recipe 1 requested by 127.0.0.1:" in text and "teach: requested by 127.0.0.1:" in text
     assert "lies 1.581 mm and 0.00 deg from the nominal grasp (teach.max_offset_mm 1" in text
+
+
+def test_teaches_cannot_drift_farther_than_the_limit_from_the_current_reference(tmp_path, log_bytes):
+    """Issue 29 case 4: nominal grasp at (0.5, -0.5) mm, limit 0.6 mm; the parts at x 0 and x 1 are each 0.5 mm
+    from the nominal but 1.0 mm from each other: the second teach would move every correction by 1.0 mm."""
+    doc = manifest("p")
+    doc["grasp"]["g_T_obj"][0][3], doc["grasp"]["g_T_obj"][1][3] = 0.5, -0.5
+    bundle = write_bundle(tmp_path / "p.pinb", doc, arrays())
+    cfg = write_config(tmp_path, {"recipes": [{"number": 1, "bundle": str(bundle)}], "startup_recipe": 1,
+                                  "teach": {"max_offset_mm": 0.6}}, frames=(0, 100))
+    teach_file = tmp_path / "state" / "teach" / "recipe-1.json"
+
+    async def teach(plc):
+        await plc.control(Control.TEACH_REFERENCE)
+        await plc.wait_for(off=Status.BUSY, timeout_s=3)
+        block = await plc.device_block()
+        await plc.control(0)
+        await plc.wait_for(off=Status.TEACH_DONE, timeout_s=1)
+        return block
+
+    async def main():
+        async with running(cfg, inspector_factory=factory()) as d:
+            async with PlcClient("127.0.0.1", port_of(d)) as plc:
+                first = await teach(plc)
+                taught = json.loads(teach_file.read_text())["g_T_obj"]
+                second = await teach(plc)
+                return first, taught, second, d.recipe.reference_g_T_obj
+
+    first, taught, second, reference = asyncio.run(main())
+    assert Status(first["STATUS"]) & Status.TEACH_DONE and np.allclose(np.array(taught)[:2, 3], [0.0, -0.5])
+    assert second["ERROR_CODE"] == ErrorCode.TEACH_OUT_OF_RANGE and not Status(second["STATUS"]) & Status.TEACH_DONE
+    assert np.allclose(reference, taught) and json.loads(teach_file.read_text())["g_T_obj"] == taught
+    text = "\n".join(log_bytes.lines)
+    assert "lies 1.000 mm and 0.00 deg from the current reference (teach.max_offset_mm 0.6" in text
+    assert ("teach: recipe 1 reference taught by 127.0.0.1:" in text
+            and ": nominal grasp -> x 0.000 mm, y -0.500 mm, 0.00 deg (stored in" in text)
 
 
 def test_the_teach_offset_is_measured_in_the_finger_plane_and_about_the_closing_axis():
