@@ -45,6 +45,7 @@ _port = _within(1, 65535, "a TCP port 1..65535")  # 0 would be a random port no 
 _unit = _within(1, 255, "a Modbus unit id 1..255")
 _rtu_unit = _within(1, 247, "a Modbus RTU address 1..247")
 _connections = _within(1, 1024, "1..1024 connections")
+_web_idle = _within(1, 3600, "1..3600 s")
 _recipe_number = _within(1, 65535, "a recipe number 1..65535")
 _history = _within(1, 500, "1..500 results")
 _byte = _within(0, 255, "0..255")
@@ -193,6 +194,11 @@ SCHEMA = Section(
                 "live_hz": Value("number", 2.0, check=_live_rate, doc="live-view frames per second at most, all viewers together"),
                 "actions": Value("bool", False, doc="show trigger, teach and recipe-load buttons (each request needs the token)"),
                 "token": Value("str", "", doc="the actions' bearer token, at least 16 characters; keep the file mode 0600"),
+                "max_connections": Value("int", 32, check=_connections,
+                                         doc="open page connections at most (all sources); a newcomer beyond is closed"),
+                "max_connections_per_source": Value("int", 8, check=_connections, doc="and at most this many from one address"),
+                "idle_timeout_s": Value("number", 20.0, check=_web_idle,
+                                        doc="a page connection that sends nothing this long is closed (keep it above the 10 s long poll)"),
             },
             optional=True,
             doc="the page is read-only unless actions: true and a token is set",

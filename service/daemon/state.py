@@ -164,8 +164,9 @@ class StateDir:
 
     def rejected_file(self, name: str) -> Path | None:
         """A kept reject's file by its bare name (frame, overlay or JSON), None for any other name."""
-        if "/" in name or name.startswith(".") or not name.endswith((".png", OVERLAY_SUFFIX, ".json")):
-            return None
+        if (len(name) > 200 or "/" in name or "\0" in name or name.startswith(".")
+                or not name.endswith((".png", OVERLAY_SUFFIX, ".json"))):
+            return None  # a name this long was never written (and would be an OSError, not a miss)
         path = self.path / REJECTED / name
         return path if path.is_file() else None
 

@@ -19,8 +19,9 @@ REPORT_INTERVAL_S = 60.0
 class ProtocolEvents:
     """``note(kind, text)`` from the asyncio loop thread; ``close()`` reports what is still counted."""
 
-    def __init__(self, logger: logging.Logger, *, interval_s: float = REPORT_INTERVAL_S):
+    def __init__(self, logger: logging.Logger, *, interval_s: float = REPORT_INTERVAL_S, prefix: str = "modbus"):
         self._log = logger
+        self._prefix = prefix  # each line starts with it: which port's peers did this
         self.interval_s = interval_s
         self.counts: dict[str, int] = {}  # every event since start, by kind (for tests and status)
         self._pending: dict[str, tuple[int, str]] = {}  # kind -> (events since its last line, latest text)
@@ -32,7 +33,7 @@ class ProtocolEvents:
             n, _ = self._pending[kind]
             self._pending[kind] = (n + 1, text)
             return
-        self._log.log(level, "modbus: %s", text, extra={"PINSPECT_MODBUS_EVENT": kind})
+        self._log.log(level, "%s: %s", self._prefix, text, extra={"PINSPECT_MODBUS_EVENT": kind})
         self._pending[kind] = (0, text)
         self._schedule(kind, level)
 
@@ -44,7 +45,7 @@ class ProtocolEvents:
         n, latest = self._pending.pop(kind)
         self._timers.pop(kind, None)
         if n:  # still happening: report the count and keep the window closed for another interval
-            self._log.log(level, "modbus: %d more %s events in %g s, latest: %s", n, kind, self.interval_s, latest,
+            self._log.log(level, "%s: %d more %s events in %g s, latest: %s", self._prefix, n, kind, self.interval_s, latest,
                           extra={"PINSPECT_MODBUS_EVENT": kind})
             self._pending[kind] = (0, latest)
             self._schedule(kind, level)
@@ -54,6 +55,6 @@ class ProtocolEvents:
             timer.cancel()
         for kind, (n, latest) in self._pending.items():
             if n:
-                self._log.warning("modbus: %d more %s events, latest: %s", n, kind, latest, extra={"PINSPECT_MODBUS_EVENT": kind})
+                self._log.warning("%s: %d more %s events, latest: %s", self._prefix, n, kind, latest, extra={"PINSPECT_MODBUS_EVENT": kind})
         self._timers.clear()
         self._pending.clear()

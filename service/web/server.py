@@ -16,6 +16,10 @@ Routes (``web.host:web.port``, 127.0.0.1:8080 by default)::
     POST /api/action/capture   {"frames": N, "folder": NAME}: the next N triggers' frames into state.dir/captures/NAME
                                (``service.daemon.capture``), under the same rule
 
+Who may connect, how many at once and how long idle: ``service.web.connections`` (the same allow-lists
+as Modbus; actions only from ``modbus.write_allow`` with the token). A request error is a 4xx and one
+rate-limited log line, never a traceback.
+
 Never a stall for an inspection: handlers on the loop only hand out bytes prepared elsewhere or
 decode a few registers; file reads, the live view's focus figure and JPEG run on the page's own
 worker thread, one at a time, and a live frame is taken only while the device is idle
@@ -40,8 +44,11 @@ from service.daemon.capture import CaptureError, page_folder
 from service.daemon.state import dumps
 from service.daemon.worker import Worker
 from service.modbus import registers as R
+from service.modbus.events import ProtocolEvents
 from service.modbus.handshake import Command
 from service.modbus.register_table import rows as register_rows
+from service.modbus.tcp import TcpSettings
+from service.web.connections import BACKLOG, PageConnections, RequestErrorLog, peer_address
 from service.web.metrics import CONTENT_TYPE
 from service.core.imaging import grey8
 from service.vision.overlay import encode
@@ -74,6 +81,11 @@ class PageServer:
         self._live: tuple[float, bytes, dict] | None = None  # (monotonic time, JPEG, figures)
         self._live_lock = asyncio.Lock()
         self._device: tuple[float, bytes] | None = None
+        self._server: asyncio.AbstractServer | None = None
+        self.events = ProtocolEvents(log, prefix="web")
+        modbus = TcpSettings.from_config(daemon.cfg["modbus"])
+        self.connections = PageConnections(settings, write_allow=modbus.write_allow, read_allow=modbus.read_allow,
+                                           events=self.events)
         app = web.Application(client_max_size=4096)  # no request here carries more than a recipe number
         app.add_routes([
             web.get("/", self._static), web.get("/page.js", self._static),
@@ -87,16 +99,23 @@ class PageServer:
 
     async def start(self) -> None:
         # a long poll still open at stop is cut, not waited for (the daemon stops within systemd's 2 s)
-        self._runner = web.AppRunner(self.app, access_log=None, handle_signals=False, shutdown_timeout=0.25)
+        self._runner = web.AppRunner(self.app, access_log=None, handle_signals=False, shutdown_timeout=0.25,
+                                     logger=RequestErrorLog(self.events))
         await self._runner.setup()
-        site = web.TCPSite(self._runner, self.cfg["host"], self.cfg["port"], reuse_address=True)
-        await site.start()
-        self.address = tuple(self._runner.addresses[0][:2])
+        loop = asyncio.get_running_loop()
+        self._server = await loop.create_server(self.connections.protocol(self._runner.server), self.cfg["host"],
+                                                self.cfg["port"], reuse_address=True, backlog=BACKLOG)
+        self.address = tuple(self._server.sockets[0].getsockname()[:2])
+        self.connections.start()
 
     async def stop(self) -> None:
         self.d.board.wake()  # long polls answer now
+        if self._server is not None:
+            self._server.close()
+        await self.connections.stop()
         if self._runner is not None:
             await self._runner.cleanup()
+        self.events.close()
         self._worker.close()
 
     # --- read-only views ---------------------------------------------------------------------
@@ -183,8 +202,11 @@ class PageServer:
     async def _action(self, request: web.Request) -> web.Response:
         if not self.cfg["actions"]:
             raise web.HTTPForbidden(text="actions are off (web.actions: false)")
+        if not self.connections.may_write(peer_address((request.remote,) if request.remote else None)):
+            self.events.note("web action refused", f"{request.remote}: {request.path[:80]}: not in modbus.write_allow")
+            raise web.HTTPForbidden(text="actions only from modbus.write_allow")
         if not self.authorised(request.headers.get("Authorization")):
-            log.warning("web: refused %s from %s: wrong or missing token", request.path, request.remote)
+            self.events.note("web wrong token", f"{request.remote}: {request.path[:80]}: wrong or missing token")
             raise web.HTTPUnauthorized(text="wrong or missing token", headers={"WWW-Authenticate": "Bearer"})
         action = request.match_info["action"]
         source = f"web {request.remote}"
@@ -196,8 +218,8 @@ class PageServer:
         recipe = None
         if action == "recipe":
             try:
-                recipe = int((await request.json())["recipe"])
-            except (ValueError, KeyError, TypeError):
+                recipe = int((await _json_body(request))["recipe"])
+            except (ValueError, KeyError, TypeError, OverflowError):
                 raise web.HTTPBadRequest(text='recipe: send {"recipe": N}') from None
         log.info("web: %s requested by %s", action, source)
         if not self.d.image.request(commands[action], source=source, recipe=recipe):
@@ -207,9 +229,9 @@ class PageServer:
     async def _capture(self, request: web.Request, source: str) -> web.Response:
         """The page's capture: N triggers into a folder under the state folder (never a path of the sender's)."""
         try:
-            body = await request.json()
+            body = await _json_body(request)
             frames, folder = int(body["frames"]), page_folder(self.d.state.path, body["folder"])
-        except (ValueError, KeyError, TypeError, CaptureError) as e:
+        except (ValueError, KeyError, TypeError, OverflowError, CaptureError) as e:
             why = str(e) if isinstance(e, CaptureError) else 'send {"frames": N, "folder": "NAME"}'
             raise web.HTTPBadRequest(text=f"capture: {why}") from None
         try:
@@ -217,6 +239,26 @@ class PageServer:
         except CaptureError as e:
             raise web.HTTPConflict(text=f"capture: {e}") from None
         return web.json_response({"ok": True, "action": "capture", "capture": doc}, dumps=dumps)
+
+
+def _refuse_constant(name: str):
+    raise ValueError(f"{name} is not a number here")
+
+
+async def _json_body(request: web.Request) -> dict:
+    """The request's JSON object: ValueError for bad JSON, NaN/Infinity or a number that overflows a float
+    (``1e400``), TypeError for anything but an object; the callers answer 400."""
+    doc = json.loads(await request.text(), parse_constant=_refuse_constant,
+                     parse_float=lambda text: _finite(float(text)))
+    if not isinstance(doc, dict):
+        raise TypeError("not a JSON object")
+    return doc
+
+
+def _finite(value: float) -> float:
+    if not np.isfinite(value):
+        raise ValueError("a number out of range")
+    return value
 
 
 def _live_picture(frame: np.ndarray) -> tuple[bytes, dict]:

@@ -22,6 +22,7 @@ import pytest
 
 from bundle_support import arrays, make_bundle, manifest, write_bundle
 from daemon_support import factory, port_of, running, wait_until, write_config
+from flood_support import Flood, log_bytes, raise_fd_limit  # noqa: F401 (log_bytes: a fixture)
 from modbus_support import RawModbusTcp, frame, read_pdu, write_pdu
 from service.daemon.teach import offset_from_nominal
 from service.core.errors import UserError
@@ -58,33 +59,6 @@ def _closed_by_server(sock: socket.socket, timeout_s: float = 2.0) -> bool:
         return True
     except (socket.timeout, BlockingIOError):
         return False
-
-
-class _LogBytes(logging.Handler):
-    """Counts what the daemon would write to its log (its own text format), all loggers."""
-
-    def __init__(self):
-        super().__init__(logging.DEBUG)
-        self.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s"))
-        self.lines: list[str] = []
-
-    def emit(self, record):
-        self.lines.append(self.format(record))
-
-    @property
-    def nbytes(self) -> int:
-        return sum(len(line) + 1 for line in self.lines)
-
-
-@pytest.fixture
-def log_bytes():
-    handler, root = _LogBytes(), logging.getLogger()
-    old = root.level
-    root.addHandler(handler)
-    root.setLevel(logging.INFO)
-    yield handler
-    root.removeHandler(handler)
-    root.setLevel(old)
 
 
 # --- framing -------------------------------------------------------------------------------------
@@ -315,58 +289,11 @@ def test_the_teach_offset_is_measured_in_the_finger_plane_and_about_the_closing_
 
 
 # --- connections --------------------------------------------------------------------------------
-def _raise_fd_limit(need: int) -> None:
-    soft, hard = resource.getrlimit(resource.RLIMIT_NOFILE)
-    if soft != resource.RLIM_INFINITY and soft < need:
-        if hard != resource.RLIM_INFINITY and hard < need:
-            pytest.skip(f"needs {need} file descriptors, the hard limit is {hard}")
-        resource.setrlimit(resource.RLIMIT_NOFILE, (need, hard))
-
-
-# another process, as an attacker is: a flood thread in the daemon's process would fight it for the GIL
-_FLOOD = """
-import socket, sys
-n, port, source = int(sys.argv[1]), int(sys.argv[2]), sys.argv[3]
-socks = [socket.create_connection(("127.0.0.1", port), timeout=10, source_address=(source, 0)) for _ in range(n)]
-print("connected", flush=True)
-sys.stdin.readline()
-closed = 0
-for s in socks:
-    s.settimeout(0.02)
-    try:
-        closed += s.recv(1) == b""
-    except ConnectionResetError:
-        closed += 1
-    except socket.timeout:
-        pass
-print(closed, flush=True)
-"""
-
-
-class _Flood:
-    """``n`` idle connections from ``source``, opened by a child process; ``await closed()`` counts the server's closes."""
-
-    def __init__(self, port: int, n: int, source: str):
-        self.args = (str(n), str(port), source)
-
-    async def start(self) -> None:
-        self.proc = await asyncio.create_subprocess_exec(sys.executable, "-c", _FLOOD, *self.args,
-                                                         stdin=asyncio.subprocess.PIPE, stdout=asyncio.subprocess.PIPE)
-        self.connected = asyncio.create_task(self.proc.stdout.readline())
-
-    async def closed(self) -> int:
-        assert await self.connected == b"connected\n"
-        self.proc.stdin.write(b"\n")
-        closed = int(await self.proc.stdout.readline())
-        await self.proc.wait()
-        return closed
-
-
 def _cycles_during_flood(d, port: int, *, source: str, n: int = 1100):
     """A new PLC connection per cycle (plc-sim) while ``n`` idle sockets connect from ``source``."""
 
     async def main():
-        flood = _Flood(port, n, source)
+        flood = Flood(port, n, source)
         await flood.start()
         most = 0
         cycles = []
@@ -381,7 +308,7 @@ def _cycles_during_flood(d, port: int, *, source: str, n: int = 1100):
 
 
 def test_a_flood_of_1100_idle_connections_from_another_host_does_not_disturb_the_plc(tmp_path, log_bytes):
-    _raise_fd_limit(4096)
+    raise_fd_limit(4096)
     cfg = _cfg(tmp_path, **NETWORK)
 
     async def main():
@@ -405,7 +332,7 @@ def test_a_flood_of_1100_idle_connections_from_another_host_does_not_disturb_the
 
 
 def test_a_flood_from_the_plcs_own_address_never_pushes_out_its_working_connection(tmp_path):
-    _raise_fd_limit(4096)
+    raise_fd_limit(4096)
     cfg = _cfg(tmp_path)
 
     async def main():
@@ -416,7 +343,7 @@ def test_a_flood_from_the_plcs_own_address_never_pushes_out_its_working_connecti
             plc = asyncio.create_task(run_plc_sim("127.0.0.1", port, cycles=250))
             await wait_until(lambda: d.cycles >= base + 3)
             first = d.cycles - base
-            flood = _Flood(port, 1100, "127.0.0.1")
+            flood = Flood(port, 1100, "127.0.0.1")
             await flood.start()
             await flood.connected
             last = d.cycles - base
