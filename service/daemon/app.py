@@ -144,7 +144,7 @@ class Daemon:
     async def run(self, stop: asyncio.Event) -> None:
         """Serve until ``stop`` is set; raises ``UserError`` when the port or state folder is unusable."""
         from service.modbus.server import ModbusEndpoint, RtuSettings
-        from service.modbus.tcp import TcpSettings
+        from service.modbus.tcp import BACKLOG, TcpSettings
 
         try:
             self.state.prepare()
@@ -158,7 +158,9 @@ class Daemon:
             c.start()
         m = self.cfg["modbus"]
         rtu = RtuSettings(**m["rtu"]) if m["rtu"] else None
-        self.endpoint = ModbusEndpoint(self.image, TcpSettings.from_config(m), rtu=rtu)
+        w = self.cfg["web"]
+        page_fds = w["max_connections"] + BACKLOG if w["enabled"] else 0
+        self.endpoint = ModbusEndpoint(self.image, TcpSettings.from_config(m, other_fds=page_fds), rtu=rtu)
         try:
             await self.endpoint.start()
             await self._start_web()

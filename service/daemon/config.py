@@ -122,6 +122,8 @@ SCHEMA = Section(
                 "read_allow": ListOf(Value("str", check=_network), default=list,
                                      doc="further addresses/networks that may connect read-only (HMI); 0.0.0.0/0 = any IPv4"),
                 "max_connections": Value("int", 16, check=_connections, doc="open TCP connections; at the limit the oldest unused one is closed"),
+                "max_connections_per_source": Value("int", 4, check=_connections,
+                                                    doc="open TCP connections from one address; beyond, its own least used one is closed"),
                 "idle_timeout_s": Value("number", 60.0, check=positive, doc="a connection without a request for this long is closed"),
                 "word_order": Value("str", "big", choices=WORD_ORDERS, doc="32-bit values: big = high word first"),
                 "rtu": Section(

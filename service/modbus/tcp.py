@@ -28,8 +28,19 @@ What a connection gets (Modbus Messaging on TCP/IP Implementation Guide V1.0b):
 - At ``max_connections`` the guide's rule applies: a new connection closes
   the oldest unused one, read-only clients and connections that never sent a
   request first, so a flood of idle sockets never pushes out the polling PLC;
-  a newcomer that would rank below every open connection is closed instead.
-  Connections without a request for ``idle_timeout_s`` are closed.
+  a read-only newcomer that would rank below every open connection is closed
+  instead.  A newcomer from ``write_allow`` is never refused: the PLC that
+  reconnects always gets a slot (issue 29: 16 pollers from an allowed address
+  locked it out).
+- At ``max_connections_per_source`` from one address a newcomer closes that
+  address's lowest-ranked connection: no one host (allowed or not) holds every
+  slot, and its own flood only churns its own.  A connection that has written
+  (the PLC's handshake) ranks above one that only reads (a poller beside it).
+- Connections without a request for ``idle_timeout_s`` are closed.
+- The listen backlog is ``BACKLOG``: asyncio accepts that many connections in
+  one go, each a file descriptor until it is closed, so a backlog of 1,024 let
+  a reconnecting flood fill a 1024-descriptor table (issue 29).  The start-up
+  check counts it with the connections and ``FD_RESERVE``.
 """
 
 from __future__ import annotations
@@ -48,10 +59,10 @@ from service.modbus.handshake import RegisterImage
 
 log = logging.getLogger("pinspect.modbus")
 
-FD_RESERVE = 256  # file descriptors kept for the daemon's own files, camera and threads beyond the connections
-# the kernel's queue of connections not yet accepted (no file descriptors of ours): with asyncio's
-# default of 100 a burst of 1,100 connects overflowed it and stalled in SYN retransmits for seconds
-_BACKLOG = 1024
+FD_RESERVE = 256  # file descriptors kept for the daemon's own files, camera, state files, log and threads
+# the kernel's queue of connections not yet accepted, and how many asyncio accepts at once (file descriptors
+# until admitted or closed): every listening socket of the daemon (Modbus, the page) uses it
+BACKLOG = 64
 _MAX_LENGTH = 254  # MBAP length = unit id + PDU (at most 253 bytes)
 _READ_MAX, _WRITE_MAX = 125, 123  # registers per FC3/FC4 read and per FC16 write
 ILLEGAL_FUNCTION, ILLEGAL_ADDRESS, ILLEGAL_VALUE = 1, 2, 3
@@ -70,12 +81,14 @@ class TcpSettings:
     read_allow: tuple[Network, ...]  # may connect and read
     max_connections: int
     idle_timeout_s: float
+    max_per_source: int = 4
+    other_fds: int = 0  # the page's budget (its connections and backlog), counted in the start-up check
 
     @classmethod
-    def from_config(cls, m: dict) -> "TcpSettings":
+    def from_config(cls, m: dict, *, other_fds: int = 0) -> "TcpSettings":
         """From the validated ``modbus:`` section (addresses and networks as strings)."""
         return cls(m["host"], m["port"], frozenset((m["unit_id"], *m["accept_unit_ids"])), _networks(m["write_allow"]), _networks(m["read_allow"]),
-                   m["max_connections"], m["idle_timeout_s"])
+                   m["max_connections"], m["idle_timeout_s"], m["max_connections_per_source"], other_fds)
 
 
 def _networks(items: list[str]) -> tuple[Network, ...]:
@@ -96,7 +109,9 @@ class _Connection(asyncio.Protocol):
         self.server = server
         self.transport: asyncio.Transport | None = None
         self.peer = "?"
+        self.ip = None
         self.writer = False
+        self.wrote = False  # has written (the PLC's handshake does each cycle; a poller only reads)
         self.served = 0
         self.last_s = 0.0
         self._buf = bytearray()
@@ -165,13 +180,14 @@ class ModbusTcpServer:
         """Listen; raises ``UserError`` (one line with the reason) when the port cannot be opened."""
         s = self.settings
         soft, _ = resource.getrlimit(resource.RLIMIT_NOFILE)
-        if soft != resource.RLIM_INFINITY and s.max_connections + FD_RESERVE > soft:
-            raise UserError(f"modbus.max_connections: {s.max_connections} connections and {FD_RESERVE} for the "
-                            f"daemon's own files need {s.max_connections + FD_RESERVE} file descriptors, the limit "
-                            f"is {soft} (LimitNOFILE= in the unit)")
+        need = s.max_connections + BACKLOG + s.other_fds + FD_RESERVE
+        if soft != resource.RLIM_INFINITY and need > soft:
+            raise UserError(f"modbus.max_connections: {s.max_connections} connections and {BACKLOG} being accepted, "
+                            f"{s.other_fds} for the page and {FD_RESERVE} for the daemon's own files need {need} file "
+                            f"descriptors, the limit is {soft} (LimitNOFILE= in the unit)")
         self.loop = asyncio.get_running_loop()
         try:
-            self._server = await self.loop.create_server(lambda: _Connection(self), s.host, s.port, reuse_address=True, backlog=_BACKLOG)
+            self._server = await self.loop.create_server(lambda: _Connection(self), s.host, s.port, reuse_address=True, backlog=BACKLOG)
         except OSError as e:
             raise UserError(f"modbus: cannot listen on {s.host}:{s.port}: {_bind_reason(e)}") from None
         self.address = self._server.sockets[0].getsockname()[:2]
@@ -190,22 +206,28 @@ class ModbusTcpServer:
 
     # --- connections -----------------------------------------------------------------------------
     def admit(self, conn: _Connection, ip) -> None:
-        """Allow-lists, then the connection limit (the oldest unused connection goes, see the module doc)."""
+        """Allow-lists, then the per-source and total limits (the lowest-ranked connection goes, see the module doc)."""
         s = self.settings
-        conn.writer = any(ip in n for n in s.write_allow)
+        conn.ip, conn.writer = ip, any(ip in n for n in s.write_allow)
         if not conn.writer and not any(ip in n for n in s.read_allow):
             self.events.note("refused connection", f"{conn.peer}: not in modbus.write_allow or read_allow: closed")
             conn.close()
             return
-        if len(self.connections) >= s.max_connections:
-            victim = min(self.connections, key=_rank)
-            if _rank(victim)[:2] > (conn.writer, False):
-                self.events.note("connection limit", f"{conn.peer}: {s.max_connections} connections open "
-                                 "(modbus.max_connections), every one ranks above it: closed")
+        same = [c for c in self.connections if c.ip == ip]
+        if len(same) >= s.max_per_source:
+            victim, kind, key = min(same, key=_rank), "source limit", f"{s.max_per_source} connections from {ip} " \
+                "(modbus.max_connections_per_source)"
+        elif len(self.connections) >= s.max_connections:
+            victim, kind, key = min(self.connections, key=_rank), "connection limit", \
+                f"{s.max_connections} connections open (modbus.max_connections)"
+            if not conn.writer and _rank(victim)[:2] > (False, False):
+                self.events.note(kind, f"{conn.peer}: {key}, every one ranks above it: closed")
                 conn.close()
                 return
-            self.events.note("connection limit", f"{victim.peer} closed for {conn.peer}: {s.max_connections} "
-                             "connections open (modbus.max_connections)")
+        else:
+            victim = None
+        if victim is not None:
+            self.events.note(kind, f"{victim.peer} closed for {conn.peer}: {key}")
             self.forget(victim)
             victim.close()
         self.connections[conn] = None
@@ -274,12 +296,14 @@ class ModbusTcpServer:
             values = list(struct.unpack_from(f">{count}H", pdu, 6))
         if not self.image.plc_write(address, values, source=conn.peer):
             return _exception(fc, ILLEGAL_ADDRESS)
+        conn.wrote = True
         return pdu if fc == 6 else pdu[:5]
 
 
 def _rank(c: _Connection) -> tuple:
-    """Lowest goes first at the connection limit: read-only, never used, longest unused."""
-    return (c.writer, c.served > 0, c.last_s)
+    """Lowest goes first at the connection limit: read-only, never written (a poller, not the PLC's handshake),
+    never used, longest unused."""
+    return (c.writer, c.wrote, c.served > 0, c.last_s)
 
 
 def _bind_reason(e: OSError) -> str:

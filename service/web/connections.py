@@ -25,7 +25,6 @@ import logging
 from service.modbus.events import ProtocolEvents
 
 log = logging.getLogger("pinspect.web")
-BACKLOG = 64  # the kernel's queue of unaccepted connections; asyncio accepts this many at once (file descriptors)
 
 
 def peer_address(peer) -> ipaddress.IPv4Address | ipaddress.IPv6Address | None:

@@ -47,8 +47,8 @@ from service.modbus import registers as R
 from service.modbus.events import ProtocolEvents
 from service.modbus.handshake import Command
 from service.modbus.register_table import rows as register_rows
-from service.modbus.tcp import TcpSettings
-from service.web.connections import BACKLOG, PageConnections, RequestErrorLog, peer_address
+from service.modbus.tcp import BACKLOG, TcpSettings
+from service.web.connections import PageConnections, RequestErrorLog, peer_address
 from service.web.metrics import CONTENT_TYPE
 from service.core.imaging import grey8
 from service.vision.overlay import encode

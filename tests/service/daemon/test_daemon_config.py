@@ -26,7 +26,7 @@ def test_minimal_config_defaults_and_relative_paths(tmp_path):
     assert cfg["camera"]["path"] == str(p.parent.resolve() / "set")
     assert cfg["recipes"][0]["bundle"] == str(p.parent.resolve() / "b" / "led.pinb")
     assert cfg["modbus"] == {"host": "127.0.0.1", "port": 502, "unit_id": 1, "accept_unit_ids": [255], "write_allow": ["127.0.0.1", "::1"],
-                             "read_allow": [], "max_connections": 16, "idle_timeout_s": 60.0, "word_order": "big", "rtu": None}
+                             "read_allow": [], "max_connections": 16, "max_connections_per_source": 4, "idle_timeout_s": 60.0, "word_order": "big", "rtu": None}
     assert cfg["teach"] == {"max_offset_mm": 1.0, "max_offset_deg": 2.0}
     assert cfg["heartbeat_ms"] == 250 and cfg["startup_recipe"] == 0 and cfg["state"]["keep_rejected"] is True
 

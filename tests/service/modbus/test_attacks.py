@@ -10,6 +10,7 @@ Other hosts are other loopback addresses (127.0.0.2, ...): Linux routes all of
 import asyncio
 import json
 import logging
+import os
 import resource
 import socket
 import struct
@@ -22,7 +23,7 @@ import pytest
 
 from bundle_support import arrays, make_bundle, manifest, write_bundle
 from daemon_support import factory, port_of, running, wait_until, write_config
-from flood_support import Flood, log_bytes, raise_fd_limit  # noqa: F401 (log_bytes: a fixture)
+from flood_support import Flood, fd_limit, log_bytes, raise_fd_limit  # noqa: F401 (log_bytes: a fixture)
 from modbus_support import RawModbusTcp, frame, read_pdu, write_pdu
 from service.daemon.teach import offset_from_nominal
 from service.core.errors import UserError
@@ -30,6 +31,7 @@ from service.modbus.client import PlcClient
 from service.modbus.events import ProtocolEvents
 from service.modbus.plc_sim import run_plc_sim
 from service.modbus.registers import Control, ErrorCode, Status
+from service.modbus.tcp import BACKLOG
 
 INTRUDER = "127.0.0.2"
 NETWORK = {"write_allow": ["127.0.0.1"], "read_allow": ["127.0.0.0/8"]}  # the PLC writes, the rest of 127/8 reads
@@ -356,6 +358,72 @@ def test_a_flood_from_the_plcs_own_address_never_pushes_out_its_working_connecti
     print(f"\nPLC connection during a flood of 1100 idle connections from its own address: {len(during)} cycles, "
           f"median {np.median(during):.1f} ms, max {max(during):.1f} ms "
           f"(quiet: median {np.median([c['trigger_to_valid_ms'] for c in quiet]):.1f} ms)")
+
+
+# 16 masters that poll as fast as they can and reconnect at once when closed (another process, as in Flood)
+_POLLERS = """
+import socket, struct, sys, time
+n, port, until, source = int(sys.argv[1]), int(sys.argv[2]), time.monotonic() + float(sys.argv[3]), sys.argv[4]
+request = struct.pack(">HHHBBHH", 1, 0, 6, 1, 3, 100, 1)
+socks = [None] * n
+while time.monotonic() < until:
+    for i in range(n):
+        try:
+            if socks[i] is None:
+                socks[i] = socket.create_connection(("127.0.0.1", port), timeout=1, source_address=(source, 0))
+            socks[i].sendall(request)
+            if not socks[i].recv(64):
+                raise ConnectionError
+        except OSError:
+            socks[i] = None
+    time.sleep(0.01)
+"""
+
+
+def test_sixteen_pollers_from_an_allowed_address_cannot_lock_out_a_plc_that_reconnects(tmp_path):
+    """Issue 29 case 3: 16 busy pollers from a host in write_allow held every slot. (From the PLC's own address
+    nothing tells them from the PLC before it writes: a newcomer there evicts the least used of that address.)"""
+    cfg = _cfg(tmp_path, write_allow=["127.0.0.1", "127.0.0.3"])
+
+    async def main():
+        async with running(cfg, inspector_factory=factory()) as d:
+            port = port_of(d)
+            pollers = await asyncio.create_subprocess_exec(sys.executable, "-c", _POLLERS, "16", str(port), "60", "127.0.0.3")
+            await wait_until(lambda: len(d.endpoint.tcp.connections) >= 4 and
+                             all(c.served for c in d.endpoint.tcp.connections), timeout_s=5)
+            await asyncio.sleep(1.0)  # every poller connected (or churned) by now
+            t0 = time.monotonic()
+            cycles = [await run_plc_sim("127.0.0.1", port, cycles=1) for _ in range(10)]
+            print(f"10 cycles in {time.monotonic() - t0:.1f} s beside 16 pollers")
+            pollers.kill()
+            await pollers.wait()
+            return cycles
+
+    cycles = asyncio.run(main())
+    assert [c["ok"] for c in cycles] == [True] * 10, [c.get("error") for c in cycles if not c["ok"]]
+    assert [c["cycles"][0]["code_name"] for c in cycles] == ["accept"] * 10
+
+
+def test_a_connection_flood_at_1024_fds_from_a_host_in_no_list_leaves_the_plcs_cycle_intact(tmp_path, log_bytes):
+    """Issue 29 case 2: at prlimit --nofile=1024 a backlog of 1,024 let ~1,024 sockets in at once."""
+    cfg = _cfg(tmp_path)
+
+    async def main():
+        async with running(cfg, inspector_factory=factory()) as d:
+            port, base, most, cycles = port_of(d), len(os.listdir("/proc/self/fd")), 0, []
+            flood = Flood(port, 1100, "127.0.0.9")
+            await flood.start()
+            while not flood.connected.done() or len(cycles) < 5:
+                out = await run_plc_sim("127.0.0.1", port, cycles=1)
+                cycles += out["cycles"] if out["ok"] else [{"code_name": out.get("error")}]
+                most = max(most, len(os.listdir("/proc/self/fd")) - base)
+            return cycles, most, await flood.closed()
+
+    with fd_limit(1024):
+        cycles, most, closed = asyncio.run(main())
+    assert [c["code_name"] for c in cycles] == ["accept"] * len(cycles)
+    assert most <= 16 + BACKLOG and closed == 1100
+    assert sum(len(line) for line in log_bytes.lines if " pinspect.cycle: " not in line) < 5000
 
 
 def test_at_the_limit_read_only_and_unused_connections_go_first(tmp_path):

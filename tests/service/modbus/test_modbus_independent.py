@@ -175,7 +175,7 @@ def test_garbage_oversized_and_vanishing_clients_do_not_stop_the_daemon(tmp_path
 
 
 def test_a_hundred_clients_at_once_within_the_connection_limit(tmp_path):
-    cfg = _cfg(tmp_path, modbus={"max_connections": 101})  # test_attacks: what happens beyond it
+    cfg = _cfg(tmp_path, modbus={"max_connections": 101, "max_connections_per_source": 101})  # test_attacks: beyond
 
     async def client(port):
         reader, writer = await asyncio.open_connection("127.0.0.1", port)

@@ -14,7 +14,7 @@ from bundle_support import make_bundle
 from daemon_support import factory, port_of, running, wait_until, write_config
 from flood_support import Flood, fd_limit, log_bytes  # noqa: F401 (log_bytes: a fixture)
 from service.modbus.plc_sim import run_plc_sim
-from service.web.connections import BACKLOG
+from service.modbus.tcp import BACKLOG
 
 TOKEN = "s3cret-token-for-the-cell"
 INTRUDER = "127.0.0.2"
