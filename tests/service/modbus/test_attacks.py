@@ -8,7 +8,9 @@ Other hosts are other loopback addresses (127.0.0.2, ...): Linux routes all of
 """
 
 import asyncio
+import json
 import logging
+import os
 import resource
 import socket
 import struct
@@ -19,8 +21,9 @@ import types
 import numpy as np
 import pytest
 
-from bundle_support import make_bundle
+from bundle_support import arrays, make_bundle, manifest, write_bundle
 from daemon_support import factory, port_of, running, wait_until, write_config
+from flood_support import Flood, fd_limit, log_bytes, raise_fd_limit  # noqa: F401 (log_bytes: a fixture)
 from modbus_support import RawModbusTcp, frame, read_pdu, write_pdu
 from service.daemon.teach import offset_from_nominal
 from service.core.errors import UserError
@@ -28,6 +31,7 @@ from service.modbus.client import PlcClient
 from service.modbus.events import ProtocolEvents
 from service.modbus.plc_sim import run_plc_sim
 from service.modbus.registers import Control, ErrorCode, Status
+from service.modbus.tcp import BACKLOG
 
 INTRUDER = "127.0.0.2"
 NETWORK = {"write_allow": ["127.0.0.1"], "read_allow": ["127.0.0.0/8"]}  # the PLC writes, the rest of 127/8 reads
@@ -57,33 +61,6 @@ def _closed_by_server(sock: socket.socket, timeout_s: float = 2.0) -> bool:
         return True
     except (socket.timeout, BlockingIOError):
         return False
-
-
-class _LogBytes(logging.Handler):
-    """Counts what the daemon would write to its log (its own text format), all loggers."""
-
-    def __init__(self):
-        super().__init__(logging.DEBUG)
-        self.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s"))
-        self.lines: list[str] = []
-
-    def emit(self, record):
-        self.lines.append(self.format(record))
-
-    @property
-    def nbytes(self) -> int:
-        return sum(len(line) + 1 for line in self.lines)
-
-
-@pytest.fixture
-def log_bytes():
-    handler, root = _LogBytes(), logging.getLogger()
-    old = root.level
-    root.addHandler(handler)
-    root.setLevel(logging.INFO)
-    yield handler
-    root.removeHandler(handler)
-    root.setLevel(old)
 
 
 # --- framing -------------------------------------------------------------------------------------
@@ -267,6 +244,42 @@ def test_teach_and_recipe_load_are_logged_with_their_source_and_a_far_teach_is_r
     assert "lies 1.581 mm and 0.00 deg from the nominal grasp (teach.max_offset_mm 1" in text
 
 
+def test_teaches_cannot_drift_farther_than_the_limit_from_the_current_reference(tmp_path, log_bytes):
+    """Issue 29 case 4: nominal grasp at (0.5, -0.5) mm, limit 0.6 mm; the parts at x 0 and x 1 are each 0.5 mm
+    from the nominal but 1.0 mm from each other: the second teach would move every correction by 1.0 mm."""
+    doc = manifest("p")
+    doc["grasp"]["g_T_obj"][0][3], doc["grasp"]["g_T_obj"][1][3] = 0.5, -0.5
+    bundle = write_bundle(tmp_path / "p.pinb", doc, arrays())
+    cfg = write_config(tmp_path, {"recipes": [{"number": 1, "bundle": str(bundle)}], "startup_recipe": 1,
+                                  "teach": {"max_offset_mm": 0.6}}, frames=(0, 100))
+    teach_file = tmp_path / "state" / "teach" / "recipe-1.json"
+
+    async def teach(plc):
+        await plc.control(Control.TEACH_REFERENCE)
+        await plc.wait_for(off=Status.BUSY, timeout_s=3)
+        block = await plc.device_block()
+        await plc.control(0)
+        await plc.wait_for(off=Status.TEACH_DONE, timeout_s=1)
+        return block
+
+    async def main():
+        async with running(cfg, inspector_factory=factory()) as d:
+            async with PlcClient("127.0.0.1", port_of(d)) as plc:
+                first = await teach(plc)
+                taught = json.loads(teach_file.read_text())["g_T_obj"]
+                second = await teach(plc)
+                return first, taught, second, d.recipe.reference_g_T_obj
+
+    first, taught, second, reference = asyncio.run(main())
+    assert Status(first["STATUS"]) & Status.TEACH_DONE and np.allclose(np.array(taught)[:2, 3], [0.0, -0.5])
+    assert second["ERROR_CODE"] == ErrorCode.TEACH_OUT_OF_RANGE and not Status(second["STATUS"]) & Status.TEACH_DONE
+    assert np.allclose(reference, taught) and json.loads(teach_file.read_text())["g_T_obj"] == taught
+    text = "\n".join(log_bytes.lines)
+    assert "lies 1.000 mm and 0.00 deg from the current reference (teach.max_offset_mm 0.6" in text
+    assert ("teach: recipe 1 reference taught by 127.0.0.1:" in text
+            and ": nominal grasp -> x 0.000 mm, y -0.500 mm, 0.00 deg (stored in" in text)
+
+
 def test_the_teach_offset_is_measured_in_the_finger_plane_and_about_the_closing_axis():
     nominal = np.eye(4)
     nominal[:3, 3] = [0.0, 5.0, 0.0]
@@ -278,58 +291,11 @@ def test_the_teach_offset_is_measured_in_the_finger_plane_and_about_the_closing_
 
 
 # --- connections --------------------------------------------------------------------------------
-def _raise_fd_limit(need: int) -> None:
-    soft, hard = resource.getrlimit(resource.RLIMIT_NOFILE)
-    if soft != resource.RLIM_INFINITY and soft < need:
-        if hard != resource.RLIM_INFINITY and hard < need:
-            pytest.skip(f"needs {need} file descriptors, the hard limit is {hard}")
-        resource.setrlimit(resource.RLIMIT_NOFILE, (need, hard))
-
-
-# another process, as an attacker is: a flood thread in the daemon's process would fight it for the GIL
-_FLOOD = """
-import socket, sys
-n, port, source = int(sys.argv[1]), int(sys.argv[2]), sys.argv[3]
-socks = [socket.create_connection(("127.0.0.1", port), timeout=10, source_address=(source, 0)) for _ in range(n)]
-print("connected", flush=True)
-sys.stdin.readline()
-closed = 0
-for s in socks:
-    s.settimeout(0.02)
-    try:
-        closed += s.recv(1) == b""
-    except ConnectionResetError:
-        closed += 1
-    except socket.timeout:
-        pass
-print(closed, flush=True)
-"""
-
-
-class _Flood:
-    """``n`` idle connections from ``source``, opened by a child process; ``await closed()`` counts the server's closes."""
-
-    def __init__(self, port: int, n: int, source: str):
-        self.args = (str(n), str(port), source)
-
-    async def start(self) -> None:
-        self.proc = await asyncio.create_subprocess_exec(sys.executable, "-c", _FLOOD, *self.args,
-                                                         stdin=asyncio.subprocess.PIPE, stdout=asyncio.subprocess.PIPE)
-        self.connected = asyncio.create_task(self.proc.stdout.readline())
-
-    async def closed(self) -> int:
-        assert await self.connected == b"connected\n"
-        self.proc.stdin.write(b"\n")
-        closed = int(await self.proc.stdout.readline())
-        await self.proc.wait()
-        return closed
-
-
 def _cycles_during_flood(d, port: int, *, source: str, n: int = 1100):
     """A new PLC connection per cycle (plc-sim) while ``n`` idle sockets connect from ``source``."""
 
     async def main():
-        flood = _Flood(port, n, source)
+        flood = Flood(port, n, source)
         await flood.start()
         most = 0
         cycles = []
@@ -344,7 +310,7 @@ def _cycles_during_flood(d, port: int, *, source: str, n: int = 1100):
 
 
 def test_a_flood_of_1100_idle_connections_from_another_host_does_not_disturb_the_plc(tmp_path, log_bytes):
-    _raise_fd_limit(4096)
+    raise_fd_limit(4096)
     cfg = _cfg(tmp_path, **NETWORK)
 
     async def main():
@@ -368,7 +334,7 @@ def test_a_flood_of_1100_idle_connections_from_another_host_does_not_disturb_the
 
 
 def test_a_flood_from_the_plcs_own_address_never_pushes_out_its_working_connection(tmp_path):
-    _raise_fd_limit(4096)
+    raise_fd_limit(4096)
     cfg = _cfg(tmp_path)
 
     async def main():
@@ -379,7 +345,7 @@ def test_a_flood_from_the_plcs_own_address_never_pushes_out_its_working_connecti
             plc = asyncio.create_task(run_plc_sim("127.0.0.1", port, cycles=250))
             await wait_until(lambda: d.cycles >= base + 3)
             first = d.cycles - base
-            flood = _Flood(port, 1100, "127.0.0.1")
+            flood = Flood(port, 1100, "127.0.0.1")
             await flood.start()
             await flood.connected
             last = d.cycles - base
@@ -392,6 +358,72 @@ def test_a_flood_from_the_plcs_own_address_never_pushes_out_its_working_connecti
     print(f"\nPLC connection during a flood of 1100 idle connections from its own address: {len(during)} cycles, "
           f"median {np.median(during):.1f} ms, max {max(during):.1f} ms "
           f"(quiet: median {np.median([c['trigger_to_valid_ms'] for c in quiet]):.1f} ms)")
+
+
+# 16 masters that poll as fast as they can and reconnect at once when closed (another process, as in Flood)
+_POLLERS = """
+import socket, struct, sys, time
+n, port, until, source = int(sys.argv[1]), int(sys.argv[2]), time.monotonic() + float(sys.argv[3]), sys.argv[4]
+request = struct.pack(">HHHBBHH", 1, 0, 6, 1, 3, 100, 1)
+socks = [None] * n
+while time.monotonic() < until:
+    for i in range(n):
+        try:
+            if socks[i] is None:
+                socks[i] = socket.create_connection(("127.0.0.1", port), timeout=1, source_address=(source, 0))
+            socks[i].sendall(request)
+            if not socks[i].recv(64):
+                raise ConnectionError
+        except OSError:
+            socks[i] = None
+    time.sleep(0.01)
+"""
+
+
+def test_sixteen_pollers_from_an_allowed_address_cannot_lock_out_a_plc_that_reconnects(tmp_path):
+    """Issue 29 case 3: 16 busy pollers from a host in write_allow held every slot. (From the PLC's own address
+    nothing tells them from the PLC before it writes: a newcomer there evicts the least used of that address.)"""
+    cfg = _cfg(tmp_path, write_allow=["127.0.0.1", "127.0.0.3"])
+
+    async def main():
+        async with running(cfg, inspector_factory=factory()) as d:
+            port = port_of(d)
+            pollers = await asyncio.create_subprocess_exec(sys.executable, "-c", _POLLERS, "16", str(port), "60", "127.0.0.3")
+            await wait_until(lambda: len(d.endpoint.tcp.connections) >= 4 and
+                             all(c.served for c in d.endpoint.tcp.connections), timeout_s=5)
+            await asyncio.sleep(1.0)  # every poller connected (or churned) by now
+            t0 = time.monotonic()
+            cycles = [await run_plc_sim("127.0.0.1", port, cycles=1) for _ in range(10)]
+            print(f"10 cycles in {time.monotonic() - t0:.1f} s beside 16 pollers")
+            pollers.kill()
+            await pollers.wait()
+            return cycles
+
+    cycles = asyncio.run(main())
+    assert [c["ok"] for c in cycles] == [True] * 10, [c.get("error") for c in cycles if not c["ok"]]
+    assert [c["cycles"][0]["code_name"] for c in cycles] == ["accept"] * 10
+
+
+def test_a_connection_flood_at_1024_fds_from_a_host_in_no_list_leaves_the_plcs_cycle_intact(tmp_path, log_bytes):
+    """Issue 29 case 2: at prlimit --nofile=1024 a backlog of 1,024 let ~1,024 sockets in at once."""
+    cfg = _cfg(tmp_path)
+
+    async def main():
+        async with running(cfg, inspector_factory=factory()) as d:
+            port, base, most, cycles = port_of(d), len(os.listdir("/proc/self/fd")), 0, []
+            flood = Flood(port, 1100, "127.0.0.9")
+            await flood.start()
+            while not flood.connected.done() or len(cycles) < 5:
+                out = await run_plc_sim("127.0.0.1", port, cycles=1)
+                cycles += out["cycles"] if out["ok"] else [{"code_name": out.get("error")}]
+                most = max(most, len(os.listdir("/proc/self/fd")) - base)
+            return cycles, most, await flood.closed()
+
+    with fd_limit(1024):
+        cycles, most, closed = asyncio.run(main())
+    assert [c["code_name"] for c in cycles] == ["accept"] * len(cycles)
+    assert most <= 16 + BACKLOG and closed == 1100
+    assert sum(len(line) for line in log_bytes.lines if " pinspect.cycle: " not in line) < 5000
 
 
 def test_at_the_limit_read_only_and_unused_connections_go_first(tmp_path):
