@@ -52,6 +52,9 @@ if [ -z "$wheel" ]; then
   else
     cp -r "$src/." "$tree"
   fi
+  # the copy has no git to ask for the version: stamp the source tree's own into it (service/_version.py)
+  version=$(cd "$src" && PYTHONPATH="$src" "$python" -c 'import service; print(service.__version__)') || fail "cannot read the version of $src"
+  printf '"""Written by deploy/wheelhouse.sh from the source checkout."""\nVERSION = %s\n' "'$version'" > "$tree/service/_stamped_version.py"
   rm -f "$out"/pinspect-*.whl
   "$python" -m pip wheel -q --no-deps -w "$out" "$tree"
   wheel=$(ls "$out"/pinspect-*.whl)
