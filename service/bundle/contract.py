@@ -54,7 +54,14 @@ MAX_INFLATED_BYTES = 64 * 2**20  # all members inflated together (and the archiv
 MAX_PREVIEW_BYTES = 8 * 2**20
 MAX_IMAGE_SIDE = 8192  # px; also the largest frame a file camera decodes without a recipe
 MAX_PINS = 128  # the PIN_OK bitmap's capacity
-SYMBOL_LIMITS = {"T": 1024, "N": 1_000_000, "M": 1_000_000}
+MAX_PART_VERSION = 2**31 - 1  # an ordinary integer: 10**30 would still name a file, but no register or int32 holds it
+# What the device runs within its cycle (timeouts.inspect_s, 2 s) and memory (the daemon <= 300 MB RSS), measured
+# with the LED bundle scaled (docs/device.md "Bundle and health hardening"): memory grows ~1.1 KB per model point
+# (the part model and the coarse plan), 83k points 233 MB and 207k 388 MB peak for a one-shot `pinspect inspect`
+# (the daemon's compiled kernels add ~150 MB); cycle time with a template's points, 8,830 a template 0.4-0.7 s,
+# 33,554 3.9-5.4 s; 1,000 templates 1.2-2.9 s and 1.16 GB.  The caps are 3-5x the real bundles' figures.
+SYMBOL_LIMITS = {"T": 128, "N": 65_536, "M": 32_768}
+MAX_TEMPLATE_POINTS = 8_192  # one template's model points: what one refinement fits (OpenCV's remap stops at 32,767)
 _PART_ID = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")
 
 
@@ -134,6 +141,10 @@ VIEW = Section({
 })
 
 
+def _part_version(v) -> str | None:
+    return None if 1 <= v <= MAX_PART_VERSION else f"must be 1..{MAX_PART_VERSION}, got {v}"
+
+
 def _schema(v) -> str | None:
     return None if v in READABLE_SCHEMAS else f"this software reads {' or '.join(map(str, READABLE_SCHEMAS))}, got {v}"
 
@@ -142,7 +153,7 @@ MANIFEST = Section({
     "schema_version": Value("int", check=_schema),
     "part": Section({
         "id": Value("str", check=part_id_problem),
-        "version": Value("int", check=lambda v: None if v >= 1 else f"must be >= 1, got {v}"),
+        "version": Value("int", check=_part_version, doc="1..2**31-1: a register, a file name and a log line hold it"),
         "name": _TEXT,
     }),
     "created": Value("str", doc="ISO 8601 time of the build"),
@@ -349,6 +360,9 @@ def _check_view_arrays(arrays: dict, manifest: dict, source: str, prefix: str) -
     for symbol, limit in SYMBOL_LIMITS.items():
         if counts[symbol] > limit:
             return f"{source}: {prefix}{counts[symbol]} {_SYMBOL_NAMES[symbol]}, more than the {limit} a bundle may hold"
+    widest = int(np.diff(arrays["tmpl_offsets"]).max(initial=0))
+    if widest > MAX_TEMPLATE_POINTS:
+        return f"{source}: {prefix}a template of {widest} model points, more than the {MAX_TEMPLATE_POINTS} one may hold"
     if sizes["T"] < 1:
         return f"{source}: no templates ({prefix}tmpl_angles_deg is empty)"
     offsets = arrays["tmpl_offsets"]

@@ -13,16 +13,17 @@ import subprocess
 import sys
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 import yaml
 
-from bundle_support import (arrays, billion_laughs, command_peaks, make_bundle, manifest, members, points_member, repack,
-                            stream_zip, with_manifest, zip_members)
+from bundle_support import (HEIGHT, WIDTH, arrays, billion_laughs, command_peaks, make_bundle, manifest, members,
+                            points_member, repack, stream_zip, with_manifest, zip_members)
 from daemon_support import ScriptedInspector, port_of, running, write_config
 from service.bundle.archive import generate_key_pair, write_bundle
 from service.bundle.contract import (MAX_ARRAY_BYTES, MAX_INFLATED_BYTES, MAX_MANIFEST_BYTES, MAX_MANIFEST_DEPTH,
-                                     MAX_MANIFEST_NODES, SYMBOL_LIMITS)
+                                     MAX_MANIFEST_NODES, MAX_PART_VERSION, MAX_TEMPLATE_POINTS, SYMBOL_LIMITS)
 from service.bundle.store import store_for
 from service.cli import main
 from service.modbus.client import PlcClient
@@ -96,6 +97,15 @@ def hostile(tmp_path_factory, good) -> dict:
         "part.version: true": (
             repack(good, tmp / "bool.pinb", manifest_doc={**manifest(), "part": {**manifest()["part"], "version": True}}),
             "part.version: expected a whole number, got True"),
+        "part.version: 10**30": (
+            repack(good, tmp / "huge-version.pinb", manifest_doc={**manifest(), "part": {**manifest()["part"], "version": 10**30}}),
+            f"part.version: must be 1..{MAX_PART_VERSION}, got {10**30}"),
+        "more model points than the cap": (
+            repack(good, tmp / "points.pinb", set_arrays=_points(SYMBOL_LIMITS["N"] + 1, templates=16)),
+            f"{SYMBOL_LIMITS['N'] + 1} model points, more than the {SYMBOL_LIMITS['N']} a bundle may hold"),
+        "a template over its point cap": (
+            repack(good, tmp / "template.pinb", set_arrays=_points(MAX_TEMPLATE_POINTS + 1)),
+            f"a template of {MAX_TEMPLATE_POINTS + 1} model points, more than the {MAX_TEMPLATE_POINTS} one may hold"),
         "part id ../../etc": (
             repack(good, tmp / "etc.pinb", manifest_doc=manifest("../../etc")),
             "part.id: '../../etc' is not usable as a store name"),
@@ -116,8 +126,9 @@ def hostile(tmp_path_factory, good) -> dict:
 
 @pytest.mark.parametrize("kind", ["one array over its cap", "arrays adding up over the cap", "manifest over its cap",
                                   "billion laughs", "100,000 nested [", "20 nested [", "a million small nodes", "a python tag",
-                                  "part.version: true", "part id ../../etc", "a limit wider than the hole",
-                                  "more templates than the cap"])
+                                  "part.version: true", "part.version: 10**30", "part id ../../etc",
+                                  "a limit wider than the hole", "more templates than the cap", "more model points than the cap",
+                                  "a template over its point cap"])
 def test_every_hostile_bundle_is_refused_in_one_line_by_verify_and_install(hostile, tmp_path, capsys, kind):
     path, message = hostile[kind]
     config = _config(tmp_path, allow_unsigned=True)  # the lab setting: the content checks alone must hold
@@ -135,14 +146,30 @@ def test_inspect_bundle_refuses_an_alias_bomb_in_one_line(hostile, capsys):
     assert message in err and "Traceback" not in err and len(err.strip().splitlines()) == 1
 
 
-def _at_caps(path: Path) -> Path:
-    """The largest bundle the caps let through: N at its limit, (N, 3) float32 arrays (51 MB inflated)."""
-    n = SYMBOL_LIMITS["N"]
+def _points(n: int, templates: int = 1) -> dict:
+    """``arrays()`` with ``n`` model points spread over the part's face (a ring of 8 mm), split into ``templates``
+    equal templates 1 deg apart, and every search selection as large as the cap on rows allows."""
     a = arrays()
-    for name in ("tmpl_points_obj", "tmpl_tangents_obj", "tmpl_far_points_obj", "tmpl_flip_normals_obj"):
-        a[name] = np.zeros((n, 3), np.float32)
-    a["tmpl_labels"], a["tmpl_refine"], a["tmpl_offsets"] = np.zeros(n, np.int16), np.ones(n, np.uint8), np.array([0, n])
-    return write_bundle(path, manifest(), a)
+    ring = np.linspace(0, 2 * np.pi, n, endpoint=False)
+    a["tmpl_points_obj"] = np.stack([4 * np.cos(ring), 4 * np.sin(ring), np.zeros(n)], 1).astype(np.float32)
+    a["tmpl_tangents_obj"] = np.stack([-np.sin(ring), np.cos(ring), np.zeros(n)], 1).astype(np.float32)
+    a["tmpl_far_points_obj"], a["tmpl_flip_normals_obj"] = np.full((n, 3), np.nan, np.float32), np.zeros((n, 3), np.float32)
+    a["tmpl_labels"], a["tmpl_refine"] = np.zeros(n, np.int16), np.ones(n, np.uint8)
+    a["tmpl_angles_deg"] = np.arange(templates) - (templates - 1) / 2
+    a["tmpl_offsets"] = np.linspace(0, n, templates + 1).astype(np.int64)
+    rows = min(n, SYMBOL_LIMITS["M"])
+    for name in a:
+        if name.endswith("_index"):
+            a[name] = np.linspace(0, n - 1, rows).astype(np.int64)
+            a[name.replace("_index", "_offsets")] = np.linspace(0, rows, templates + 1).astype(np.int64)
+    return a
+
+
+def _at_caps(path: Path) -> Path:
+    """The largest bundle the caps let through: N model points and every search selection at their caps, in
+    the fewest templates that hold them (each template at its own cap)."""
+    n = SYMBOL_LIMITS["N"]
+    return write_bundle(path, manifest(), _points(n, templates=-(-n // MAX_TEMPLATE_POINTS)))
 
 
 def test_bundle_commands_stay_within_300_mb_and_seconds_on_hostile_files(hostile, tmp_path):
@@ -153,9 +180,11 @@ def test_bundle_commands_stay_within_300_mb_and_seconds_on_hostile_files(hostile
     runs = [["bundle", "verify", str(hostile[k][0]), "--config", str(config)]
             for k in ("one array over its cap", "arrays adding up over the cap", "manifest over its cap",
                       "billion laughs", "100,000 nested [", "a million small nodes")]
-    runs += [["bundle", "install", str(largest), "--config", str(config)]]
+    frame = tmp_path / "frame.png"
+    cv2.imwrite(str(frame), np.full((HEIGHT, WIDTH), 128, np.uint8))
+    runs += [["bundle", "install", str(largest), "--config", str(config)], ["inspect", str(largest), str(frame)]]
     outs, peak_mb = command_peaks(runs)
-    assert [o["rc"] for o in outs] == [2] * (len(runs) - 1) + [0], outs
+    assert [o["rc"] for o in outs] == [2] * (len(runs) - 2) + [0, 0], outs
     assert all(o["s"] <= COMMAND_S for o in outs) and peak_mb <= PEAK_RSS_MB, (outs, peak_mb)
     assert store_for({"state": {"dir": str(tmp_path / "state")}, "bundles": {
         "trusted_keys": [], "keep_versions": 3, "allow_unsigned": True}}).versions("testpart") == [1]
