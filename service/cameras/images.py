@@ -7,9 +7,11 @@ sorted by name.  Both loop when asked; past the end without looping a grab is a
 lost camera (CAMERA_FAULT), as a disconnected camera would be.  The next file
 is decoded ahead (``prefetch``) while the current frame is inspected, as a
 real camera delivers frames already decoded; files have no exposure time, so
-the next file in order is "the frame taken after the trigger".  A PNG whose header
-names another size than ``frame_size`` (or more than the contract's image cap) is
-refused before it is decoded: a 20000x20000 file is a bad frame, not 400 MB.
+the next file in order is "the frame taken after the trigger".  Every file's size is
+read from its header (PNG, TIFF, BMP, JPEG, PNM: what the folder camera lists) before
+it is decoded, and a file of another size than ``frame_size`` (or more than the
+contract's image cap a side), or of any other format, is refused: a 20000x20000 file
+is a bad frame, not a 1.4 GB decode.
 """
 
 from __future__ import annotations
@@ -31,24 +33,97 @@ _PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 _VIEW_STEM = re.compile(r"^(.*?)(?:\.view(\d+))?$")  # NAME or NAME.viewK
 
 
-def png_size(path: Path) -> tuple[int, int] | None:
-    """(width, height) from a PNG's IHDR chunk (the first 24 bytes), None for any other file."""
+_HEAD_BYTES = 64 * 2**10  # a JPEG's size sits after its APP segments (EXIF, ICC): within this much in practice
+
+
+def image_size(path: str | Path) -> tuple[int, int] | None:
+    """(width, height) from an image file's header (PNG, TIFF, BMP, JPEG, PNM), without decoding it; None
+    when the first bytes are none of these or name no size (OpenCV might still decode such a file)."""
     with open(path, "rb") as f:
-        head = f.read(24)
-    if len(head) < 24 or head[:8] != _PNG_SIGNATURE or head[12:16] != b"IHDR":
+        head = f.read(_HEAD_BYTES)
+    try:
+        for sniff in (_png_size, _bmp_size, _tiff_size, _jpeg_size, _pnm_size):
+            size = sniff(head)
+            if size is not None:
+                return size
+    except (struct.error, ValueError, IndexError):  # a header cut short
         return None
-    return struct.unpack(">II", head[16:24])
+    return None
 
 
-def read_frame(path: str | Path) -> np.ndarray:
+def _png_size(head: bytes):
+    if head[:8] == _PNG_SIGNATURE and head[12:16] == b"IHDR":
+        return struct.unpack(">II", head[16:24])
+    return None
+
+
+def _bmp_size(head: bytes):
+    if head[:2] != b"BM":
+        return None
+    if struct.unpack("<I", head[14:18])[0] == 12:  # OS/2 BITMAPCOREHEADER: 16-bit sides
+        return struct.unpack("<HH", head[18:22])
+    w, h = struct.unpack("<ii", head[18:26])
+    return abs(w), abs(h)  # a negative height: rows stored top-down
+
+
+def _tiff_size(head: bytes):
+    order = {b"II*\0": "<", b"MM\0*": ">"}.get(head[:4])
+    if order is None:
+        return None
+    ifd = struct.unpack(order + "I", head[4:8])[0]  # the first page: what OpenCV decodes
+    sides = {}
+    for k in range(struct.unpack(order + "H", head[ifd : ifd + 2])[0]):
+        tag, kind = struct.unpack(order + "HH", head[ifd + 2 + 12 * k : ifd + 6 + 12 * k])
+        if tag in (256, 257):  # ImageWidth, ImageLength: SHORT or LONG
+            at = ifd + 10 + 12 * k
+            sides[tag] = struct.unpack(order + ("H" if kind == 3 else "I"), head[at : at + (2 if kind == 3 else 4)])[0]
+    return (sides[256], sides[257]) if len(sides) == 2 else None
+
+
+def _jpeg_size(head: bytes):
+    if head[:2] != b"\xff\xd8":
+        return None
+    at = 2
+    while at + 9 <= len(head):
+        if head[at] != 0xFF:
+            return None
+        marker = head[at + 1]
+        if marker == 0xFF:  # fill byte
+            at += 1
+            continue
+        if 0xC0 <= marker <= 0xCF and marker not in (0xC4, 0xC8, 0xCC):  # a start of frame: the image's size
+            h, w = struct.unpack(">HH", head[at + 5 : at + 9])
+            return w, h
+        at += 2 + struct.unpack(">H", head[at + 2 : at + 4])[0]
+    return None
+
+
+def _pnm_size(head: bytes):
+    if len(head) < 2 or head[:1] != b"P" or head[1:2] not in b"123456":
+        return None
+    text = re.sub(rb"#[^\n]*", b" ", head[2:256])  # comments may sit between the fields
+    fields = text.split()
+    return (int(fields[0]), int(fields[1])) if len(fields) >= 2 else None
+
+
+def read_frame(path: str | Path, frame_size: tuple[int, int] | None = None) -> np.ndarray:
     """An image file as the camera's grey (H, W) uint8/uint16 frame: colour converted to grey (as a camera's
-    frame is); ``CameraError(lost=False)`` only when the file cannot be decoded at all."""
+    frame is); ``CameraError(lost=False)`` when the file cannot be decoded, or when its header names another
+    size than ``frame_size`` (without one: more than the contract's image cap a side) or none at all, which
+    is refused before a byte is decoded."""
+    size = image_size(path)
+    if size is None:
+        raise CameraError(f"{path}: cannot be decoded as an image (no PNG, TIFF, BMP, JPEG or PNM header "
+                          "naming its size); not decoded", lost=False)
+    if size != frame_size if frame_size else max(size) > MAX_IMAGE_SIDE:
+        expected = f"the recipe's camera is {frame_size[0]}x{frame_size[1]}" if frame_size else f"at most {MAX_IMAGE_SIDE} px a side"
+        raise CameraError(f"{path} is {size[0]}x{size[1]} px, {expected}; not decoded", lost=False)
     return as_gray(cv2.imread(str(path), cv2.IMREAD_UNCHANGED), str(path))
 
 
 def read_frame_file(path: str | Path, what: str = "") -> np.ndarray:
-    """``read_frame`` for a file a person named: a file that cannot be decoded is a one-line ``UserError``
-    (``what`` names the option, e.g. "--frame")."""
+    """``read_frame`` for a file a person named: a file that cannot be decoded, or is larger than the image
+    cap, is a one-line ``UserError`` (``what`` names the option, e.g. "--frame")."""
     try:
         return read_frame(path)
     except CameraError as e:
@@ -86,11 +161,10 @@ class _FileListCamera(Camera):
         f = self._files[i]
         if not f.is_file():
             raise CameraError(f"{self.name}: {f} has gone")
-        size, want = png_size(f), self.frame_size
-        if size is not None and (size != want if want else max(size) > MAX_IMAGE_SIDE):
-            expected = f"the recipe's camera is {want[0]}x{want[1]}" if want else f"at most {MAX_IMAGE_SIDE} px a side"
-            raise CameraError(f"{self.name}: {f} is {size[0]}x{size[1]} px, {expected}; not decoded", lost=False)
-        return read_frame(f)
+        try:
+            return read_frame(f, self.frame_size)
+        except CameraError as e:
+            raise CameraError(f"{self.name}: {e}", lost=False) from None
 
     def grab(self, *, after_ns: int, timeout_s: float) -> np.ndarray:
         # files have no exposure time: the next file in order stands for the frame taken after the trigger

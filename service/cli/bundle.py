@@ -8,15 +8,14 @@ from service.daemon.config import DEFAULT_PATH, load_config
 
 
 def _store(args):
-    """The bundle store of ``--config`` (its trusted keys and keep count), at ``--state-dir`` if given."""
-    from pathlib import Path
+    """The bundle store of ``--config`` (its ``bundles`` settings: trusted keys, ``allow_unsigned``, keep count),
+    in ``--state-dir`` instead of the config's ``state.dir`` if given."""
+    from service.bundle.store import store_for
 
-    from service.bundle.store import BundleStore, store_for
-
-    store = store_for(load_config(args.config))
+    config = load_config(args.config)
     if args.state_dir:
-        store = BundleStore(Path(args.state_dir) / "bundles", trusted_keys=store.trusted_keys, keep_versions=store.keep_versions)
-    return store
+        config = {**config, "state": {**config["state"], "dir": args.state_dir}}
+    return store_for(config)
 
 
 def _bundle_install(args) -> Report:

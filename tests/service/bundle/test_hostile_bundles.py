@@ -280,3 +280,16 @@ def test_a_killed_install_leaves_a_temp_file_that_the_next_store_operation_remov
     assert left.name.startswith(".2.pinb.") and sorted(p.name for p in part.glob("*.pinb")) == ["1.pinb"]
     assert main(["bundle", "activate", "testpart", "1", "--config", str(config)]) == 0
     assert not list(part.glob(".*.tmp"))
+
+
+def test_state_dir_keeps_the_config_s_bundle_settings(good, tmp_path, capsys):
+    """Issue 29 case 8: ``--state-dir`` moves the store, not its rules: a lab's ``allow_unsigned`` still accepts,
+    a device's trusted keys still refuse."""
+    other = tmp_path / "other-state"
+    lab = _config(tmp_path, allow_unsigned=True, name="lab.yaml")
+    assert main(["bundle", "install", str(good), "--config", str(lab), "--state-dir", str(other)]) == 0
+    assert "testpart v1: installed" in capsys.readouterr().out and (other / "bundles" / "testpart" / "1.pinb").exists()
+    _, public = generate_key_pair()
+    device = _config(tmp_path, keys=[public], keep=1, name="device.yaml")
+    assert "bundle is not signed by a trusted key" in _refused(
+        capsys, "bundle", "verify", str(good), "--config", str(device), "--state-dir", str(other))

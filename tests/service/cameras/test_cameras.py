@@ -2,6 +2,7 @@
 and the runner's reconnection with backoff off the event loop."""
 
 import asyncio
+import struct
 import sys
 import time
 
@@ -12,7 +13,9 @@ import pytest
 from service.cameras import CameraError, FolderCamera, GrabTimeout, ReplayCamera, make_camera
 from service.cameras.base import Camera
 from service.cameras.depthai_camera import DepthaiCamera
+from service.cameras.images import image_size, read_frame_file
 from service.cameras.runner import CameraRunner
+from service.core.errors import UserError
 
 DEPTHAI = {
     "device": "", "socket": "CAM_A", "width": 640, "height": 400, "fps": 10.0,
@@ -201,3 +204,67 @@ def test_a_colour_frame_is_read_as_grey_and_the_cli_inspects_it(led, tmp_path):
     assert inspect("colour.png")["code_name"] != "camera_fault"
     h, w = grey.shape
     assert inspect("small.png")["message"] == f"frame 300x100 px, the bundle's camera is {w}x{h}"
+
+
+_FORMATS = (".png", ".tif", ".bmp", ".jpg", ".pgm")
+
+
+def _huge_header(suffix: str, side: int = 20000) -> bytes:
+    """The first bytes of a ``side`` x ``side`` image file of each format: all a size check may read."""
+    if suffix == ".png":
+        return b"\x89PNG\r\n\x1a\n" + struct.pack(">I4sII", 13, b"IHDR", side, side) + bytes(40)
+    if suffix == ".tif":  # little-endian, one IFD at 8: ImageWidth and ImageLength as LONG
+        return (b"II*\0" + struct.pack("<IH", 8, 2) + struct.pack("<HHII", 256, 4, 1, side)
+                + struct.pack("<HHII", 257, 4, 1, side) + bytes(40))
+    if suffix == ".bmp":
+        return b"BM" + bytes(12) + struct.pack("<Iii", 40, side, -side) + bytes(40)
+    if suffix == ".jpg":  # SOI, an APP0 segment, then a baseline start of frame
+        return (b"\xff\xd8\xff\xe0" + struct.pack(">H", 16) + b"JFIF\0" + bytes(9)
+                + b"\xff\xc0" + struct.pack(">HBHHB", 11, 8, side, side, 1) + bytes(40))
+    return b"P5\n# made by a test\n%d %d\n255\n" % (side, side) + bytes(40)
+
+
+@pytest.mark.parametrize("suffix", _FORMATS)
+def test_every_format_s_size_comes_from_its_header_and_a_huge_one_is_never_decoded(tmp_path, suffix):
+    """Issue 29 case 8: OpenCV's own files of each format decode at their size; a 20000x20000 header is a bad
+    frame named with its size, without or with a recipe, in well under the time a decode would take."""
+    real = tmp_path / f"real{suffix}"
+    cv2.imwrite(str(real), np.full((6, 7), 90, np.uint8))
+    assert image_size(real) == (7, 6)
+    cam = FolderCamera(real)
+    cam.frame_size = (7, 6)
+    cam.open()
+    assert _grab(cam).shape == (6, 7)
+    huge = tmp_path / f"huge{suffix}"
+    huge.write_bytes(_huge_header(suffix))
+    for size, expected in ((None, "at most 8192 px a side"), ((80, 60), "the recipe's camera is 80x60")):
+        cam = FolderCamera(huge)
+        cam.frame_size = size
+        cam.open()
+        t0 = time.perf_counter()
+        with pytest.raises(CameraError, match=f"huge{suffix} is 20000x20000 px, {expected}; not decoded") as e:
+            _grab(cam)
+        assert not e.value.lost and time.perf_counter() - t0 < 0.1
+
+
+def test_a_file_of_no_known_format_is_a_bad_frame_not_decoded(tmp_path):
+    (tmp_path / "a.png").write_bytes(b"RIFF\0\0\0\0WEBPVP8 " + bytes(64))  # OpenCV would try WebP
+    cam = FolderCamera(tmp_path)
+    cam.open()
+    with pytest.raises(CameraError, match="no PNG, TIFF, BMP, JPEG or PNM header naming its size"):
+        _grab(cam)
+
+
+def test_inspect_and_teach_refuse_a_20000_px_png_in_one_line_without_decoding_it(tmp_path):
+    """`pinspect inspect` and `teach --frame` read frames through ``read_frame_file``: a real 20000x20000 PNG
+    (400 MB decoded, 1.4 GB through the pipeline before) is one line, exit 2, within the device's memory."""
+    from bundle_support import command_peaks, make_bundle
+    from image_support import png_of_zeros
+
+    huge = tmp_path / "huge.png"
+    png_of_zeros(huge, 20000, 20000)
+    bundle = make_bundle(tmp_path / "b.pinb")
+    (run,), peak_mb = command_peaks([["inspect", str(bundle), str(huge)]])
+    assert run["rc"] == 2 and peak_mb < 150, (run, peak_mb)
+    with pytest.raises(UserError, match=r"^--frame .*huge.png is 20000x20000 px, at most 8192 px a side; not decoded$"):
+        read_frame_file(huge, "--frame")

@@ -6,10 +6,8 @@ non-zero when its recipe load failed."""
 import asyncio
 import logging
 import socket
-import struct
 import sys
 import time
-import zlib
 
 import cv2
 import numpy as np
@@ -17,6 +15,7 @@ import pytest
 
 from bundle_support import make_bundle
 from daemon_support import factory, port_of, running, write_config, write_frames
+from image_support import png_of_zeros
 from service.cameras import CameraError
 from service.cameras.images import FolderCamera
 from service.daemon.systemd_notify import Notifier
@@ -85,7 +84,7 @@ def test_a_stuck_inspection_stops_the_watchdog_withholds_ready_and_answers_trigg
 
 @pytest.mark.parametrize("source, suffix, message", [
     ("replay", None, "frame_0000.png is 40x30 px, the recipe's camera is 80x60; not decoded"),  # from the PNG header
-    ("folder", ".bmp", "frame 40x30 px, the bundle's camera is 80x60"),  # decoded, then checked by the daemon
+    ("folder", ".bmp", "frame.bmp is 40x30 px, the recipe's camera is 80x60; not decoded"),  # every format's header
 ])
 def test_a_wrong_size_frame_is_a_camera_fault_with_error_code_bad_frame(tmp_path, caplog, source, suffix, message):
     caplog.set_level(logging.INFO)
@@ -105,27 +104,13 @@ def test_a_wrong_size_frame_is_a_camera_fault_with_error_code_bad_frame(tmp_path
     assert message in caplog.text
 
 
-def _png_of_zeros(path, width: int, height: int) -> None:
-    """A real, decodable 8-bit grey PNG, compressed row by row (the test never holds the image)."""
-    def chunk(kind, data):
-        return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data))
-
-    z, rows, idat = zlib.compressobj(1), bytes((width + 1) * 100), []  # 100 rows per call, filter byte 0 each
-    for _ in range(height // 100):
-        idat.append(z.compress(rows))
-    idat.append(z.compress(bytes((width + 1) * (height % 100))))
-    idat.append(z.flush())
-    ihdr = struct.pack(">IIBBBBB", width, height, 8, 0, 0, 0, 0)
-    path.write_bytes(b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", ihdr) + chunk(b"IDAT", b"".join(idat)) + chunk(b"IEND", b""))
-
-
 @pytest.mark.wallclock
 def test_a_png_larger_than_the_recipe_camera_is_refused_from_its_header_before_decoding(tmp_path):
     small = tmp_path / "small.png"
-    _png_of_zeros(small, 81, 60)
+    png_of_zeros(small, 81, 60)
     assert cv2.imread(str(small), cv2.IMREAD_UNCHANGED).shape == (60, 81)  # a valid PNG
     huge = tmp_path / "huge.png"
-    _png_of_zeros(huge, 20000, 20000)  # 400 MB decoded, 0.4 MB on disk
+    png_of_zeros(huge, 20000, 20000)  # 400 MB decoded, 0.4 MB on disk
     for file, size, message in ((small, (80, 60), "small.png is 81x60 px, the recipe's camera is 80x60; not decoded"),
                                 (huge, (80, 60), "huge.png is 20000x20000 px, the recipe's camera is 80x60"),
                                 (huge, None, "huge.png is 20000x20000 px, at most 8192 px a side")):
