@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import logging
 import threading
+import time
 
 import numpy as np
 
@@ -41,22 +42,37 @@ def start_warm_up() -> None:
         _warming.start()
 
 
+WARM_UP_ATTEMPTS = 8
+_RETRY_S = (0.5, 30.0)  # the first retry's wait, doubling up to this: ~1 min over all attempts
+
+
 def _warm_up() -> None:
+    """Retried with a back-off: a busy start (a flood holding every fd while numba opens its cache) must not
+    cost the process its compiled kernels for life; only a missing numba is final at once."""
     global _compiled, _state, _error
-    try:
-        from service.vision.kernels import compiled
-    except ImportError as e:  # where numba is not installed
-        _state, _error = "unavailable", f"{type(e).__name__}: {e}"
-        return
-    try:
-        compiled.warm_up()
-    except Exception as e:  # pragma: no cover - a broken numba install: the numpy form serves
-        log.warning("compiled kernels unavailable, the numpy form serves: %s: %s", type(e).__name__, e)
-        _state, _error = "failed", f"{type(e).__name__}: {e}"
-        return
-    _compiled = compiled
-    _state = "ready"
-    log.info("compiled kernels ready")
+    for attempt in range(1, WARM_UP_ATTEMPTS + 1):
+        try:
+            from service.vision.kernels import compiled
+
+            compiled.warm_up()
+        except ModuleNotFoundError as e:
+            if e.name in ("numba", "llvmlite"):  # not installed: the numpy form serves
+                _state, _error = "unavailable", f"{type(e).__name__}: {e}"
+                return
+            _error = f"{type(e).__name__}: {e}"
+        except Exception as e:  # e.g. OSError EMFILE under a flood: the numpy form serves meanwhile
+            _error = f"{type(e).__name__}: {e}"
+        else:
+            _compiled, _state, _error = compiled, "ready", None
+            log.info("compiled kernels ready%s", f" (attempt {attempt})" if attempt > 1 else "")
+            return
+        if attempt < WARM_UP_ATTEMPTS:
+            wait_s = min(_RETRY_S[0] * 2 ** (attempt - 1), _RETRY_S[1])
+            log.warning("compiled kernels' warm-up failed (attempt %d of %d), retrying in %.1f s: %s", attempt,
+                        WARM_UP_ATTEMPTS, wait_s, _error)
+            time.sleep(wait_s)
+    log.warning("compiled kernels unavailable after %d attempts, the numpy form serves: %s", WARM_UP_ATTEMPTS, _error)
+    _state = "failed"
 
 
 def wait_for_compiled(timeout_s: float | None = None) -> bool:
@@ -75,8 +91,9 @@ def current(dist: np.ndarray):
 def status() -> dict:
     """Which kernels serve: ``{"form": "compiled" | "numpy", "state": ..., "error": str | None}``.
 
-    state: "compiling" (the warm-up runs; the numpy form serves meanwhile), "ready" (compiled or loaded),
-    "failed" (numba is there but the warm-up raised: ``error``), "unavailable" (numba is not installed,
+    state: "compiling" (the warm-up runs or waits to retry, ``error`` the last attempt's; the numpy form
+    serves meanwhile), "ready" (compiled or loaded), "failed" (numba is there but every one of
+    ``WARM_UP_ATTEMPTS`` raised: ``error``), "unavailable" (numba is not installed,
     or no warm-up was started in this process: ``error`` says which).  A camera with tilted-sensor
     distortion terms is served by the numpy form even when the state is "ready" (``compiled.supports``).
     """
