@@ -168,3 +168,42 @@ def evaluate_split(split: dict, *, cache_dir: Path, show_progress: bool = True, 
                               for lib in by_library},
         "models": [s.to_dict() for s in scores],
     }
+
+
+def random_placement(rng: np.random.Generator, size_mm: float) -> np.ndarray:
+    """4x4 a_T_obj: a uniformly random turn (about any axis) and an offset of up to ``size_mm`` per axis."""
+    from scipy.spatial.transform import Rotation
+
+    a_T_obj = np.eye(4)
+    a_T_obj[:3, :3] = Rotation.random(random_state=rng).as_matrix()
+    a_T_obj[:3, 3] = rng.uniform(-size_mm, size_mm, 3)
+    return a_T_obj
+
+
+def truth_pins(model) -> list:
+    """The pins of a labelled KiCad model (``dataset.LabelledModel``) fitted to its lead faces below the cut
+    with the same fit as segmentation (``instances.pin_geometry``): the truth for axes and widths."""
+    from setup_tools.segmentation.instances import pin_geometry
+
+    tri = model.vertices_mm[model.faces]
+    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    below = tri[:, :, 2].max(axis=1) <= model.cut_z + 1e-6
+    centre = model.vertices_mm.mean(axis=0)
+    return [pin_geometry(tri[sel], area[sel], centre)
+            for k in range(1, model.pin_count + 1)
+            if (sel := (model.face_instance == k) & below).any() and area[sel].sum() > 0]
+
+
+def pin_errors(pins, truth: list) -> tuple[list, list]:
+    """(axis errors deg, width errors mm) of ``pins`` against ``truth`` ((base, tip, width) list, same frame),
+    each true pin matched to the found pin whose axis line passes closest to its tip."""
+    angles, widths = [], []
+    for base, tip, width in truth:
+        axis = (tip - base) / np.linalg.norm(tip - base)
+        if not pins:
+            break
+        gap = [np.linalg.norm(np.cross(tip - p.base_mm, p.axis)) for p in pins]
+        pin = pins[int(np.argmin(gap))]
+        angles.append(float(np.degrees(np.arccos(np.clip(pin.axis @ axis, -1.0, 1.0)))))
+        widths.append(abs(pin.diameter_mm - width))
+    return angles, widths

@@ -31,8 +31,9 @@
 7. warnings where the pins look wrong (``checks``: off the pitch, unlike the
    others, wider than the pitch), for a person to check the views.
 
-Input: object frame, mm, KiCad convention (board plane z = 0, leads along -z),
-which is the frame the net was trained in.
+Input: object frame, mm, any placement: the steps above run in the part's
+canonical frame (``part_frame``: leads along -z, seating plane z = 0, the frame
+the net was trained in) and the labelled mesh and pins are moved back.
 """
 
 from __future__ import annotations
@@ -45,17 +46,21 @@ from pathlib import Path
 import numpy as np
 
 from service.core.errors import UserError
+from service.core.transforms import apply
 from setup_tools.cad.mesh import BODY, METAL, PLASTIC, PartMesh, Pin
 from setup_tools.segmentation import DEFAULT_MODEL
 from setup_tools.segmentation.checks import pin_warnings
 from setup_tools.segmentation.infer import load_net
 from setup_tools.segmentation.leads import split_leads
+from setup_tools.segmentation.part_frame import part_frame
 from setup_tools.segmentation.sampling import sample_surface
 
 log = logging.getLogger(__name__)
 
 # A THT part is millimetres across; anything whose largest extent is below this was drawn in metres.
 MIN_PART_EXTENT_MM = 1.0
+# ... and anything larger than this is not in mm (the cuts of ``_vote`` would take minutes and gigabytes).
+MAX_PART_EXTENT_MM = 300.0
 MM2_PER_RUN = 400.0
 # The board plane of the network's frame: a region that does not reach below it is no lead (a mating post, a shell).
 BOARD_Z_MM = 0.0
@@ -81,6 +86,7 @@ class Segmentation:
     warnings: tuple = ()
     seconds: float = 0.0
     model: str = ""
+    net_T_obj: np.ndarray | None = None  # 4x4: the canonical frame it was segmented in (``part_frame``)
 
     @property
     def pins(self) -> tuple:
@@ -123,6 +129,8 @@ def segment_part(
     *,
     model: str | Path = DEFAULT_MODEL,
     insertion_direction: np.ndarray | None = None,
+    insertion_axis: np.ndarray | None = None,
+    seating_mm: float | None = None,
     points: int | None = None,
     runs: int | None = None,
     vote_k: int = 15,
@@ -134,30 +142,37 @@ def segment_part(
     max_angle_deg: float = 45.0,
     seed: int = 0,
 ) -> Segmentation:
-    """Pin instances of ``part`` (object frame, mm); see the module docstring.
+    """Pin instances of ``part`` (object frame, mm, any placement); see the module docstring.
 
-    ``insertion_direction``: (3,) object-frame direction the pins must point along (from a grasp:
-    :func:`grasp_insertion_direction`), or None to keep every pin.  ``points``: per cloud (default: the
-    count the net was trained with); ``runs``: clouds (default: by surface area, see above).  UserError for a mesh that looks like metres or has no area.
+    The mesh is moved into its canonical frame (``part_frame``: leads along -z, seating plane z = 0, the
+    network's frame), segmented there, and the result moved back.  ``insertion_axis`` / ``seating_mm``: the
+    leads' direction and the seating plane's height along -axis (object frame), given where the geometry
+    cannot decide.  ``insertion_direction``: (3,) object-frame direction the pins must point along (from a
+    grasp: :func:`grasp_insertion_direction`), or None to keep every pin.  ``points``: per cloud (default: the
+    count the net was trained with); ``runs``: clouds (default: by surface area, see above).  UserError for
+    a mesh whose size is not a THT part's in mm, one with no area, or one without a frame to find.
     """
     extent = float(np.max(part.bounds_mm()[1] - part.bounds_mm()[0]))
-    if extent < MIN_PART_EXTENT_MM:
+    if not MIN_PART_EXTENT_MM <= extent <= MAX_PART_EXTENT_MM:
         raise UserError(
-            f"{part.name}: the part is only {extent:.4g} mm across - it looks like it is in metres; "
-            "load it with units 'm' (--units m)"
+            f"{part.name}: the part is {extent:.4g} mm across, not the size of a through-hole part in mm - the "
+            "file's units are not mm; load it with its units (--units m or --units in)"
         )
     if (runs is not None and runs < 1) or (points is not None and points < vote_k):
         raise UserError(f"{part.name}: runs must be >= 1 and points >= {vote_k}, got runs={runs}, points={points}")
     net = load_net(str(model))  # opened once per process (~0.3 s), not counted in ``seconds``
     started = time.perf_counter()
+    frame = part_frame(part, insertion_axis=insertion_axis, seating_mm=seating_mm)
+    obj_T_net = np.linalg.inv(frame.net_T_obj)
+    moved = part.transformed(frame.net_T_obj)
     count = points or net.points
     if runs is None:
-        tri = part.vertices_mm[part.faces]
+        tri = moved.vertices_mm[moved.faces]
         area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1).sum()
         runs = int(np.clip(np.ceil(area / MM2_PER_RUN), 4, 12))
     rng = np.random.default_rng(seed)
     try:
-        clouds = [sample_surface(part.vertices_mm, part.faces, count, rng=rng) for _ in range(runs)]
+        clouds = [sample_surface(moved.vertices_mm, moved.faces, count, rng=rng) for _ in range(runs)]
     except ValueError:
         raise UserError(f"{part.name}: the mesh has no surface area to segment") from None
     probs = []
@@ -166,13 +181,13 @@ def segment_part(
     points_mm = np.concatenate([c[0] for c in clouds])
     probability = np.concatenate(probs)
 
-    vertices, faces, source_face, face_pin = _vote(part, points_mm, probability, vote_k=vote_k, refine_mm=refine_mm,
+    vertices, faces, source_face, face_pin = _vote(moved, points_mm, probability, vote_k=vote_k, refine_mm=refine_mm,
                                                    lead_face_mm=lead_face_mm)
     labels, pins = _instances(vertices, faces, face_pin, points_mm, probability,
                               min_points=min_points, min_area_mm2=min_area_mm2, min_length_mm=min_length_mm)
     dropped = ()
     if insertion_direction is not None and pins:
-        d = np.asarray(insertion_direction, dtype=np.float64)
+        d = frame.net_T_obj[:3, :3] @ np.asarray(insertion_direction, dtype=np.float64)
         d = d / np.linalg.norm(d)
         along = [p.axis @ d >= np.cos(np.radians(max_angle_deg)) for p in pins]
         keep = [p for p, ok in zip(pins, along) if ok]
@@ -188,9 +203,11 @@ def segment_part(
     labelled = PartMesh(
         name=part.name, vertices_mm=vertices, faces=faces, face_labels=labels,
         face_materials=np.where(labels > BODY, METAL, PLASTIC), pins=pins,
-    )
-    return Segmentation(labelled, source_face, points_mm, probability, dropped, tuple(warnings),
-                        time.perf_counter() - started, str(model))
+    ).transformed(obj_T_net)
+    dropped = tuple(replace(p, base_mm=apply(obj_T_net, p.base_mm[None])[0], tip_mm=apply(obj_T_net, p.tip_mm[None])[0])
+                    for p in dropped)
+    return Segmentation(labelled, source_face, apply(obj_T_net, points_mm), probability, dropped, tuple(warnings),
+                        time.perf_counter() - started, str(model), frame.net_T_obj)
 
 
 def grasp_insertion_direction(g_T_obj: np.ndarray) -> np.ndarray:
@@ -316,36 +333,69 @@ def _used(count: int, faces: np.ndarray) -> np.ndarray:
 
 
 def pin_geometry(tri: np.ndarray, area: np.ndarray, body_centre: np.ndarray):
-    """(base, tip, diameter) of one pin's triangles (M, 3, 3): PCA axis through the area centroid."""
+    """(base, tip, width) of one pin's triangles (M, 3, 3), fitted to its own side faces.
+
+    Axis: the direction square to the side faces' normals (a prism's or a cylinder's sides; their normal
+    tensor's null direction), found from the PCA axis and refined twice; the chamfer, the tip face and any
+    body face (normals along the axis) take no part.  Width: across the pair of opposite sides closest
+    together, each side's offset the area-weighted median of its faces' distances from the axis along their
+    own normals (a square lead's side, a round lead's diameter less the facets' sag).  Base and tip: the
+    corners' extent along the axis through the sides' centroid, the base the end nearer ``body_centre``.
+    """
     centres = tri.mean(axis=1)
+    cross = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    normals = cross / np.maximum(np.linalg.norm(cross, axis=1), 1e-30)[:, None]
     w = area / area.sum()
     centroid = w @ centres
     cov = (centres - centroid).T @ ((centres - centroid) * w[:, None])
     axis = np.linalg.eigh(cov)[1][:, -1]
+    side = np.ones(len(tri), dtype=bool)
+    for _ in range(2):
+        side = np.abs(normals @ axis) < 0.3
+        if area[side].sum() < 0.5 * area.sum():
+            break
+        values, vectors = np.linalg.eigh((normals[side] * area[side, None]).T @ normals[side])
+        if values[0] > 0.1 * values[1]:
+            break
+        axis = vectors[:, 0] if vectors[:, 0] @ axis > 0 else -vectors[:, 0]
+    if area[side].sum() > 0.25 * area.sum():
+        centroid = (area[side] / area[side].sum()) @ centres[side]
     corners = tri.reshape(-1, 3)
     t = (corners - centroid) @ axis
     base_end, tip_end = centroid + t.min() * axis, centroid + t.max() * axis
     if np.linalg.norm(base_end - body_centre) > np.linalg.norm(tip_end - body_centre):
-        axis, t = -axis, -t
         base_end, tip_end = tip_end, base_end
-    # diameter: smallest caliper width of all corners projected across the axis (a chamfered tip
-    # narrows nothing: the full-width corners are in the set too)
-    section = corners - centroid
+    return base_end, tip_end, _side_width(centres[side] - centroid, normals[side], area[side], axis, corners - centroid)
+
+
+def _side_width(offsets: np.ndarray, normals: np.ndarray, area: np.ndarray, axis: np.ndarray,
+                corners: np.ndarray) -> float:
+    """The width across the closest pair of opposite side faces (see :func:`pin_geometry`); the smallest
+    caliper width of the corners where no pair of opposite sides is found."""
     e1 = np.cross(axis, [1.0, 0.0, 0.0] if abs(axis[0]) < 0.9 else [0.0, 1.0, 0.0])
     e1 /= np.linalg.norm(e1)
     e2 = np.cross(axis, e1)
-    uv = np.stack([section @ e1, section @ e2], axis=1)
-    if len(uv) > 64:  # the widths are those of the convex hull (much fewer points on a refined lead)
-        from scipy.spatial import ConvexHull, QhullError
-
-        try:
-            uv = uv[ConvexHull(uv).vertices]
-        except QhullError:  # all corners on a line across the axis: keep them all
-            pass
-    angles = np.radians(np.arange(0.0, 180.0, 2.0))
+    distance = np.einsum("ij,ij->i", offsets, normals)
+    angles = np.radians(np.arange(0.0, 180.0, 3.0))
+    u = np.outer(np.cos(angles), e1) + np.outer(np.sin(angles), e2)  # (A, 3)
+    facing = normals @ u.T  # (S, A)
+    best = np.inf
+    least = 0.05 * area.sum()
+    for k in range(len(angles)):
+        plus, minus = facing[:, k] > np.cos(np.radians(25.0)), facing[:, k] < -np.cos(np.radians(25.0))
+        if area[plus].sum() >= least and area[minus].sum() >= least:
+            best = min(best, _weighted_median(distance[plus], area[plus]) + _weighted_median(distance[minus], area[minus]))
+    if np.isfinite(best):
+        return float(best)
+    uv = np.stack([corners @ e1, corners @ e2], axis=1)
     proj = uv @ np.stack([np.cos(angles), np.sin(angles)])
-    diameter = float((proj.max(axis=0) - proj.min(axis=0)).min())
-    return base_end, tip_end, diameter
+    return float((proj.max(axis=0) - proj.min(axis=0)).min())
+
+
+def _weighted_median(values: np.ndarray, weights: np.ndarray) -> float:
+    order = np.argsort(values)
+    cumulative = np.cumsum(weights[order])
+    return float(values[order][np.searchsorted(cumulative, 0.5 * cumulative[-1])])
 
 
 def _renumber(labels: np.ndarray, keep: list):

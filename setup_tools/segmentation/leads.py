@@ -64,7 +64,7 @@ def split_leads(vertices: np.ndarray, faces: np.ndarray, *, slab_mm: float = 0.2
     grid = np.floor((xy - xy.min(axis=0)) / cell_mm).astype(np.int64)
     _, first_entry = np.unique((node * (grid[:, 0].max() + 1) + grid[:, 0]) * (grid[:, 1].max() + 1) + grid[:, 1],
                                return_index=True)
-    narrow = _narrow(xy[first_entry], node[first_entry], nodes, max_width_mm)
+    narrow = fits_square(xy[first_entry], node[first_entry], nodes, max_width_mm)
     # links between clusters of neighbouring slabs: the same face in both
     step = np.flatnonzero(face_of[1:] == face_of[:-1])
     links = np.unique(np.column_stack([node[step], node[step + 1]]), axis=0)
@@ -83,7 +83,7 @@ def split_leads(vertices: np.ndarray, faces: np.ndarray, *, slab_mm: float = 0.2
     return out
 
 
-def _narrow(xy: np.ndarray, node: np.ndarray, nodes: int, width_mm: float) -> np.ndarray:
+def fits_square(xy: np.ndarray, node: np.ndarray, nodes: int, width_mm: float) -> np.ndarray:
     """(nodes,) bool: the points of each node fit in a ``width_mm`` square in some orientation."""
     order = np.argsort(node, kind="stable")
     starts = np.flatnonzero(np.r_[True, np.diff(node[order]) != 0])
