@@ -185,6 +185,25 @@ def finger_mask(cell: Cell, pose: InspectionPose, grasp: Grasp, renderer: Render
     return cv2.dilate(mask, np.ones((k, k), np.uint8)).astype(bool)
 
 
+def part_id_from_name(name: str) -> str:
+    """A store-safe part id from any name (a file's stem with spaces, brackets, accents...): every run of
+    other characters becomes '_', leading dots and separators go, at most 64 characters."""
+    import re
+
+    part_id = re.sub(r"[^A-Za-z0-9_.-]+", "_", name).lstrip("._-")[:64].rstrip("._-")
+    return part_id or "part"
+
+
+def check_part_id(part_id: str) -> str:
+    """``part_id`` if the device's store can hold it, else a one-line UserError (before any work)."""
+    from service.bundle.contract import part_id_problem
+
+    problem = part_id_problem(part_id)
+    if problem:
+        raise UserError(f"--part-id {problem}; e.g. {part_id_from_name(str(part_id))!r}")
+    return part_id
+
+
 def build_bundle(
     part: PartMesh,
     cell: Cell,
@@ -228,7 +247,7 @@ def build_bundle(
     if not part.pins:
         raise UserError(f"{part.name}: no pins found; a bundle without pins would accept every part")
     pins = pins_with_limits(part, hole_diameter_mm)
-    part_id = part_id or part.name
+    part_id = check_part_id(part_id) if part_id else part_id_from_name(part.name)
     version = _next_version(out, part_id, warnings) if version is None else int(version)
     if version < 1:
         raise UserError(f"version must be >= 1, got {version}")

@@ -14,7 +14,9 @@ Units, in order of precedence:
    many exporters ignore (a contradiction is logged as a warning);
 2. what the file states: STEP always (its own unit, applied by OpenCascade),
    glTF/GLB (metres by the specification, or a trimesh ``units`` extra);
-3. otherwise millimetres (STL, PLY and OBJ state nothing).
+3. otherwise the geometry (STL, PLY and OBJ state nothing): mm, inches or
+   metres, whichever gives the part leads as wide as real ones
+   (``part_frame.units_from_geometry``), else millimetres.
 
 STEP is the exception to rule 1: OpenCascade has already applied the file's
 unit before we see a coordinate, so an explicit ``units`` for a STEP file is
@@ -30,7 +32,7 @@ import os
 import re
 import sys
 import tempfile
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -67,7 +69,7 @@ class CadLoad:
     units : the unit of the coordinates as read (``'mm'``, ``'m'``, ``'meters'``...); for
         STEP ``'meters'``, cascadio's output with the STEP file's own unit already applied
     mm_per_unit : the scale applied to them
-    units_source : ``'argument'``, ``'file'`` or ``'default'`` - which rule decided
+    units_source : ``'argument'``, ``'file'``, ``'geometry'`` or ``'default'`` - which rule decided
     group_names : one name per face group (scene node / solid name; ``'name [k]'`` when
         one STEP product holds several solids), empty when ``part.face_groups`` is None
     """
@@ -151,9 +153,21 @@ def read_cad(path: str | os.PathLike, *, units: str | None = None) -> CadLoad:
         source = "file"
     else:
         unit_name, mm_per_unit, source = "mm", 1.0, "default"
-        log.info("%s: the file states no units, assuming mm", path)
 
     part, names = _assemble(path, pieces, mm_per_unit=mm_per_unit, grouped=fmt == "step" or len(pieces) > 1)
+    if source == "default":
+        from setup_tools.segmentation.part_frame import units_from_geometry
+
+        unit_name = units_from_geometry(part)
+        if unit_name is None:
+            unit_name = "mm"
+            log.info("%s: the file states no units and its leads do not tell them, assuming mm", path)
+        else:
+            source = "geometry"
+            log.info("%s: the file states no units; its leads' widths say %s", path, unit_name)
+        if unit_name != "mm":
+            mm_per_unit = UNITS_MM[unit_name]
+            part = replace(part, vertices_mm=part.vertices_mm * mm_per_unit)
     return CadLoad(part, unit_name, mm_per_unit, source, names)
 
 

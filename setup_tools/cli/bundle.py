@@ -9,7 +9,8 @@ from service.core.errors import UserError
 from setup_tools.cli.common import load_part, load_part_with_pins
 
 
-def _labelled_part(spec: str, *, units: str | None, grasp_file: str | None, pins_file: str | None, cell, clock):
+def _labelled_part(spec: str, *, units: str | None, grasp_file: str | None, pins_file: str | None, cell, clock,
+                   frame_options: dict):
     """(the part with pin labels, the segmentation's warnings): pins given by hand are used as given;
     procedural parts carry them; CAD goes through the pin network.  Loading and segmentation are
     timed as build stages."""
@@ -35,7 +36,7 @@ def _labelled_part(spec: str, *, units: str | None, grasp_file: str | None, pins
         direction = None
         if grasp_file:
             direction = grasp_insertion_direction(load_grasp(grasp_file, part, cell.gripper).g_T_obj)
-        seg = segment_part(part, insertion_direction=direction)
+        seg = segment_part(part, insertion_direction=direction, **frame_options)
     return separate_pins(seg.part), list(seg.warnings)
 
 
@@ -43,9 +44,13 @@ GRASP_FORMATS = (".yaml", ".yml", ".json")
 
 
 def _build(args) -> Report:
-    from setup_tools.build.bundle_builder import StageClock, build_bundle, load_signing_key
+    from setup_tools.build.bundle_builder import StageClock, build_bundle, check_part_id, load_signing_key
     from setup_tools.cell.description import load_cell
     from setup_tools.cell.grasp import default_grasp, load_grasp
+    from setup_tools.cli.segmentation import frame_options
+
+    if args.part_id:
+        check_part_id(args.part_id)
 
     if args.grasp and Path(args.grasp).suffix.lower() not in GRASP_FORMATS:
         raise UserError(f"{args.grasp}: unknown grasp file format '{Path(args.grasp).suffix}' "
@@ -54,7 +59,7 @@ def _build(args) -> Report:
     cell = load_cell(args.cell)
     with StageClock(show_progress=not args.json) as clock:
         part, warnings = _labelled_part(args.cad, units=args.units, grasp_file=args.grasp, pins_file=args.pins,
-                                        cell=cell, clock=clock)
+                                        cell=cell, clock=clock, frame_options=frame_options(args))
         grasp = load_grasp(args.grasp, part, cell.gripper) if args.grasp else default_grasp(part, cell.gripper)
         cad = Path(args.cad) if Path(args.cad).exists() else None
         report = build_bundle(part, cell, grasp, args.output, pose_name=args.pose, part_id=args.part_id,
@@ -166,6 +171,8 @@ def _evaluate(args) -> Report:
 
 def add_commands(sub) -> None:
     """Register this group's commands on the ``pinspect-setup`` sub-parser."""
+    from setup_tools.cli.segmentation import add_frame_options
+
     p = sub.add_parser("build", help="CAD (or a procedural part) + grasp + cell -> part bundle")
     p.add_argument("cad", help="CAD file or procedural part name")
     p.add_argument("-o", "--output", required=True, help="bundle file to write (.pinb)")
@@ -190,7 +197,9 @@ def add_commands(sub) -> None:
     p.add_argument("--units", choices=["m", "mm", "in"], help="units of a CAD file that does not state them")
     p.add_argument("--pins", help="pins by hand instead of the network, used as given: YAML with 'pins' (base_mm, "
                                   "tip_mm, diameter_mm each) or 'solids' (STEP solids that are leads); see the README")
-    p.add_argument("--part-id", help="part id (default: the part name)")
+    p.add_argument("--part-id", help="part id (default: from the part name, e.g. the file name, with characters a "
+                                     "store cannot hold replaced by '_')")
+    add_frame_options(p)
     p.add_argument("--version", type=int, help="part version (default: the existing OUTPUT's + 1 for the same part, else 1)")
     p.add_argument("--sign-key", help="ed25519 private key file (hex from 'keygen', or PEM) to sign the bundle")
     add_json_flag(p)

@@ -60,7 +60,8 @@ def _segment(args) -> Report:
         if args.grasp:
             grasp = load_grasp(args.grasp, part, load_cell(args.cell).gripper)
             direction = grasp_insertion_direction(grasp.g_T_obj)
-        seg = segment_part(part, model=args.model, insertion_direction=direction, runs=args.runs)
+        seg = segment_part(part, model=args.model, insertion_direction=direction, runs=args.runs,
+                           **frame_options(args))
     out = Path(args.out) if args.out else Path(".cache/segment") / part.name
     data = seg.to_dict()
     data["ply"] = str(write_ply(seg.part, out / f"{part.name}_pins.ply"))
@@ -112,6 +113,22 @@ def _evaluate_segmentation(args) -> Report:
     return Report(result, "\n".join(rows))
 
 
+def frame_options(args) -> dict:
+    """segment_part's ``insertion_axis`` / ``seating_mm`` from ``--insertion-axis`` / ``--seating-z``."""
+    from setup_tools.segmentation.part_frame import parse_axis
+
+    return {"insertion_axis": None if args.insertion_axis is None else parse_axis(args.insertion_axis),
+            "seating_mm": args.seating_z}
+
+
+def add_frame_options(p) -> None:
+    """``--insertion-axis`` and ``--seating-z``: the part's frame where its geometry cannot decide it."""
+    p.add_argument("--insertion-axis", help="the direction the leads point in the CAD file's frame (-z, +x, ... or "
+                                            "'x,y,z'; default: found from the geometry)")
+    p.add_argument("--seating-z", type=float, help="the seating plane (where the body meets the board), mm along the "
+                                                   "opposite of the insertion axis (default: found from the geometry)")
+
+
 def add_commands(sub) -> None:
     """Register this group's commands on the ``pinspect-setup`` sub-parser."""
     from setup_tools.segmentation import CACHE_DIR, DEFAULT_MODEL, SPLIT_FILE
@@ -149,6 +166,7 @@ def add_commands(sub) -> None:
     p.add_argument("--runs", type=int, help="point clouds (turned about z) averaged (default: 4..12 by surface area)")
     p.add_argument("--pins", help="pins by hand instead of the network: YAML with 'pins' (base_mm, tip_mm, diameter_mm "
                                   "each) or 'solids' (STEP solids that are leads); see the README")
+    add_frame_options(p)
     p.add_argument("--out", help="folder for the coloured PLY and the PNG (default .cache/segment/NAME)")
     add_json_flag(p)
     p.set_defaults(func=_segment)

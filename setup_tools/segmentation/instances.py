@@ -52,16 +52,14 @@ from setup_tools.segmentation import DEFAULT_MODEL
 from setup_tools.segmentation.checks import pin_warnings
 from setup_tools.segmentation.infer import load_net
 from setup_tools.segmentation.leads import split_leads
-from setup_tools.segmentation.part_frame import part_frame
+from setup_tools.segmentation.part_frame import PART_EXTENT_MM, part_frame
 from setup_tools.segmentation.sampling import sample_surface
 
 log = logging.getLogger(__name__)
 
-# A THT part is millimetres across; anything whose largest extent is below this was drawn in metres.
-MIN_PART_EXTENT_MM = 1.0
-# ... and anything larger than this is not in mm (the cuts of ``_vote`` would take minutes and gigabytes).
-MAX_PART_EXTENT_MM = 300.0
 MM2_PER_RUN = 400.0
+# The cut faces of ``_vote`` at most (~0.3 GB): a bound on time and memory, a refusal beyond.
+MAX_VOTE_FACES = 3_000_000
 # The board plane of the network's frame: a region that does not reach below it is no lead (a mating post, a shell).
 BOARD_Z_MM = 0.0
 
@@ -153,7 +151,7 @@ def segment_part(
     a mesh whose size is not a THT part's in mm, one with no area, or one without a frame to find.
     """
     extent = float(np.max(part.bounds_mm()[1] - part.bounds_mm()[0]))
-    if not MIN_PART_EXTENT_MM <= extent <= MAX_PART_EXTENT_MM:
+    if not PART_EXTENT_MM[0] <= extent <= PART_EXTENT_MM[1]:  # (larger: _vote's cuts would take minutes and GB)
         raise UserError(
             f"{part.name}: the part is {extent:.4g} mm across, not the size of a through-hole part in mm - the "
             "file's units are not mm; load it with its units (--units m or --units in)"
@@ -256,6 +254,10 @@ def _vote(part: PartMesh, points_mm, probability, *, vote_k: int, refine_mm: flo
         cut = unsettled[mixed | (votes.all(axis=1) & (longest[unsettled] > lead_face_mm))]
         if not len(cut):
             break
+        if len(faces) + len(cut) > MAX_VOTE_FACES:
+            raise UserError(f"{part.name}: the pin/body border would need more than {MAX_VOTE_FACES:,} faces - a mesh "
+                            "this size is not one through-hole part in mm (check --units), or give the pins by hand "
+                            "(--pins)")
         keep = len(faces) - len(cut)
         vertices, faces = _bisect(vertices, faces, cut)
         vertex_pin = np.concatenate([vertex_pin, pin_vote(vertices[len(vertex_pin):])])

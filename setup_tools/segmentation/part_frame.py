@@ -28,7 +28,7 @@ Where the geometry shows no lead end, :func:`part_frame` says what to give
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -36,6 +36,9 @@ from service.core.errors import UserError
 from setup_tools.segmentation.labels import LEAD_MAX_WIDTH_MM
 from setup_tools.segmentation.leads import fits_square
 
+# Real leads are 0.4-1.2 mm wide (the coarse widths of ``lead_end`` read a little low); parts 1-300 mm.
+LEAD_WIDTHS_MM = (0.25, 1.6)
+PART_EXTENT_MM = (1.0, 300.0)
 SLAB_MM = 0.5
 GAP_MM = 0.35
 MIN_LEAD_MM = 1.0
@@ -125,13 +128,11 @@ def part_frame(part, *, insertion_axis: np.ndarray | None = None, seating_mm: fl
         end = lead_end(points, axis)
         source = "given"
     else:
-        ends = [e for e in (lead_end(points, d) for d in candidate_axes(normals)) if e is not None]
-        if not ends:
+        end = _best_end(points, normals)
+        if end is None:
             raise UserError(f"{part.name}: the geometry shows no leads (no narrow parts standing out of the body "
                             f"along any of its axes); {HINT}")
-        best = min(ends, key=lambda e: (-e.lead_count, e.length_mm))
-        axis = refined_axis(points, normals, best)
-        end = lead_end(points, axis) or best
+        axis = end.axis
         source = "geometry"
     if seating_mm is None:
         if end is None:
@@ -144,6 +145,44 @@ def part_frame(part, *, insertion_axis: np.ndarray | None = None, seating_mm: fl
     net_T_obj[:3, :3] = np.stack([e1, np.cross(up, e1), up])
     net_T_obj[2, 3] = -seating_mm
     return PartFrame(net_T_obj, source, end)
+
+
+def _best_end(points: np.ndarray, normals: np.ndarray) -> LeadEnd | None:
+    """The lead end of the part (see the module docstring, 2-4), or None: each candidate's axis refined
+    to its leads' sides (ends whose sides do not decide their axis come last), then the most leads, then
+    the shortest."""
+    ends = []
+    for d in candidate_axes(normals):
+        end = lead_end(points, d)
+        if end is None:
+            continue
+        axis = refined_axis(points, normals, end)
+        refined = lead_end(points, axis) if axis is not None else None
+        if refined is not None:
+            end = refined
+        if all(end.axis @ e.axis < np.cos(np.radians(3.0)) for _, e in ends):
+            ends.append((refined is None, end))
+    if not ends:
+        return None
+    return min(ends, key=lambda fe: (fe[0], -fe[1].lead_count, fe[1].length_mm))[1]
+
+
+def units_from_geometry(part) -> str | None:
+    """'mm', 'in' or 'm': the first unit (mm first) in which ``part`` (coordinates as read, any placement)
+    has the size of a through-hole part and leads as wide as real ones (``LEAD_WIDTHS_MM``); None where no
+    unit does (the geometry cannot tell)."""
+    from setup_tools.cad.loading import UNITS_MM
+
+    for name in ("mm", "in", "m"):
+        scaled = replace(part, vertices_mm=part.vertices_mm * UNITS_MM[name])
+        extent = float(np.max(np.ptp(scaled.vertices_mm, axis=0)))
+        if not PART_EXTENT_MM[0] <= extent <= PART_EXTENT_MM[1]:
+            continue
+        points, normals = surface_points(scaled)
+        end = _best_end(points, normals)
+        if end is not None and LEAD_WIDTHS_MM[0] <= float(np.median(end.widths_mm)) <= LEAD_WIDTHS_MM[1]:
+            return name
+    return None
 
 
 def candidate_axes(normals: np.ndarray) -> list[np.ndarray]:
@@ -218,18 +257,18 @@ def _sections(uv: np.ndarray, height: np.ndarray):
     return cluster, fits_square(uv, cluster, count, LEAD_MAX_WIDTH_MM)
 
 
-def refined_axis(points: np.ndarray, normals: np.ndarray, end: LeadEnd) -> np.ndarray:
+def refined_axis(points: np.ndarray, normals: np.ndarray, end: LeadEnd) -> np.ndarray | None:
     """The lead axis from the leads' side faces: the direction square to their normals (their normal
-    tensor's null direction), kept near ``end.axis``; ``end.axis`` where the sides do not decide it."""
+    tensor's null direction), within 20 deg of ``end.axis``; None where the sides do not decide it."""
     up = -end.axis
     h = points @ up
-    side = (h < end.seating_mm - 0.2 * end.length_mm) & (np.abs(normals @ up) < 0.3)
+    side = (h < end.seating_mm - 0.2 * end.length_mm) & (np.abs(normals @ up) < 0.5)
     if np.count_nonzero(side) < 30:
-        return end.axis
+        return None
     values, vectors = np.linalg.eigh(normals[side].T @ normals[side])
     d = vectors[:, 0]
-    if values[0] > 0.1 * values[1] or abs(d @ end.axis) < np.cos(np.radians(10.0)):
-        return end.axis
+    if values[0] > 0.1 * values[1] or abs(d @ end.axis) < np.cos(np.radians(20.0)):
+        return None
     return d if d @ end.axis > 0 else -d
 
 
