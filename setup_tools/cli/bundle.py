@@ -37,6 +37,8 @@ def _labelled_part(spec: str, *, units: str | None, grasp_file: str | None, pins
         if grasp_file:
             direction = grasp_insertion_direction(load_grasp(grasp_file, part, cell.gripper).g_T_obj)
         seg = segment_part(part, insertion_direction=direction, **frame_options)
+    if seg.refusal():
+        raise UserError(seg.refusal())
     return separate_pins(seg.part), list(seg.warnings)
 
 

@@ -23,9 +23,11 @@
    fragments at a body's underside; THT leads stick out further), or not
    reaching below the board plane (z = 0: above the seating plane) goes back
    to the body;
-5. per instance: axis by PCA, oriented away from the body, base/tip at the
-   ends, length, and diameter = the smallest caliper width across the axis
-   (a square lead's side); pins numbered by base position (x, then y);
+5. per instance: axis and width fitted to the lead's own side faces
+   (``pin_geometry``), base/tip at the ends, oriented away from the body; like
+   leads (widths within 0.05 mm) take one width; a pin no lead of the geometry
+   runs along is a problem (``Segmentation.refusal``); pins numbered by base
+   position in the file's frame (x, then y);
 6. with a grasp, only pins whose axis lies within ``max_angle_deg`` of the
    insertion direction (the grasp's -y, in the object frame) stay pins;
 7. warnings where the pins look wrong (``checks``: off the pitch, unlike the
@@ -52,7 +54,7 @@ from setup_tools.segmentation import DEFAULT_MODEL
 from setup_tools.segmentation.checks import pin_warnings
 from setup_tools.segmentation.infer import load_net
 from setup_tools.segmentation.leads import split_leads
-from setup_tools.segmentation.part_frame import PART_EXTENT_MM, part_frame
+from setup_tools.segmentation.part_frame import HINT, PART_EXTENT_MM, part_frame
 from setup_tools.segmentation.sampling import sample_surface
 
 log = logging.getLogger(__name__)
@@ -85,6 +87,15 @@ class Segmentation:
     seconds: float = 0.0
     model: str = ""
     net_T_obj: np.ndarray | None = None  # 4x4: the canonical frame it was segmented in (``part_frame``)
+    problems: tuple = ()  # pins that cannot be leads (also in ``warnings``): a build refuses them
+
+    def refusal(self) -> str | None:
+        """One line for a build to refuse these pins with, or None: the segmentation is wrong, not the pose."""
+        if not self.problems:
+            return None
+        return (f"{self.problems[0]}{f' (and {len(self.problems) - 1} more)' if len(self.problems) > 1 else ''}: "
+                f"the pin segmentation is wrong here; check its views (pinspect-setup segment) and give the pins by "
+                f"hand (--pins)")
 
     @property
     def pins(self) -> tuple:
@@ -153,14 +164,14 @@ def segment_part(
     extent = float(np.max(part.bounds_mm()[1] - part.bounds_mm()[0]))
     if not PART_EXTENT_MM[0] <= extent <= PART_EXTENT_MM[1]:  # (larger: _vote's cuts would take minutes and GB)
         raise UserError(
-            f"{part.name}: the part is {extent:.4g} mm across, not the size of a through-hole part in mm - the "
-            "file's units are not mm; load it with its units (--units m or --units in)"
+            f"{part.name}: the part is {extent:.4g} mm across, not the size of a through-hole part - it looks like "
+            "it is in metres or inches, not mm; load it with its units (--units m or --units in)"
         )
     if (runs is not None and runs < 1) or (points is not None and points < vote_k):
         raise UserError(f"{part.name}: runs must be >= 1 and points >= {vote_k}, got runs={runs}, points={points}")
     net = load_net(str(model))  # opened once per process (~0.3 s), not counted in ``seconds``
     started = time.perf_counter()
-    frame = part_frame(part, insertion_axis=insertion_axis, seating_mm=seating_mm)
+    frame = part_frame(part, insertion_axis=insertion_axis, seating_mm=seating_mm)  # (identity where no leads)
     obj_T_net = np.linalg.inv(frame.net_T_obj)
     moved = part.transformed(frame.net_T_obj)
     count = points or net.points
@@ -191,10 +202,15 @@ def segment_part(
         keep = [p for p, ok in zip(pins, along) if ok]
         dropped = tuple(p for p, ok in zip(pins, along) if not ok)
         labels, pins = _renumber(labels, keep)
-    warnings = pin_warnings(part.name, pins)
+    pins = _equal_widths(pins)
+    problems = [] if frame.leads is None else _phantoms(part.name, pins, apply(frame.net_T_obj, frame.leads.sections_mm))
+    warnings = pin_warnings(part.name, pins) + problems
     if not pins:
         message = f"{part.name}: no pins found" + (
             f" ({len(dropped)} found but none along the insertion direction)" if dropped else "")
+        if frame.source == "file":
+            message += f"; the geometry shows no leads, so the file's own frame was used (leads along -z): {HINT}"
+            problems.append(message)
         warnings.append(message)
     for message in warnings:
         log.warning("%s", message)
@@ -202,10 +218,13 @@ def segment_part(
         name=part.name, vertices_mm=vertices, faces=faces, face_labels=labels,
         face_materials=np.where(labels > BODY, METAL, PLASTIC), pins=pins,
     ).transformed(obj_T_net)
+    labels, pins = _renumber(labelled.face_labels, sorted(
+        labelled.pins, key=lambda p: (round(p.base_mm[0], 2), round(p.base_mm[1], 2))))  # numbered in the file's frame
+    labelled = replace(labelled, face_labels=labels, pins=pins)
     dropped = tuple(replace(p, base_mm=apply(obj_T_net, p.base_mm[None])[0], tip_mm=apply(obj_T_net, p.tip_mm[None])[0])
                     for p in dropped)
     return Segmentation(labelled, source_face, apply(obj_T_net, points_mm), probability, dropped, tuple(warnings),
-                        time.perf_counter() - started, str(model), frame.net_T_obj)
+                        time.perf_counter() - started, str(model), frame.net_T_obj, tuple(problems))
 
 
 def grasp_insertion_direction(g_T_obj: np.ndarray) -> np.ndarray:
@@ -319,7 +338,6 @@ def _instances(vertices, faces, face_pin, points_mm, probability, *, min_points:
         through_board = tri[mine][:, :, 2].min() < BOARD_Z_MM  # a THT lead goes through the board
         if through_board and np.linalg.norm(geometry[1] - geometry[0]) >= min_length_mm:
             pins.append((sel[mine], geometry))
-    pins.sort(key=lambda fp: (round(fp[1][0][0], 2), round(fp[1][0][1], 2)))
     out = []
     for k, (face_idx, (base, tip, diameter)) in enumerate(pins, start=1):
         labels[face_idx] = k
@@ -385,7 +403,7 @@ def _side_width(offsets: np.ndarray, normals: np.ndarray, area: np.ndarray, axis
     least = 0.05 * area.sum()
     for k in range(len(angles)):
         plus, minus = facing[:, k] > np.cos(np.radians(25.0)), facing[:, k] < -np.cos(np.radians(25.0))
-        if area[plus].sum() >= least and area[minus].sum() >= least:
+        if plus.any() and minus.any() and area[plus].sum() >= least and area[minus].sum() >= least:
             best = min(best, _weighted_median(distance[plus], area[plus]) + _weighted_median(distance[minus], area[minus]))
     if np.isfinite(best):
         return float(best)
@@ -398,6 +416,34 @@ def _weighted_median(values: np.ndarray, weights: np.ndarray) -> float:
     order = np.argsort(values)
     cumulative = np.cumsum(weights[order])
     return float(values[order][np.searchsorted(cumulative, 0.5 * cumulative[-1])])
+
+
+def _equal_widths(pins: tuple, *, tol_mm: float = 0.05) -> tuple:
+    """``pins`` with the widths of like leads (widths within ``tol_mm`` of their neighbours in size) set to
+    their median: one lead shape, one width (it sets the allowed deviation)."""
+    if len(pins) < 2:
+        return pins
+    widths = np.array([p.diameter_mm for p in pins])
+    order = np.argsort(widths)
+    group = np.cumsum(np.r_[0, np.diff(widths[order]) > tol_mm])
+    out = widths.copy()
+    for g in np.unique(group):
+        out[order[group == g]] = np.median(widths[order[group == g]])
+    return tuple(replace(p, diameter_mm=float(w)) for p, w in zip(pins, out))
+
+
+def _phantoms(name: str, pins: tuple, sections_mm: np.ndarray) -> list[str]:
+    """One line per pin no lead of the geometry runs along (network frame): no narrow cross-section of the
+    part's lead end (``part_frame``) lies within a lead's width of its axis below the seating plane."""
+    out = []
+    for pin in pins:
+        rel = sections_mm - pin.base_mm
+        along = np.clip(rel @ pin.axis, 0.0, pin.length_mm)
+        gap = np.linalg.norm(rel - along[:, None] * pin.axis, axis=1)
+        if not np.any(gap < max(0.5, pin.diameter_mm)):
+            out.append(f"{name}: pin {pin.index} at {np.round(pin.tip_mm, 2).tolist()} mm is no lead of the geometry "
+                       "(nothing narrow stands out of the body there)")
+    return out
 
 
 def _renumber(labels: np.ndarray, keep: list):

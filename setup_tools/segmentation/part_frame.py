@@ -16,13 +16,14 @@ result moved back:
    first slab holding a wider one is the body, and its lowest point is the
    **seating plane** (where the body ends and the leads begin).  An end is a
    lead end when it holds narrow cross-sections for at least ``MIN_LEAD_MM``;
-3. the lead end with the most leads wins; between ends with as many (a pin
-   header's tails and its mating posts) the shorter one, the board side (tails
-   are cut 2-4 mm below the board, posts stand ~6 mm);
+3. of the ends with (nearly: 80 %) the most leads the shorter one wins: between
+   a pin header's tails and its mating posts the board side (tails are cut 2-4
+   mm below the board, posts stand ~6 mm);
 4. the axis is refined from the leads' own side faces (their normals are
    square to it), and the frame's x from the main normal direction across it.
 
-Where the geometry shows no lead end, :func:`part_frame` says what to give
+Where the geometry shows no lead end the file's own frame is kept, and
+``segment_part`` says what to give if no pins are found there
 (``--insertion-axis``, ``--seating-z``).
 """
 
@@ -36,12 +37,13 @@ from service.core.errors import UserError
 from setup_tools.segmentation.labels import LEAD_MAX_WIDTH_MM
 from setup_tools.segmentation.leads import fits_square
 
-# Real leads are 0.4-1.2 mm wide (the coarse widths of ``lead_end`` read a little low); parts 1-300 mm.
+# Real leads are 0.4-1.2 mm wide (the coarse widths of ``lead_end`` read a little low); parts 3-300 mm.
 LEAD_WIDTHS_MM = (0.25, 1.6)
-PART_EXTENT_MM = (1.0, 300.0)
+PART_EXTENT_MM = (3.0, 300.0)
 SLAB_MM = 0.5
 GAP_MM = 0.35
 MIN_LEAD_MM = 1.0
+JOIN_MM = 1.0  # under the finest lead pitch (1.27 mm)
 SCAN_MM = 60.0  # leads are looked for this far from the far end at most
 POINTS_PER_MM2 = 15.0
 MAX_POINTS = 80_000
@@ -59,6 +61,7 @@ class LeadEnd:
     length_mm : from the seating plane to the farthest tip
     positions_mm : (L, 2) lead centres across the axis (in ``basis``), one per lead
     widths_mm : (L,) each lead's narrowest cross-section width (coarse: from sampled points)
+    sections_mm : (K, 3) the centres of the leads' cross-sections, object frame (where leads are)
     """
 
     axis: np.ndarray
@@ -66,6 +69,7 @@ class LeadEnd:
     length_mm: float
     positions_mm: np.ndarray
     widths_mm: np.ndarray
+    sections_mm: np.ndarray
 
     @property
     def lead_count(self) -> int:
@@ -75,8 +79,8 @@ class LeadEnd:
 @dataclass(frozen=True)
 class PartFrame:
     """net_T_obj : 4x4 float64, the object frame -> the network's frame (leads along -z, seating plane z = 0).
-    source : 'geometry' or 'given' (``--insertion-axis``); leads : the lead end found (None where given
-    without one)."""
+    source : 'geometry', 'given' (``--insertion-axis``) or 'file' (no leads found: the file's frame as it is);
+    leads : the lead end found (None where there is none)."""
 
     net_T_obj: np.ndarray
     source: str
@@ -110,7 +114,7 @@ def surface_points(part, *, seed: int = 0):
 
     tri = part.vertices_mm[part.faces]
     area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1).sum()
-    count = int(np.clip(area * POINTS_PER_MM2, 15_000, MAX_POINTS))
+    count = int(np.clip(area * POINTS_PER_MM2, 2_000, MAX_POINTS))  # a fixed density: the pairs of lead_end stay few
     points, normals, _ = sample_surface(part.vertices_mm, part.faces, count, rng=np.random.default_rng(seed))
     return points, normals
 
@@ -119,7 +123,8 @@ def part_frame(part, *, insertion_axis: np.ndarray | None = None, seating_mm: fl
     """The canonical frame of ``part`` (object frame, mm; see the module docstring).
 
     ``insertion_axis``: (3,) the leads' direction in the object frame, given; ``seating_mm``: the seating
-    plane's height along -axis, given.  UserError (one line, what to give) where the geometry cannot decide.
+    plane's height along -axis, given.  UserError (one line, what to give) for a given axis along which
+    no seating plane shows.
     """
     points, normals = surface_points(part)
     if insertion_axis is not None:
@@ -129,9 +134,8 @@ def part_frame(part, *, insertion_axis: np.ndarray | None = None, seating_mm: fl
         source = "given"
     else:
         end = _best_end(points, normals)
-        if end is None:
-            raise UserError(f"{part.name}: the geometry shows no leads (no narrow parts standing out of the body "
-                            f"along any of its axes); {HINT}")
+        if end is None:  # no leads to go by: the file's own frame, as KiCad draws parts (segment_part says so)
+            return PartFrame(np.eye(4), "file")
         axis = end.axis
         source = "geometry"
     if seating_mm is None:
@@ -164,7 +168,9 @@ def _best_end(points: np.ndarray, normals: np.ndarray) -> LeadEnd | None:
             ends.append((refined is None, end))
     if not ends:
         return None
-    return min(ends, key=lambda fe: (fe[0], -fe[1].lead_count, fe[1].length_mm))[1]
+    ends = [e for unrefined, e in ends if not unrefined] or [e for _, e in ends]
+    most = max(e.lead_count for e in ends)
+    return min((e for e in ends if e.lead_count >= 0.8 * most), key=lambda e: e.length_mm)
 
 
 def units_from_geometry(part) -> str | None:
@@ -232,17 +238,23 @@ def lead_end(points: np.ndarray, axis: np.ndarray) -> LeadEnd | None:
     seating = float(h[in_body].min())
     lead = cluster_slab[cluster] < body_slab
     sizes = np.bincount(cluster[lead], minlength=count)
-    centres = np.zeros((count, 2))
-    np.add.at(centres, cluster[lead], uv[lead])
+    centres = np.zeros((count, 3))
+    np.add.at(centres, cluster[lead], np.column_stack([uv[lead], h[lead]]))
     kept = np.flatnonzero(sizes >= 3)
     if not len(kept):
         return None
-    centres = centres[kept] / sizes[kept, None]
-    # one position per lead: the cross-section centres of all slabs, joined where closer than a lead
-    joined = connected_components(_near_pairs(centres, 0.6), directed=False)[1]
-    positions = np.array([centres[joined == j].mean(axis=0) for j in range(joined.max() + 1)])
-    widths = np.array([_width(uv[np.isin(cluster, kept[joined == j])] - positions[j]) for j in range(len(positions))])
-    return LeadEnd(axis, seating, seating - low, positions, widths)
+    sections = (centres[kept] / sizes[kept, None]) @ np.stack([e1, np.cross(up, e1), up])
+    centres = centres[kept, :2] / sizes[kept, None]
+    # one position per lead: the cross-section centres of all slabs joined where closer than the finest pitch,
+    # seen in two slabs at least (a fragment of a sparse cross-section is no lead)
+    joined = connected_components(_near_pairs(centres, JOIN_MM), directed=False)[1]
+    slabs_seen = [len(np.unique(cluster_slab[kept[joined == j]])) for j in range(joined.max() + 1)]
+    groups = [j for j, seen in enumerate(slabs_seen) if seen >= 2]
+    if not groups:
+        return None
+    positions = np.array([centres[joined == j].mean(axis=0) for j in groups])
+    widths = np.array([_width(uv[np.isin(cluster, kept[joined == j])] - p) for j, p in zip(groups, positions)])
+    return LeadEnd(axis, seating, seating - low, positions, widths, sections)
 
 
 def _sections(uv: np.ndarray, height: np.ndarray):

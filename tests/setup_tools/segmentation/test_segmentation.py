@@ -154,22 +154,32 @@ def test_mesh_without_pins_gives_zero_pins_and_a_warning(caplog):
         seg = segment_part(make_box((10.0, 6.0, 4.0), (0.0, 0.0, 2.0)))
     assert seg.pins == () and seg.warnings
     assert "no pins found" in caplog.text
+    assert "--insertion-axis" in seg.refusal() and "--pins" in seg.refusal()  # what to give, in one line
 
 
-def test_mesh_in_metres_is_caught_and_converted_with_units(tmp_path, capsys):
+def test_mesh_units_come_from_its_leads_and_a_wrong_size_is_refused(tmp_path, capsys):
+    """A file that states no units is read in the unit its leads' widths say (metres, inches); a mesh whose
+    size is no THT part's in mm is refused in one line naming the units, not segmented for minutes."""
+    from setup_tools.cad.loading import read_cad
     from setup_tools.cli import main
 
     led = make_part("led5mm")
-    with pytest.raises(UserError, match="metres"):
+    with pytest.raises(UserError, match="metres or inches"):
         segment_part(replace(led, vertices_mm=led.vertices_mm / 1000.0))
-    stl = export_mesh(replace(led, vertices_mm=led.vertices_mm / 1000.0), tmp_path / "led_in_metres.stl")
-    assert main(["segment", str(stl), "--out", str(tmp_path)]) == 2
-    assert "metres" in capsys.readouterr().err
-    assert main(["segment", str(stl), "--units", "m", "--out", str(tmp_path), "--json"]) == 0
-    report = json.loads(capsys.readouterr().out)
-    assert report["pin_count"] == 2
+    with pytest.raises(UserError, match="--units"):
+        segment_part(replace(led, vertices_mm=led.vertices_mm * 25.4))
+    for unit, scale in (("m", 1000.0), ("in", 25.4)):
+        stl = export_mesh(replace(led, vertices_mm=led.vertices_mm / scale), tmp_path / f"led_in_{unit}.stl")
+        loaded = read_cad(stl)
+        assert (loaded.units, loaded.units_source) == (unit, "geometry")
+        np.testing.assert_allclose(loaded.part.bounds_mm(), led.bounds_mm(), atol=1e-3)
+        assert main(["segment", str(stl), "--out", str(tmp_path), "--json"]) == 0
+        report = json.loads(capsys.readouterr().out)
+        assert report["pin_count"] == 2
+        assert 24 < report["pins"][0]["length_mm"] < 29
     assert Path(report["ply"]).stat().st_size > 0 and Path(report["png"]).stat().st_size > 0
-    assert 24 < report["pins"][0]["length_mm"] < 29
+    mm = export_mesh(led, tmp_path / "led_in_mm.stl")
+    assert read_cad(mm).units == "mm"
 
 
 def test_cli_errors_are_one_line(tmp_path, capsys):
@@ -217,14 +227,17 @@ def test_shipped_model_is_small_and_current_opset():
 
 
 class ColumnOracle:
-    """A stand-in for the network: pin exactly inside the given x-y squares below z = 0.01 mm."""
+    """A stand-in for the network: pin exactly inside the given x-y squares (object frame) below z = 0.01 mm;
+    it is given the network's frame (``net_T_obj``) to see them in."""
 
     k, points = 16, 2048
 
-    def __init__(self, squares):
+    def __init__(self, squares, net_T_obj):
         self.squares = squares  # [(x, y, half side)]
+        self.obj_T_net = np.linalg.inv(net_T_obj)
 
     def pin_probability(self, points_mm, normals, *, turns_rad=(0.0,)):
+        points_mm = points_mm @ self.obj_T_net[:3, :3].T + self.obj_T_net[:3, 3]
         inside = [(np.abs(points_mm[:, 0] - x) <= h) & (np.abs(points_mm[:, 1] - y) <= h) for x, y, h in self.squares]
         return (np.any(inside, axis=0) & (points_mm[:, 2] <= 0.01)).astype(np.float64)
 
@@ -245,7 +258,9 @@ def test_a_body_face_spanning_two_leads_does_not_join_them_and_stubs_are_no_pins
         offset += len(v)
     n = sum(len(f) for f in faces)
     part = PartMesh("bridged", np.vstack(vertices), np.vstack(faces), np.full(n, UNLABELLED), np.full(n, PLASTIC))
-    oracle = ColumnOracle([(0.0, 0.0, 0.3), (2.5, 0.0, 0.3), (1.25, 2.0, 0.25)])
+    from setup_tools.segmentation.part_frame import part_frame
+
+    oracle = ColumnOracle([(0.0, 0.0, 0.3), (2.5, 0.0, 0.3), (1.25, 2.0, 0.25)], part_frame(part).net_T_obj)
     monkeypatch.setattr(instances, "load_net", lambda _path: oracle)
     seg = segment_part(part)
     assert len(seg.pins) == 2
