@@ -24,6 +24,34 @@ def _range_pair(text: str) -> tuple[float, float]:
     return parts[0], parts[1]
 
 
+def _as_bundled(args):
+    """(the part labelled with the bundle's pins, the bundle's grasp): the set shows the part exactly as the
+    bundle about to be deployed sees it, straight or bent, for any CAD."""
+    import hashlib
+
+    import numpy as np
+
+    from service.bundle.archive import read_bundle
+    from setup_tools.cad.mesh import METAL, PLASTIC, Pin
+    from setup_tools.cell.grasp import Grasp
+    from setup_tools.segmentation.pins_file import pin_face_labels
+
+    if args.grasp:
+        raise UserError("--bundle with --grasp: the set is rendered with the bundle's grasp; leave out --grasp")
+    manifest = read_bundle(args.bundle).manifest
+    cad = manifest.get("cad")
+    if cad is not None and (not Path(args.part).is_file()
+                            or hashlib.sha256(Path(args.part).read_bytes()).hexdigest() != cad["sha256"]):
+        raise UserError(f"{args.part}: not the CAD file {args.bundle} was built from ({cad['file']}); give that file")
+    part = load_part(args.part, units=args.units)
+    pins = tuple(Pin(p["index"], np.array(p["base_mm"], dtype=np.float64), np.array(p["tip_mm"], dtype=np.float64),
+                     float(p["diameter_mm"])) for p in manifest["pins"])
+    labels = pin_face_labels(part, pins)
+    part = replace(part, face_labels=labels, face_materials=np.where(labels > 0, METAL, PLASTIC), pins=pins)
+    g = manifest["grasp"]
+    return part, Grasp(np.array(g["g_T_obj"], dtype=np.float64), float(g["gap_mm"]), source="bundle")
+
+
 def _simulate(args) -> Report:
     from setup_tools.cell.description import InHandRange, load_cell
     from setup_tools.sim.contact_sheet import write_contact_sheet
@@ -33,8 +61,11 @@ def _simulate(args) -> Report:
     from setup_tools.sim.simulate import BendRange, SimulationSpec, simulate_set
 
     cell = load_cell(args.cell)
-    part = load_part(args.part, units=args.units)
-    grasp = load_grasp(args.grasp, part, cell.gripper) if args.grasp else default_grasp(part, cell.gripper)
+    if args.bundle:
+        part, grasp = _as_bundled(args)
+    else:
+        part = load_part(args.part, units=args.units)
+        grasp = load_grasp(args.grasp, part, cell.gripper) if args.grasp else default_grasp(part, cell.gripper)
     slip = None
     if any(v is not None for v in (args.dx_mm, args.dy_mm, args.dtheta_deg)):
         r = cell.in_hand_range
@@ -97,6 +128,8 @@ def add_commands(sub) -> None:
     p.add_argument("--protocol", choices=["paper"], help="paper: a calibration pose plus 12 known offsets")
     p.add_argument("--cell", help="cell description YAML (default: the paper-like cell)")
     p.add_argument("--grasp", help="grasp YAML with g_T_obj (default: automatic grasp on the body)")
+    p.add_argument("--bundle", help="render the part as this bundle labelled it: its pins and its grasp (PART is the "
+                                    "CAD file it was built from, or the procedural part's name)")
     p.add_argument("--pose", help="inspection pose name from the cell (default: the first)")
     p.add_argument("--views", help="several inspection poses 'a,b': every frame rendered in each, the same in-hand state "
                                    "(frame_NNNN.png the first, frame_NNNN.viewK.png the others)")

@@ -147,6 +147,8 @@ def part_frame(part, *, insertion_axis: np.ndarray | None = None, seating_mm: fl
     e1 = _across(normals, up)
     net_T_obj = np.eye(4)
     net_T_obj[:3, :3] = np.stack([e1, np.cross(up, e1), up])
+    across = part.vertices_mm @ net_T_obj[:2, :3].T
+    net_T_obj[:2, 3] = -(across.min(axis=0) + across.max(axis=0)) / 2  # x-y centred on the part, as the net sees it
     net_T_obj[2, 3] = -seating_mm
     return PartFrame(net_T_obj, source, end)
 

@@ -71,6 +71,12 @@ def _from_pins(path, part: PartMesh, rows: list):
                                   f"({np.round(lo + OUTSIDE_MM, 2).tolist()} .. {np.round(hi - OUTSIDE_MM, 2).tolist()} mm)"
                                   " - not the CAD file's frame, or not mm?")
         pins.append(Pin(k + 1, base, tip, row["diameter_mm"]))
+    return pin_face_labels(part, pins), tuple(pins)
+
+
+def pin_face_labels(part: PartMesh, pins) -> np.ndarray:
+    """(F,) int32 BODY / pin k: the faces of ``part`` whose centre lies inside a pin's cylinder (the pins
+    given by hand, or a bundle's pins on its CAD file)."""
     centre = part.vertices_mm[part.faces].mean(axis=1)
     labels = np.full(len(part.faces), BODY, dtype=np.int32)
     for pin in pins:
@@ -78,7 +84,7 @@ def _from_pins(path, part: PartMesh, rows: list):
         radial = np.linalg.norm(centre - pin.base_mm - t[:, None] * pin.axis, axis=1)
         inside = (t >= -0.05) & (t <= pin.length_mm + 0.05) & (radial <= 0.75 * pin.diameter_mm + 0.05)
         labels[inside & (labels == BODY)] = pin.index  # 0.75 d: a square lead's corners are at 0.71 d
-    return labels, tuple(pins)
+    return labels
 
 
 def _from_solids(path, part: PartMesh, solids: list, names: tuple):

@@ -43,6 +43,7 @@ def evaluate_set(bundle: Bundle, set_dir: str | Path, *, show_progress: bool = T
     truths = sorted(set_dir.glob("frame_*.json"))
     if not truths:
         raise UserError(f"{set_dir}: no frame_*.json truth files (is this a simulated set?)")
+    _check_same_part(bundle, set_dir)
     kernels.start_warm_up()  # the matcher's compiled kernels for the frames after the first few
     inspector = Inspector(bundle)
     pins = {p["index"]: p for p in bundle.manifest["pins"]}
@@ -199,3 +200,21 @@ def summarise(rows: list[dict]) -> dict:
         "second_search_rate": float(np.mean([r["second_search"] for r in rows])),
         "pin_methods": method_summary(rows),
     }
+
+
+def _check_same_part(bundle: Bundle, set_dir: Path, *, tol_mm: float = 1e-3) -> None:
+    """UserError where the set was rendered with another grasp or other pins than ``bundle`` holds: its
+    pose errors and decisions would measure the difference, not the bundle."""
+    try:
+        rendered = json.loads((set_dir / "set.json").read_text())
+    except (OSError, ValueError):
+        raise UserError(f"{set_dir}: no readable set.json (render the set with 'pinspect-setup simulate')") from None
+    hint = f"render the set with 'pinspect-setup simulate PART --bundle {bundle.path}'"
+    offset = np.asarray(rendered["grasp"]["g_T_obj"]) - np.asarray(bundle.manifest["grasp"]["g_T_obj"])
+    if np.abs(offset[:3, 3]).max() > tol_mm or np.abs(offset[:3, :3]).max() > 1e-6:
+        raise UserError(f"{set_dir}: rendered with another grasp than {bundle.path} "
+                        f"({np.linalg.norm(offset[:3, 3]):.3f} mm off); {hint}")
+    mine = [(p["base_mm"], p["tip_mm"]) for p in bundle.manifest["pins"]]
+    theirs = [(p["base_mm"], p["tip_mm"]) for p in rendered.get("pins", [])]
+    if len(mine) != len(theirs) or np.abs(np.asarray(mine) - np.asarray(theirs)).max(initial=0.0) > tol_mm:
+        raise UserError(f"{set_dir}: rendered with other pins ({len(theirs)}) than {bundle.path} ({len(mine)}); {hint}")

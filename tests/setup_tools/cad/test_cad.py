@@ -175,13 +175,20 @@ def test_stl_in_metres_or_inches_with_units_argument(tmp_path):
         np.testing.assert_allclose(loaded.part.bounds_mm(), BOUNDS, atol=1e-6)
 
 
-def test_file_without_units_defaults_to_mm(tmp_path, caplog):
+def test_file_without_units_takes_them_from_its_leads_else_mm(tmp_path, caplog):
     path = export_mesh(two_lead_part(), tmp_path / "part.ply")
     with caplog.at_level(logging.INFO, logger="setup_tools.cad.loading"):
         loaded = read_cad(path)
         load_cad(path)
+    assert (loaded.units, loaded.units_source) == ("mm", "geometry")
+    assert "leads' widths say mm" in caplog.text and "from geometry" in caplog.text
+    part = two_lead_part()
+    body = part.submesh(part.face_labels == BODY)  # no leads: nothing to tell the units by
+    caplog.clear()
+    with caplog.at_level(logging.INFO, logger="setup_tools.cad.loading"):
+        loaded = read_cad(export_mesh(body, tmp_path / "body.ply"))
     assert (loaded.units, loaded.units_source) == ("mm", "default")
-    assert "assuming mm" in caplog.text and "from default" in caplog.text
+    assert "assuming mm" in caplog.text
 
 
 def test_glb_is_metres_by_the_file_and_an_explicit_argument_wins(tmp_path, caplog):
