@@ -3,7 +3,12 @@
 Each part is exported to STEP first, so every build loads CAD and runs the pin network; each build is
 its own ``pinspect-setup build ... --json`` process (imports and the ONNX / EGL start-up included in
 the process time).  Goal (issue 4): a whole build <= 10 s per part on the 2-core machine.
-Usage: python benchmarks/bench_build.py [--parts led5mm header_1x4 dsub9] [--runs 3] [--out DIR]
+``--vendor N`` adds the first N vendor-like test meshes (``setup_tools.segmentation.vendor``; cached by
+``pinspect-setup dataset``), written as PLY files that state no units and placed at random (issue 28:
+the set-up finds their frame and units); a refused build is reported, not timed.  ``--views 2`` times
+two-view builds (goal <= 20 s).
+Usage: python benchmarks/bench_build.py [--parts led5mm header_1x4 dsub9] [--vendor N] [--views 1|2] [--runs 3]
+[--out DIR]
 Prints the median of the runs per stage next to the paper's figures (laptop i7-10610U), and the load
 average, since the machine is shared.
 """
@@ -36,10 +41,15 @@ PAPER_S = {
 }
 
 
-def build_once(step: Path, out: Path, hole_mm: float | None) -> dict:
+class BuildRefused(Exception):
+    """The build exited with a refusal (its one-line message)."""
+
+
+def build_once(step: Path, out: Path, hole_mm: float | None, views: int = 1) -> dict:
     """One build process; its stage times, the process's wall time and its CPU time (user + sys, s:
-    unlike wall time it hardly grows with the other jobs on a shared machine)."""
-    cmd = [sys.executable, "-m", "setup_tools.cli", "build", str(step), "-o", str(out), "--version", "1", "--json"]
+    unlike wall time it hardly grows with the other jobs on a shared machine).  BuildRefused if it fails."""
+    cmd = [sys.executable, "-m", "setup_tools.cli", "build", str(step), "-o", str(out), "--version", "1", "--json",
+           "--views", str(views)]
     if hole_mm is not None:
         cmd += ["--hole-diameter", str(hole_mm)]
     t, before = time.perf_counter(), resource.getrusage(resource.RUSAGE_CHILDREN)
@@ -47,7 +57,7 @@ def build_once(step: Path, out: Path, hole_mm: float | None) -> dict:
     wall, after = time.perf_counter() - t, resource.getrusage(resource.RUSAGE_CHILDREN)
     cpu = (after.ru_utime + after.ru_stime) - (before.ru_utime + before.ru_stime)
     if p.returncode != 0:
-        raise SystemExit(f"{step}: build failed: {p.stderr.strip()}")
+        raise BuildRefused(p.stderr.strip())
     report = json.loads(p.stdout)
     return {**report["stages_s"], "process": wall, "process_cpu": cpu, "pose": report["inspection_pose"]}
 
@@ -71,16 +81,27 @@ def table(medians: dict) -> str:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--parts", nargs="+", default=[n for n, _ in DEMO_PARTS])
+    parser.add_argument("--vendor", type=int, default=0, help="also the first N vendor-like test meshes")
+    parser.add_argument("--views", type=int, choices=(1, 2), default=1)
     parser.add_argument("--runs", type=int, default=3)
     parser.add_argument("--out", type=Path, default=Path(".cache/bench_build"))
     args = parser.parse_args()
     holes = dict(DEMO_PARTS)
     args.out.mkdir(parents=True, exist_ok=True)
     load_before = os.getloadavg()
-    runs, medians = {}, {}
-    for name in args.parts:
-        step = export_mesh(make_part(name), args.out / f"{name}.step")
-        runs[name] = [build_once(step, args.out / f"{name}.pinb", holes.get(name)) for _ in range(args.runs)]
+    runs, medians, refused = {}, {}, {}
+    cad = [(name, export_mesh(make_part(name), args.out / f"{name}.step")) for name in args.parts]
+    cad += _vendor_files(args.vendor, args.out)
+    for name, step in cad:
+        try:
+            runs[name] = [build_once(step, args.out / f"{name}.pinb", holes.get(name), args.views)
+                          for _ in range(args.runs)]
+        except BuildRefused as exc:
+            if name in args.parts:
+                raise SystemExit(f"{step}: build failed: {exc}") from None
+            refused[name] = str(exc)
+            print(f"{name}: refused: {exc}", flush=True)
+            continue
         medians[name] = {k: float(np.median([r[k] for r in runs[name]])) for k in COLUMNS}
         print(f"{name}: pose {runs[name][0]['pose']}, total " + ", ".join(f"{r['total']:.2f}" for r in runs[name])
               + " s; process " + ", ".join(f"{r['process']:.2f}" for r in runs[name]) + " s", flush=True)
@@ -93,7 +114,29 @@ def main() -> None:
         print(f"{name}: whole build {m['total']:.2f} s (process {m['process']:.2f} s, CPU {m['process_cpu']:.2f} s) "
               f"{verdict} the {GOAL_S:.0f} s goal")
     (args.out / "bench_build.json").write_text(json.dumps(
-        {"runs": runs, "medians": medians, "loadavg_before": load_before, "loadavg_after": load_after}, indent=1) + "\n")
+        {"runs": runs, "medians": medians, "refused": refused, "loadavg_before": load_before, "loadavg_after": load_after},
+        indent=1) + "\n")
+
+
+def _vendor_files(count: int, out: Path) -> list:
+    """[(name, PLY path)] of ``count`` labelled vendor-like test meshes, the first of each library in turn, each
+    turned and moved at random (seeded) and written without units."""
+    from setup_tools.segmentation import CACHE_DIR
+    from setup_tools.segmentation.evaluate import random_placement
+    from setup_tools.segmentation.vendor import VendorModel
+
+    files = []
+    rng = np.random.default_rng(0)
+    libraries = [sorted(d.glob("*.npz")) for d in sorted((CACHE_DIR / "vendor").iterdir())] if count else []
+    for path in (p for row in zip(*libraries) for p in row):  # one model of each library, then the next
+        if len(files) == count:
+            break
+        model = VendorModel.from_npz(path)
+        if model.labelled and model.pin_count:
+            size = float(np.max(np.ptp(model.part.vertices_mm, axis=0)))
+            files.append((model.name, export_mesh(model.part.transformed(random_placement(rng, size)),
+                                                  out / f"{model.name}.ply")))
+    return files
 
 
 if __name__ == "__main__":

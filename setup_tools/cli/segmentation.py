@@ -68,6 +68,9 @@ def _segment(args) -> Report:
     data["png"] = str(write_png(seg.part, out / f"{part.name}_pins.png"))
     source = f"from {args.pins}" if args.pins else f"{seg.seconds:.2f} s"
     lines = [f"{part.name}: {len(seg.pins)} pins ({source})"]
+    if "insertion_axis" in data:
+        lines.append(f"  leads along {data['insertion_axis']} (the file's frame), seating plane at "
+                     f"{data['seating_mm']:.3f} mm along the opposite (--insertion-axis / --seating-z to change)")
     lines += [f"  pin {p['id']:>3}: base {p['base_mm']}  length {p['length_mm']:.2f} mm  "
               f"diameter {p['diameter_mm']:.2f} mm" for p in data["pins"]]
     if seg.dropped_pins:

@@ -128,7 +128,10 @@ class Segmentation:
                 "length_mm": round(pin.length_mm, 4),
                 "diameter_mm": round(float(pin.diameter_mm), 4),
             })
-        return {"part": self.part.name, "pin_count": len(self.pins), "pins": rows,
+        frame = {} if self.net_T_obj is None else {
+            "insertion_axis": [round(float(x), 5) + 0.0 for x in -self.net_T_obj[2, :3]],  # (+ 0.0: no -0.0)
+            "seating_mm": round(float(-self.net_T_obj[2, 3]), 4)}  # along -axis, the file's frame
+        return {"part": self.part.name, "pin_count": len(self.pins), "pins": rows, **frame,
                 "dropped_pins": len(self.dropped_pins), "warnings": list(self.warnings),
                 "seconds": round(self.seconds, 3), "model": self.model}
 
