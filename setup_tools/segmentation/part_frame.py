@@ -163,7 +163,10 @@ def _best_end(points: np.ndarray, normals: np.ndarray) -> LeadEnd | None:
         if end is None:
             continue
         axis = refined_axis(points, normals, end)
-        refined = lead_end(points, axis) if axis is not None else None
+        if axis is not None and axis @ end.axis > np.cos(np.radians(0.05)):
+            refined = end  # the candidate was the leads' axis already (as CAD draws them): no second look
+        else:
+            refined = lead_end(points, axis) if axis is not None else None
         if refined is not None:
             end = refined
         if all(end.axis @ e.axis < np.cos(np.radians(3.0)) for _, e in ends):
@@ -304,7 +307,7 @@ def _width(uv: np.ndarray) -> float:
 def _mode(normals: np.ndarray, seeds: np.ndarray) -> np.ndarray:
     """The unit direction (sign-free) the most normals lie within ``_MODE_DEG`` of, among ``seeds``,
     refined as the main axis of those normals."""
-    near = np.abs(seeds[:150] @ normals[:8000].T) > np.cos(np.radians(_MODE_DEG))
+    near = np.abs(seeds[:100] @ normals[:5000].T) > np.cos(np.radians(_MODE_DEG))
     best = seeds[int(near.sum(axis=1).argmax())]
     group = normals[np.abs(normals @ best) > np.cos(np.radians(_MODE_DEG))]
     d = np.linalg.eigh(group.T @ group)[1][:, -1]
