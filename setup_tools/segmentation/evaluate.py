@@ -181,17 +181,17 @@ def random_placement(rng: np.random.Generator, size_mm: float) -> np.ndarray:
 
 
 def truth_pins(model) -> list:
-    """The pins of a labelled KiCad model (``dataset.LabelledModel``) fitted to its lead faces below the cut
-    with the same fit as segmentation (``instances.pin_geometry``): the truth for axes and widths."""
+    """The pins of a labelled KiCad model (``dataset.LabelledModel``) fitted to the faces of its lead solids
+    reaching below the cut (whole STEP faces: the solid's own), with the same fit as segmentation
+    (``instances.pin_geometry``): the truth for axes and widths."""
     from setup_tools.segmentation.instances import pin_geometry
 
     tri = model.vertices_mm[model.faces]
     area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
-    below = tri[:, :, 2].max(axis=1) <= model.cut_z + 1e-6
     centre = model.vertices_mm.mean(axis=0)
     return [pin_geometry(tri[sel], area[sel], centre)
             for k in range(1, model.pin_count + 1)
-            if (sel := (model.face_instance == k) & below).any() and area[sel].sum() > 0]
+            if (sel := model.face_instance == k).any() and area[sel].sum() > 0]
 
 
 def pin_errors(pins, truth: list) -> tuple[list, list]:

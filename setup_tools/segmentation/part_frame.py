@@ -12,7 +12,7 @@ result moved back:
 2. for each candidate ``d`` (leads pointing along ``d``) the surface points are
    cut into slabs ``SLAB_MM`` thick across ``d``, from the far end; in each slab
    the points closer than ``GAP_MM`` are one cross-section.  Leads are the
-   slabs whose cross-sections all fit in a ``LEAD_MAX_WIDTH_MM`` square; the
+   slabs whose cross-sections all fit in a ``SECTION_MAX_MM`` square; the
    first slab holding a wider one is the body, and its lowest point is the
    **seating plane** (where the body ends and the leads begin).  An end is a
    lead end when it holds narrow cross-sections for at least ``MIN_LEAD_MM``;
@@ -34,12 +34,14 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from service.core.errors import UserError
-from setup_tools.segmentation.labels import LEAD_MAX_WIDTH_MM
 from setup_tools.segmentation.leads import fits_square
 
 # Real leads are 0.4-1.2 mm wide (the coarse widths of ``lead_end`` read a little low); parts 3-300 mm.
 LEAD_WIDTHS_MM = (0.25, 1.6)
 PART_EXTENT_MM = (3.0, 300.0)
+# A cross-section this wide is body, not lead: under the label rule's 2.5 mm (a 2.5 mm thin resistor body
+# standing upright is no lead), above every real lead (0.4-1.2 mm) and most blades.
+SECTION_MAX_MM = 2.0
 SLAB_MM = 0.5
 GAP_MM = 0.35
 MIN_LEAD_MM = 1.0
@@ -271,7 +273,7 @@ def _sections(uv: np.ndarray, height: np.ndarray):
     cluster = connected_components(_near_pairs(np.column_stack([uv, slab * 10.0 * SCAN_MM]), GAP_MM),
                                    directed=False)[1]
     count = int(cluster.max()) + 1 if len(cluster) else 0
-    return cluster, fits_square(uv, cluster, count, LEAD_MAX_WIDTH_MM)
+    return cluster, fits_square(uv, cluster, count, SECTION_MAX_MM)
 
 
 def refined_axis(points: np.ndarray, normals: np.ndarray, end: LeadEnd) -> np.ndarray | None:
