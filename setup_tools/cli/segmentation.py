@@ -60,20 +60,24 @@ def _segment(args) -> Report:
         if args.grasp:
             grasp = load_grasp(args.grasp, part, load_cell(args.cell).gripper)
             direction = grasp_insertion_direction(grasp.g_T_obj)
-        seg = segment_part(part, model=args.model, insertion_direction=direction, runs=args.runs)
+        seg = segment_part(part, model=args.model, insertion_direction=direction, runs=args.runs,
+                           **frame_options(args))
     out = Path(args.out) if args.out else Path(".cache/segment") / part.name
     data = seg.to_dict()
     data["ply"] = str(write_ply(seg.part, out / f"{part.name}_pins.ply"))
     data["png"] = str(write_png(seg.part, out / f"{part.name}_pins.png"))
     source = f"from {args.pins}" if args.pins else f"{seg.seconds:.2f} s"
     lines = [f"{part.name}: {len(seg.pins)} pins ({source})"]
+    if "insertion_axis" in data:
+        lines.append(f"  leads along {data['insertion_axis']} (the file's frame), seating plane at "
+                     f"{data['seating_mm']:.3f} mm along the opposite (--insertion-axis / --seating-z to change)")
     lines += [f"  pin {p['id']:>3}: base {p['base_mm']}  length {p['length_mm']:.2f} mm  "
               f"diameter {p['diameter_mm']:.2f} mm" for p in data["pins"]]
     if seg.dropped_pins:
         lines.append(f"  {len(seg.dropped_pins)} more not along the grasp's insertion direction")
     lines += [f"warning: {w}" for w in seg.warnings]
     if seg.warnings and not args.pins:
-        lines.append("check the views; where the pins are wrong, give them by hand with --pins (see the README)")
+        lines.append("check the views; where the pins are wrong, give them by hand with --pins (see docs/setup.md)")
     lines.append(f"views: {data['ply']}  {data['png']}")
     return Report(data, "\n".join(lines))
 
@@ -112,6 +116,22 @@ def _evaluate_segmentation(args) -> Report:
     return Report(result, "\n".join(rows))
 
 
+def frame_options(args) -> dict:
+    """segment_part's ``insertion_axis`` / ``seating_mm`` from ``--insertion-axis`` / ``--seating-z``."""
+    from setup_tools.segmentation.part_frame import parse_axis
+
+    return {"insertion_axis": None if args.insertion_axis is None else parse_axis(args.insertion_axis),
+            "seating_mm": args.seating_z}
+
+
+def add_frame_options(p) -> None:
+    """``--insertion-axis`` and ``--seating-z``: the part's frame where its geometry cannot decide it."""
+    p.add_argument("--insertion-axis", help="the direction the leads point in the CAD file's frame (-z, +x, ... or "
+                                            "'x,y,z'; default: found from the geometry)")
+    p.add_argument("--seating-z", type=float, help="the seating plane (where the body meets the board), mm along the "
+                                                   "opposite of the insertion axis (default: found from the geometry)")
+
+
 def add_commands(sub) -> None:
     """Register this group's commands on the ``pinspect-setup`` sub-parser."""
     from setup_tools.segmentation import CACHE_DIR, DEFAULT_MODEL, SPLIT_FILE
@@ -148,7 +168,8 @@ def add_commands(sub) -> None:
     p.add_argument("--model", default=str(DEFAULT_MODEL), help="ONNX pin network (default: the shipped one)")
     p.add_argument("--runs", type=int, help="point clouds (turned about z) averaged (default: 4..12 by surface area)")
     p.add_argument("--pins", help="pins by hand instead of the network: YAML with 'pins' (base_mm, tip_mm, diameter_mm "
-                                  "each) or 'solids' (STEP solids that are leads); see the README")
+                                  "each) or 'solids' (STEP solids that are leads); see docs/setup.md")
+    add_frame_options(p)
     p.add_argument("--out", help="folder for the coloured PLY and the PNG (default .cache/segment/NAME)")
     add_json_flag(p)
     p.set_defaults(func=_segment)
