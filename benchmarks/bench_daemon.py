@@ -46,10 +46,10 @@ from pathlib import Path
 import cv2
 import numpy as np
 import yaml
-
 from baseline import REPO, commit_of, pair_ratio, run_json, worktree
-from service.daemon.app import Daemon, default_inspector_factory
+
 from service.bundle.archive import write_bundle
+from service.daemon.app import Daemon, default_inspector_factory
 from service.daemon.config import load_config
 from service.modbus.plc_sim import run_plc_sim
 from service.vision.result import InspectionResult, PinVerdict, ResultCode

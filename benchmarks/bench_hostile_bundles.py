@@ -18,8 +18,8 @@ import yaml
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 
-from bundle_support import (arrays, billion_laughs, command_peaks, make_bundle, manifest, members,  # noqa: E402
-                            points_member, stream_zip, with_manifest)
+from bundle_support import arrays, billion_laughs, command_peaks, make_bundle, manifest, members, points_member, stream_zip, with_manifest  # noqa: E402
+
 from service.bundle.archive import write_bundle  # noqa: E402
 from service.bundle.contract import SYMBOL_LIMITS  # noqa: E402
 

@@ -32,20 +32,20 @@ import tracemalloc
 from pathlib import Path
 
 import numpy as np
-
 from baseline import REPO, commit_of, pair_ratio, run_inspector, worktree
+
 from service.bundle.archive import read_bundle
+from service.core.config_schema import validate
+from service.core.errors import UserError
 from service.vision.pipeline import Inspector
 from service.vision.result import ResultCode
 from setup_tools.build.bundle_builder import build_bundle
-from service.core.config_schema import validate
-from service.core.errors import UserError
 from setup_tools.cell.description import CELL_SCHEMA, DEFAULT_VIEWS, cell_from_dict, default_cell
-from setup_tools.sim.evaluate import evaluate_set
 from setup_tools.cell.grasp import default_grasp, finger_mesh
 from setup_tools.parts import make_part
 from setup_tools.sim.appearance import AppearanceRange
-from setup_tools.sim.render import RenderItem, Renderer
+from setup_tools.sim.evaluate import evaluate_set
+from setup_tools.sim.render import Renderer, RenderItem
 from setup_tools.sim.scene import CellScene, InHandState
 from setup_tools.sim.sensor import DisturbanceRange, Sensor
 from setup_tools.sim.simulate import SimulationSpec, simulate_set

@@ -34,14 +34,14 @@ import cv2
 import numpy as np
 
 from service.bundle.archive import read_bundle
+from service.core.errors import UserError
 from service.vision.pipeline import Inspector
 from setup_tools.build.bundle_builder import build_bundle
-from service.core.errors import UserError
+from setup_tools.build.pin_models import STANDARD_DISTURBANCES
 from setup_tools.cell.description import DEFAULT_VIEWS, default_cell
-from setup_tools.sim.evaluate import PIN_METHODS, evaluate_set, method_summary, part_class, part_score
 from setup_tools.cell.grasp import default_grasp
 from setup_tools.parts import make_part
-from setup_tools.build.pin_models import STANDARD_DISTURBANCES
+from setup_tools.sim.evaluate import PIN_METHODS, evaluate_set, method_summary, part_class, part_score
 from setup_tools.sim.simulate import BendRange, SimulationSpec, simulate_set
 
 HOLES = {"led5mm": 0.9, "header_1x4": 1.2, "dsub9": 1.1}  # the paper's holes; others: pin + 0.4 mm

@@ -35,8 +35,8 @@ from pathlib import Path
 
 import numpy as np
 
-from service.core import transforms as T
 from service.bundle.archive import read_bundle
+from service.core import transforms as T
 from service.vision.multi_view import MultiViewInspector
 from service.vision.pipeline import Inspector
 from setup_tools.build.bundle_builder import build_bundle

@@ -19,7 +19,6 @@ import json
 from pathlib import Path
 
 import numpy as np
-
 from baseline import REPO, commit_of, run_inspector, worktree
 
 FIGURES = (("pos_err_mean_mm", "{:.4f}"), ("pos_err_max_mm", "{:.4f}"), ("angle_err_max_deg", "{:.3f}"))

@@ -11,15 +11,15 @@ from __future__ import annotations
 import asyncio
 import socket
 import time
-from types import SimpleNamespace
 from pathlib import Path
+from types import SimpleNamespace
 
 import cv2
 import numpy as np
 import yaml
 
-from service.daemon.in_process import running as app_running
 from service.daemon.config import load_config
+from service.daemon.in_process import running as app_running
 from service.vision.result import InspectionResult, PinVerdict, ResultCode
 
 

@@ -26,16 +26,6 @@ class LogBytes(logging.Handler):
         return sum(len(line) + 1 for line in self.lines)
 
 
-@pytest.fixture
-def log_bytes():
-    handler, root = LogBytes(), logging.getLogger()
-    old = root.level
-    root.addHandler(handler)
-    root.setLevel(logging.INFO)
-    yield handler
-    root.removeHandler(handler)
-    root.setLevel(old)
-
 
 def raise_fd_limit(need: int) -> None:
     soft, hard = resource.getrlimit(resource.RLIMIT_NOFILE)

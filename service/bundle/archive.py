@@ -36,10 +36,19 @@ from pathlib import Path
 import numpy as np
 import yaml
 
+from service.bundle.contract import (
+    MAX_ARRAY_BYTES,
+    MAX_INFLATED_BYTES,
+    MAX_MANIFEST_BYTES,
+    MAX_MANIFEST_DEPTH,
+    MAX_MANIFEST_NODES,
+    MAX_PREVIEW_BYTES,
+    READABLE_SCHEMAS,
+    SCHEMA_VERSION,
+    check_arrays,
+    check_manifest,
+)
 from service.core.atomic_file import atomic_write
-from service.bundle.contract import (MAX_ARRAY_BYTES, MAX_INFLATED_BYTES, MAX_MANIFEST_BYTES, MAX_MANIFEST_DEPTH,
-                                     MAX_MANIFEST_NODES, MAX_PREVIEW_BYTES, READABLE_SCHEMAS, SCHEMA_VERSION, check_arrays,
-                                     check_manifest)
 from service.core.config_schema import ConfigError
 from service.core.errors import UserError
 

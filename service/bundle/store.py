@@ -29,9 +29,9 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Callable
 
-from service.core.atomic_file import atomic_write
 from service.bundle.archive import SUFFIX, Bundle, BundleError, read_bundle, read_manifest
 from service.bundle.contract import part_id_problem
+from service.core.atomic_file import atomic_write
 from service.core.errors import UserError
 
 ACTIVE = "active"

@@ -11,8 +11,8 @@ from __future__ import annotations
 import ipaddress
 from pathlib import Path
 
-from service.core import config_schema as cs
 from service.bundle.store import check_part_id
+from service.core import config_schema as cs
 from service.core.config_schema import ConfigError, ListOf, Section, Value, non_negative, positive
 from service.core.errors import UserError
 from service.modbus.registers import WORD_ORDERS

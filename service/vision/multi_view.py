@@ -33,7 +33,14 @@ from service.vision.joint_pose import JointPose, label_residuals, refine_joint
 from service.vision.matching import MatchFailure, MatchResult
 from service.vision.pins.circle import deviation_vector
 from service.vision.pins.stations import deviation_directions
-from service.vision.pipeline import Inspector, correction_angles_deg, frame_size_problem, out_of_range_reason, planar_correction, tcp_correction
+from service.vision.pipeline import (
+    Inspector,
+    correction_angles_deg,
+    frame_size_problem,
+    out_of_range_reason,
+    planar_correction,
+    tcp_correction,
+)
 from service.vision.result import InspectionResult, PinVerdict, ResultCode, worst_pin
 from service.vision.search import SearchFrame
 

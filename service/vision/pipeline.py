@@ -33,8 +33,8 @@ import time
 
 import numpy as np
 
-from service.core import transforms as T
 from service.bundle.archive import Bundle
+from service.core import transforms as T
 from service.vision.matching import MatchFailure, MatchModel, MatchResult
 from service.vision.pins.metric import check_pins, pins_agree
 from service.vision.pins.model import PinModel, inspection_crop

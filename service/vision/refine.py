@@ -22,7 +22,6 @@ from service.vision.kernels.types import FitPoints
 from service.vision.part_model import PartStage
 from service.vision.search import SearchFrame
 
-
 _NO_OFFSETS = np.zeros(0)
 
 

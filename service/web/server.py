@@ -40,6 +40,7 @@ import numpy as np
 from aiohttp import web
 
 from service.cameras import CameraError
+from service.core.imaging import grey8
 from service.daemon.capture import CaptureError, page_folder
 from service.daemon.state import dumps
 from service.daemon.worker import Worker
@@ -48,10 +49,9 @@ from service.modbus.events import ProtocolEvents
 from service.modbus.handshake import Command
 from service.modbus.register_table import rows as register_rows
 from service.modbus.tcp import BACKLOG, TcpSettings
+from service.vision.overlay import encode
 from service.web.connections import PageConnections, RequestErrorLog, peer_address
 from service.web.metrics import CONTENT_TYPE
-from service.core.imaging import grey8
-from service.vision.overlay import encode
 
 log = logging.getLogger("pinspect.web")
 LONG_POLL_S = 10.0

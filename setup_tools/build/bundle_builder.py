@@ -20,20 +20,20 @@ import cv2
 import numpy as np
 
 from service import __version__
-from service.core import transforms as T
-from service.core.atomic_file import atomic_write
 from service.bundle.archive import BundleError, generate_key_pair, read_bundle, write_bundle
 from service.bundle.contract import COARSE_LEVEL, SCHEMA_VERSION, VIEW, view_array_name
+from service.core import transforms as T
+from service.core.atomic_file import atomic_write
 from service.core.errors import UserError
-from setup_tools.cell.description import Cell, InspectionPose
-from setup_tools.cell.grasp import Grasp, finger_mesh
-from setup_tools.cad.mesh import PartMesh
-from setup_tools.sim.render import RenderItem, Renderer
 from setup_tools.build.pin_models import body_outline, pins_with_limits
 from setup_tools.build.pose_selection import MOSTLY_SEEN, PoseSelection, png_bytes, select_pose, write_sheet
-from setup_tools.progress import progress
-from setup_tools.sim.scene import range_corners
 from setup_tools.build.templates import angle_step_deg, build_templates
+from setup_tools.cad.mesh import PartMesh
+from setup_tools.cell.description import Cell, InspectionPose
+from setup_tools.cell.grasp import Grasp, finger_mesh
+from setup_tools.progress import progress
+from setup_tools.sim.render import Renderer, RenderItem
+from setup_tools.sim.scene import range_corners
 
 FINGER_MARGIN_PX = 3
 WINDOW_MARGIN_PX = 24

@@ -32,15 +32,15 @@ from service.vision.pins.occlusion import BodyOutline
 from service.vision.pins.scores import METHODS, score_pins, with_scores
 from service.vision.pins.stations import VIEW_ANGLES, bar_centres
 from setup_tools.build.pin_look import calibrate_pin_look
+from setup_tools.build.templates import MeshEdges, edge_points
+from setup_tools.cad.mesh import PartMesh
 from setup_tools.cell.description import Cell, InspectionPose
 from setup_tools.cell.grasp import Grasp
-from setup_tools.cad.mesh import PartMesh
 from setup_tools.parts.bending import PinBend, bend_direction, bend_pins
-from setup_tools.sim.render import RenderItem, Renderer
+from setup_tools.sim.render import Renderer, RenderItem
 from setup_tools.sim.scene import CellScene, InHandState
 from setup_tools.sim.sensor import FULL_SCALE_GREY, DisturbanceRange, Sensor
 from setup_tools.sim.simulate import SimulationSpec, plan_frames
-from setup_tools.build.templates import MeshEdges, edge_points
 
 DEFAULT_CLEARANCE_MM = 0.4  # hole = pin + this when the integrator gives no hole diameter
 STANDARD_DISTURBANCES = DisturbanceRange(noise_sigma=3.0, blur_sigma_px=1.0, exposure=0.3)

@@ -43,13 +43,13 @@ from service.core import transforms as T
 from service.core.atomic_file import atomic_write
 from service.core.camera_model import CameraModel
 from service.core.errors import UserError
-from setup_tools.cell.description import Cell, InspectionPose
-from setup_tools.cell.grasp import Grasp
-from setup_tools.cad.mesh import BODY, PartMesh
 from setup_tools.build.pin_models import pins_with_limits
 from setup_tools.build.pin_quality import POOR_ACCEPT_SHARE, PoseQuality, predict_quality
 from setup_tools.build.view_pairs import pair_quality, rank_pairs
-from setup_tools.sim.render import RenderItem, Renderer
+from setup_tools.cad.mesh import BODY, PartMesh
+from setup_tools.cell.description import Cell, InspectionPose
+from setup_tools.cell.grasp import Grasp
+from setup_tools.sim.render import Renderer, RenderItem
 from setup_tools.sim.scene import CellScene, InHandState, range_corners
 
 TURN_RANGE_DEG = 20.0  # the paper's in-hand turn range for the visibility check

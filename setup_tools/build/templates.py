@@ -19,11 +19,11 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from service.core import transforms as T
 from service.bundle.contract import COARSE_LEVEL, SEARCH_LEVELS, search_rows_arrays
+from service.core import transforms as T
 from service.vision.edges import edge_offsets, smoothed
 from setup_tools.cad.mesh import PartMesh
-from setup_tools.sim.render import Lighting, RenderItem, Renderer
+from setup_tools.sim.render import Lighting, Renderer, RenderItem
 from setup_tools.sim.sensor import FULL_SCALE_GREY
 
 _CANNY = (20, 50)

@@ -21,8 +21,8 @@ import numpy as np
 
 from service.core import transforms as T
 from service.core.config_schema import ConfigError, Section, Value, load, positive
-from setup_tools.cell.description import GripperSpec
 from setup_tools.cad.mesh import BODY, FINGER, UNLABELLED, PartMesh, concatenate
+from setup_tools.cell.description import GripperSpec
 
 GRASP_SCHEMA = Section(
     {

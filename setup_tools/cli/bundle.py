@@ -24,10 +24,10 @@ def _labelled_part(spec: str, *, units: str | None, grasp_file: str | None, pins
         part = load_part(spec, units=units)
     if part.pins:
         return part, []
+    import logging
+
     from setup_tools.cell.grasp import load_grasp
     from setup_tools.segmentation.instances import grasp_insertion_direction, segment_part
-
-    import logging
 
     log = logging.getLogger("setup_tools.segmentation")
     if not log.handlers:  # its warnings come back in the build report, not twice on stderr

@@ -54,9 +54,9 @@ def _as_bundled(args):
 
 def _simulate(args) -> Report:
     from setup_tools.cell.description import InHandRange, load_cell
-    from setup_tools.sim.contact_sheet import write_contact_sheet
     from setup_tools.cell.grasp import default_grasp, load_grasp
     from setup_tools.sim.appearance import AppearanceRange
+    from setup_tools.sim.contact_sheet import write_contact_sheet
     from setup_tools.sim.sensor import DisturbanceRange
     from setup_tools.sim.simulate import BendRange, SimulationSpec, simulate_set
 

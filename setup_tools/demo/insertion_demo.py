@@ -38,8 +38,8 @@ import yaml
 from service.bundle.archive import read_bundle
 from service.core import transforms as T
 from service.core.errors import UserError
-from service.daemon.in_process import running
 from service.daemon.config import load_config
+from service.daemon.in_process import running
 from service.modbus.plc_sim import run_plc_sim
 from service.vision import overlay
 from service.vision.pipeline import Inspector

@@ -13,7 +13,7 @@ from typing import Callable, Sequence
 import numpy as np
 
 from service.core.errors import UserError
-from setup_tools.cad.mesh import BODY, Pin, PartMesh, concatenate
+from setup_tools.cad.mesh import BODY, PartMesh, Pin, concatenate
 
 DOWN = np.array([0.0, 0.0, -1.0])
 PITCH = 2.54  # the 0.1 inch grid

@@ -25,7 +25,7 @@ import numpy as np
 
 from service.core import transforms as T
 from service.core.errors import UserError
-from setup_tools.cad.mesh import Pin, PartMesh
+from setup_tools.cad.mesh import PartMesh, Pin
 
 
 @dataclass(frozen=True)

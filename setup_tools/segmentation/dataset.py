@@ -32,7 +32,6 @@ from setup_tools.segmentation import CACHE_DIR, SPLIT_FILE
 from setup_tools.segmentation.labels import cad_pin_labels, point_instances, procedural_pin_labels
 from setup_tools.segmentation.sampling import sample_surface
 
-
 KICAD_ROOT = Path("/usr/share/kicad/3dmodels")
 ALLOWED_LIBRARIES = (
     "LED_THT", "Connector_PinHeader_2.54mm", "Connector_PinHeader_2.00mm", "Connector_PinSocket_2.54mm",

@@ -30,10 +30,14 @@ import torch
 
 from setup_tools.segmentation import CACHE_DIR, DEFAULT_MODEL, SPLIT_FILE
 from setup_tools.segmentation.dataset import (
-    kicad_model, load_split, procedural_model, random_procedural_part, split_models,
+    kicad_model,
+    load_split,
+    procedural_model,
+    random_procedural_part,
+    split_models,
 )
 from setup_tools.segmentation.network import PinSegmenter
-from setup_tools.segmentation.sampling import K, SCALE_MM, network_input
+from setup_tools.segmentation.sampling import SCALE_MM, K, network_input
 
 log = logging.getLogger(__name__)
 OPSET = 17

@@ -25,12 +25,12 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from service.core import transforms as T
 from service.bundle.archive import Bundle
+from service.core import transforms as T
 from service.core.errors import UserError
 from service.vision import kernels
-from service.vision.pipeline import Inspector
 from service.vision.pins.scores import METHODS
+from service.vision.pipeline import Inspector
 from service.vision.result import ResultCode
 from setup_tools.progress import progress
 

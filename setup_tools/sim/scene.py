@@ -14,9 +14,9 @@ import numpy as np
 
 from service.core import transforms as T
 from service.core.errors import UserError
+from setup_tools.cad.mesh import PartMesh
 from setup_tools.cell.description import Cell, InspectionPose
 from setup_tools.cell.grasp import Grasp, finger_mesh
-from setup_tools.cad.mesh import PartMesh
 from setup_tools.sim.render import RenderItem
 
 PART_ITEM = 0

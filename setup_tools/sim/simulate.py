@@ -23,9 +23,9 @@ import numpy as np
 
 from service.core import transforms as T
 from service.core.errors import UserError
+from setup_tools.cad.mesh import PartMesh
 from setup_tools.cell.description import Cell, InHandRange
 from setup_tools.cell.grasp import Grasp
-from setup_tools.cad.mesh import PartMesh
 from setup_tools.parts.bending import PinBend, bend_pins
 from setup_tools.progress import progress
 from setup_tools.sim.appearance import AppearanceRange

@@ -8,6 +8,7 @@ import sys
 import time
 
 from daemon_support import write_config
+
 from service.cli import main
 
 

@@ -15,12 +15,11 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
-
 from daemon_support import port_of, running, write_config
+
 from service.bundle.archive import read_bundle
 from service.core import transforms as T
 from service.daemon.app import default_inspector_factory
-from service.modbus import registers as R
 from service.modbus.handshake import RegisterImage
 from service.modbus.plc_sim import run_plc_sim
 from service.vision.pipeline import correction_angles_deg, planar_correction, tcp_correction

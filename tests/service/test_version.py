@@ -6,9 +6,9 @@ import subprocess
 from pathlib import Path
 
 import yaml
+from bundle_support import arrays, manifest
 
 import service
-from bundle_support import arrays, manifest
 from service._version import from_git
 from service.bundle.archive import write_bundle
 from service.cli import main

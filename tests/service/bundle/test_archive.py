@@ -6,8 +6,8 @@ import zipfile
 
 import numpy as np
 import pytest
-
 from bundle_support import arrays, manifest, members, zip_members
+
 from service.bundle.archive import BundleError, generate_key_pair, read_bundle, write_bundle
 from service.bundle.contract import SCHEMA_VERSION
 

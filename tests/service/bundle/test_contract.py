@@ -6,8 +6,8 @@ import copy
 
 import numpy as np
 import pytest
-
 from bundle_support import arrays, make_bundle, manifest, repack
+
 from service.bundle.archive import BundleError, read_bundle, write_bundle
 from service.bundle.contract import ARRAYS, MANIFEST
 from service.cli import main

@@ -17,13 +17,34 @@ import cv2
 import numpy as np
 import pytest
 import yaml
-
-from bundle_support import (HEIGHT, WIDTH, arrays, billion_laughs, command_peaks, make_bundle, manifest, members,
-                            points_member, repack, stream_zip, with_manifest, zip_members)
+from bundle_support import (
+    HEIGHT,
+    WIDTH,
+    arrays,
+    billion_laughs,
+    command_peaks,
+    make_bundle,
+    manifest,
+    members,
+    points_member,
+    repack,
+    stream_zip,
+    with_manifest,
+    zip_members,
+)
 from daemon_support import ScriptedInspector, port_of, running, write_config
+
 from service.bundle.archive import generate_key_pair, write_bundle
-from service.bundle.contract import (MAX_ARRAY_BYTES, MAX_INFLATED_BYTES, MAX_MANIFEST_BYTES, MAX_MANIFEST_DEPTH,
-                                     MAX_MANIFEST_NODES, MAX_PART_VERSION, MAX_TEMPLATE_POINTS, SYMBOL_LIMITS)
+from service.bundle.contract import (
+    MAX_ARRAY_BYTES,
+    MAX_INFLATED_BYTES,
+    MAX_MANIFEST_BYTES,
+    MAX_MANIFEST_DEPTH,
+    MAX_MANIFEST_NODES,
+    MAX_PART_VERSION,
+    MAX_TEMPLATE_POINTS,
+    SYMBOL_LIMITS,
+)
 from service.bundle.store import store_for
 from service.cli import main
 from service.modbus.client import PlcClient

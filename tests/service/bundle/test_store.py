@@ -10,11 +10,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 import yaml
-
-import service.core.atomic_file
-import service.bundle.archive
 from bundle_support import make_bundle, manifest, members, npy, zip_members
 from daemon_support import factory, port_of, running, write_config
+
+import service.bundle.archive
+import service.core.atomic_file
 from service.bundle.archive import generate_key_pair
 from service.bundle.contract import SCHEMA_VERSION
 from service.bundle.store import BundleStore, remote_install, store_for

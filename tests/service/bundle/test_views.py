@@ -1,13 +1,12 @@
 """Bundles with several views (schema 3): each view's own camera, pose, window, pin looks and arrays; a
 one-view bundle of schema 2 still loads; a view that does not fit the manifest is refused naming it."""
 
-import copy
 
 import numpy as np
 import pytest
-
 from bundle_support import arrays, manifest, two_view_arrays, two_view_manifest
-from service.bundle.archive import BundleError, read_bundle, write_bundle
+
+from service.bundle.archive import read_bundle, write_bundle
 from service.bundle.contract import check_manifest, view_arrays, view_count, view_manifest
 
 

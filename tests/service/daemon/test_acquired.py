@@ -10,9 +10,9 @@ import threading
 import time
 
 import numpy as np
-
 from bundle_support import make_bundle
 from daemon_support import factory, port_of, running, write_config
+
 from service.cameras.base import Camera
 from service.modbus.client import PlcClient
 from service.modbus.registers import Control, Status

@@ -10,13 +10,13 @@ import json
 
 import numpy as np
 import pytest
-
 from bundle_support import make_bundle
 from daemon_support import factory, port_of, running, wait_until, write_config, write_frames
+
 from service.daemon.cycle import Cycle
 from service.modbus.client import PlcClient
-from service.modbus.registers import Control, ErrorCode, Status
 from service.modbus.plc_sim import run_plc_sim
+from service.modbus.registers import Control, ErrorCode, Status
 from service.vision.result import InspectionResult, ResultCode
 
 

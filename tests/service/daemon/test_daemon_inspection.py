@@ -11,15 +11,15 @@ import subprocess
 import sys
 import time
 
-import numpy as np
 import cv2
+import numpy as np
 import pytest
-
 from daemon_support import port_of, running, write_config
-from service.daemon.app import default_inspector_factory
+
 from service.bundle.archive import read_bundle
-from service.vision.pipeline import Inspector
+from service.daemon.app import default_inspector_factory
 from service.modbus.plc_sim import run_plc_sim
+from service.vision.pipeline import Inspector
 
 FRAMES = 6  # the session's led set (fixture `led`, tests/service/conftest.py)
 

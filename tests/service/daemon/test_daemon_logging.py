@@ -4,9 +4,9 @@ import asyncio
 import logging
 
 import pytest
-
 from bundle_support import make_bundle
 from daemon_support import factory, port_of, running, write_config
+
 from service.daemon import log as daemon_log
 from service.modbus.plc_sim import run_plc_sim
 

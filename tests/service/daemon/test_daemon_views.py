@@ -8,10 +8,10 @@ import asyncio
 import struct
 
 import pytest
-
 from bundle_support import two_view_arrays, two_view_manifest
 from daemon_support import port_of, running, two_camera_config, views_factory, write_config
 from modbus_support import RawModbusTcp
+
 from service.bundle.archive import write_bundle
 from service.modbus.client import PlcClient
 from service.modbus.plc_sim import run_plc_sim

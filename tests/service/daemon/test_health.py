@@ -12,16 +12,16 @@ import time
 import cv2
 import numpy as np
 import pytest
-
 from bundle_support import make_bundle
 from daemon_support import factory, port_of, running, write_config, write_frames
 from image_support import png_of_zeros
+
 from service.cameras import CameraError
 from service.cameras.images import FolderCamera
 from service.daemon.systemd_notify import Notifier
 from service.modbus.client import PlcClient
-from service.modbus.registers import Control, ErrorCode, Status
 from service.modbus.plc_sim import run_plc_sim
+from service.modbus.registers import Control, ErrorCode, Status
 
 
 def _recipe(tmp_path):

@@ -7,10 +7,10 @@ import logging
 
 import aiohttp
 import pytest
-from prometheus_client.parser import text_string_to_metric_families
-
 from bundle_support import make_bundle
 from daemon_support import factory, running, write_config
+from prometheus_client.parser import text_string_to_metric_families
+
 from service.cli import main as cli
 from service.daemon.status import kernels_line
 from service.vision import kernels

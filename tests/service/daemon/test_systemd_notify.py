@@ -13,8 +13,8 @@ import sys
 import time
 
 import pytest
-
 from daemon_support import factory, running, write_config
+
 from service.daemon.systemd_notify import Notifier
 
 

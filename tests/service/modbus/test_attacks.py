@@ -20,13 +20,13 @@ import types
 
 import numpy as np
 import pytest
-
 from bundle_support import arrays, make_bundle, manifest, write_bundle
 from daemon_support import factory, port_of, running, wait_until, write_config
-from flood_support import Flood, fd_limit, log_bytes, raise_fd_limit  # noqa: F401 (log_bytes: a fixture)
+from flood_support import Flood, fd_limit, raise_fd_limit
 from modbus_support import RawModbusTcp, frame, read_pdu, write_pdu
-from service.daemon.teach import offset_from_nominal
+
 from service.core.errors import UserError
+from service.daemon.teach import offset_from_nominal
 from service.modbus.client import PlcClient
 from service.modbus.events import ProtocolEvents
 from service.modbus.plc_sim import run_plc_sim

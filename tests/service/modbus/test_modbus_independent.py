@@ -13,10 +13,10 @@ import struct
 import subprocess
 
 import pytest
-
 from bundle_support import make_bundle
 from daemon_support import factory, port_of, running, write_config
 from modbus_support import RawModbusTcp
+
 from service.modbus.plc_sim import run_plc_sim
 
 READY, TRIGGER_ACK, BUSY, RESULT_VALID, ACCEPT, ONLINE = 1, 2, 4, 8, 32, 512

@@ -12,7 +12,6 @@ import termios
 import tty
 
 import pytest
-
 from bundle_support import make_bundle
 from daemon_support import factory, running, write_config
 
@@ -112,6 +111,7 @@ def test_rtu_handshake_over_a_pty(tmp_path):
 
 def test_a_serial_port_that_cannot_be_opened_leaves_tcp_serving(tmp_path, caplog):
     from daemon_support import port_of
+
     from service.modbus.plc_sim import run_plc_sim
 
     cfg = write_config(tmp_path, {"modbus": {"rtu": {"port": str(tmp_path / "ttyNOPE")}}})

@@ -7,18 +7,18 @@ import numpy as np
 import pytest
 
 from service.bundle.archive import read_bundle
-from service.vision.pipeline import Inspector, planar_correction
 from service.core import transforms as T
+from service.vision.pipeline import Inspector, planar_correction
 from service.vision.result import ResultCode
 from setup_tools.build.bundle_builder import build_bundle
 from setup_tools.cell.description import default_cell
 from setup_tools.cell.grasp import Grasp, default_grasp, finger_mesh
 from setup_tools.parts import make_part
 from setup_tools.parts.bending import PinBend, bend_pins
-from setup_tools.sim.render import RenderItem, Renderer
+from setup_tools.sim.appearance import AppearanceRange
+from setup_tools.sim.render import Renderer, RenderItem
 from setup_tools.sim.scene import CellScene, InHandState
 from setup_tools.sim.sensor import Disturbance, DisturbanceRange, Sensor
-from setup_tools.sim.appearance import AppearanceRange
 from setup_tools.sim.simulate import SimulationSpec, simulate_set
 
 CELL = default_cell()

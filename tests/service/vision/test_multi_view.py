@@ -7,8 +7,8 @@ Tolerances: tip positions within 0.03 mm (the issue's goal at a 2 deg tilt), the
 import numpy as np
 import pytest
 
-from service.core import transforms as T
 from service.bundle.archive import read_bundle
+from service.core import transforms as T
 from service.vision.joint_pose import _tilted_poses
 from service.vision.multi_view import MultiViewInspector
 from service.vision.pipeline import Inspector

@@ -7,8 +7,8 @@ import cv2
 import numpy as np
 import pytest
 
-from service.core import transforms as T
 from service.bundle.archive import read_bundle
+from service.core import transforms as T
 from service.vision import overlay
 from service.vision.pipeline import Inspector
 from service.vision.result import InspectionResult, ResultCode

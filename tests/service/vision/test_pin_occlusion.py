@@ -3,12 +3,12 @@ pose, and other pins' corridors, against their plain geometric meaning."""
 
 import numpy as np
 import pytest
-
 from bundle_support import manifest
+
 from service.bundle.contract import check_manifest
 from service.core import transforms as T
-from service.core.config_schema import ConfigError
 from service.core.camera_model import CameraModel
+from service.core.config_schema import ConfigError
 from service.vision.pins.model import PinModel
 from service.vision.pins.occlusion import BodyOutline, crossed_stations
 

@@ -14,11 +14,11 @@ from service.vision.pins.scores import METHODS
 from service.vision.pipeline import Inspector
 from service.vision.result import ResultCode
 from setup_tools.build.bundle_builder import build_bundle
+from setup_tools.build.pin_models import STANDARD_DISTURBANCES, across_sight_directions
 from setup_tools.cell.description import default_cell
 from setup_tools.cell.grasp import default_grasp
 from setup_tools.parts import make_part
 from setup_tools.parts.bending import PinBend, bend_pins
-from setup_tools.build.pin_models import STANDARD_DISTURBANCES, across_sight_directions
 from setup_tools.sim.render import Renderer
 from setup_tools.sim.scene import CellScene, InHandState
 from setup_tools.sim.sensor import Sensor

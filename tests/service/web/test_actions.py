@@ -5,9 +5,9 @@ import asyncio
 
 import aiohttp
 import pytest
-
 from bundle_support import make_bundle
 from daemon_support import factory, port_of, running, wait_until, write_config
+
 from service.core.config_schema import ConfigError
 from service.modbus.client import PlcClient
 from service.modbus.registers import Status

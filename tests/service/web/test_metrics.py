@@ -4,10 +4,10 @@ parsed with prometheus_client's own parser, as a monitoring stack would read it.
 import asyncio
 
 import aiohttp
-from prometheus_client.parser import text_string_to_metric_families
-
 from bundle_support import make_bundle
 from daemon_support import factory, port_of, running, write_config
+from prometheus_client.parser import text_string_to_metric_families
+
 from service.modbus.plc_sim import run_plc_sim
 
 CYCLES = 12

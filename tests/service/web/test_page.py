@@ -12,9 +12,9 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-
 from browser_support import Browser
 from daemon_support import port_of, running, write_config
+
 from service.modbus.plc_sim import run_plc_sim
 from service.vision import overlay
 
@@ -101,9 +101,8 @@ def test_a_missing_chromium_fails_saying_how_to_install_it(monkeypatch):
     """Not a skip: a CI without the browser must go red, with the line that fixes it."""
     import shutil
 
-    import pytest
-
     import browser_support
+    import pytest
 
     monkeypatch.setattr(shutil, "which", lambda name: None)
     with pytest.raises(AssertionError, match=r"chromium is not installed: apt-get install -y chromium"):

@@ -9,10 +9,10 @@ import os
 import socket
 
 import aiohttp
-
 from bundle_support import make_bundle
 from daemon_support import factory, port_of, running, wait_until, write_config
-from flood_support import Flood, fd_limit, log_bytes  # noqa: F401 (log_bytes: a fixture)
+from flood_support import Flood, fd_limit
+
 from service.modbus.plc_sim import run_plc_sim
 from service.modbus.tcp import BACKLOG
 

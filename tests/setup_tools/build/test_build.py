@@ -12,19 +12,19 @@ import zipfile
 import numpy as np
 import pytest
 import yaml
-
 from bundle_support import make_bundle
-from service.core import transforms as T
+
 from service.bundle.archive import BundleError, generate_key_pair, read_bundle, write_bundle
+from service.core import transforms as T
 from service.core.config_schema import validate
 from service.core.errors import UserError
 from setup_tools.build.bundle_builder import _next_version, build_bundle, load_signing_key, separate_pins, write_key_pair
+from setup_tools.build.pose_selection import FULLY_VISIBLE, MEASURED_FROM, MOSTLY_SEEN, SLIP_VISIBLE, select_pose, slip_corners
+from setup_tools.cad.mesh import BODY, METAL, PartMesh, Pin
 from setup_tools.cell.description import CELL_SCHEMA, cell_from_dict, default_cell
 from setup_tools.cell.grasp import Grasp, default_grasp, finger_mesh
-from setup_tools.cad.mesh import BODY, METAL, Pin, PartMesh
 from setup_tools.parts import make_part
-from setup_tools.build.pose_selection import FULLY_VISIBLE, MEASURED_FROM, MOSTLY_SEEN, SLIP_VISIBLE, select_pose, slip_corners
-from setup_tools.sim.render import RenderItem, Renderer
+from setup_tools.sim.render import Renderer, RenderItem
 from setup_tools.sim.scene import InHandState
 
 CELL = default_cell()

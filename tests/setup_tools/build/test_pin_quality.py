@@ -9,13 +9,13 @@ import sys
 import pytest
 
 from service.bundle.archive import read_bundle
+from service.core.config_schema import validate
 from setup_tools.build.pin_models import pins_with_limits
 from setup_tools.build.pin_quality import POOR_ACCEPT_SHARE
 from setup_tools.build.pose_selection import select_pose
 from setup_tools.cell.description import CELL_SCHEMA, cell_from_dict
 from setup_tools.cell.grasp import default_grasp
 from setup_tools.parts import make_part
-from service.core.config_schema import validate
 
 
 def _build(*args):

@@ -3,12 +3,12 @@ wins; a pair that loses a pin in either view ranks below every pair that sees th
 
 import pytest
 
+from service.core.config_schema import validate
+from service.core.errors import UserError
 from setup_tools.build.pose_selection import FULLY_VISIBLE, PinVisibility, PoseCandidate, select_pose
 from setup_tools.build.view_pairs import pin_separations, rank_pairs
 from setup_tools.cell.description import CELL_SCHEMA, cell_from_dict
 from setup_tools.cell.grasp import default_grasp
-from service.core.config_schema import validate
-from service.core.errors import UserError
 from setup_tools.parts import make_part
 
 POSES = (("front", 0.0, 0.0), ("below20", 0.0, -20.0), ("right60", 60.0, 0.0), ("left30", -30.0, 0.0))

@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 
 from service.bundle.archive import read_bundle
-from service.vision.pipeline import Inspector
 from service.core.errors import UserError
+from service.vision.pipeline import Inspector
 from service.vision.result import ResultCode
 from setup_tools.build.bundle_builder import _check_visibility, build_bundle
 from setup_tools.build.pin_models import STANDARD_DISTURBANCES, across_sight_directions, pins_with_limits

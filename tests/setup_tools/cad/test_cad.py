@@ -9,8 +9,8 @@ import pytest
 import trimesh
 
 from service.core.errors import UserError
-from setup_tools.cad.loading import connected_pieces, load_cad, read_cad
 from setup_tools.cad.export import export_mesh, solids
+from setup_tools.cad.loading import connected_pieces, load_cad, read_cad
 from setup_tools.cad.mesh import BODY, METAL, PLASTIC, UNLABELLED, PartMesh, concatenate
 
 DATA = Path(__file__).resolve().parents[2] / "data"

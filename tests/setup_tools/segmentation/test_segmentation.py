@@ -15,11 +15,11 @@ import pytest
 
 from service.core import transforms as T
 from service.core.errors import UserError
-from setup_tools.cad.loading import read_cad
 from setup_tools.cad.export import export_mesh
+from setup_tools.cad.loading import read_cad
+from setup_tools.cad.mesh import BODY, METAL, PLASTIC, UNLABELLED, PartMesh
 from setup_tools.cell.description import GripperSpec
 from setup_tools.cell.grasp import default_grasp
-from setup_tools.cad.mesh import BODY, METAL, PLASTIC, UNLABELLED, PartMesh
 from setup_tools.parts import make_part
 from setup_tools.parts.bending import PinBend, bend_pins
 from setup_tools.segmentation import DEFAULT_MODEL, SPLIT_FILE

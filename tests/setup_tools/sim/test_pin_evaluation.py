@@ -12,11 +12,11 @@ import pytest
 from service.bundle.archive import read_bundle
 from service.vision.pins.scores import METHODS
 from setup_tools.build.bundle_builder import build_bundle
+from setup_tools.build.pin_models import STANDARD_DISTURBANCES, cutoff
 from setup_tools.cell.description import default_cell
-from setup_tools.sim.evaluate import PIN_METHODS, evaluate_set, method_summary, part_class, roc_auc
 from setup_tools.cell.grasp import default_grasp
 from setup_tools.parts import make_part
-from setup_tools.build.pin_models import STANDARD_DISTURBANCES, cutoff
+from setup_tools.sim.evaluate import PIN_METHODS, evaluate_set, method_summary, part_class, roc_auc
 from setup_tools.sim.simulate import BendRange, SimulationSpec, simulate_set
 
 CELL = default_cell()

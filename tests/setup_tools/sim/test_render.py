@@ -8,7 +8,7 @@ import trimesh
 from service.core import transforms as T
 from service.core.camera_model import CameraModel
 from setup_tools.cad.mesh import METAL, PLASTIC, PartMesh
-from setup_tools.sim.render import Lighting, RenderItem, Renderer
+from setup_tools.sim.render import Lighting, Renderer, RenderItem
 
 
 def _mesh() -> PartMesh:

@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 
 from service.core import transforms as T
-from service.core.errors import UserError
 from service.core.camera_model import CameraModel
+from service.core.errors import UserError
 from setup_tools.cell.description import default_cell, load_cell
 from setup_tools.cell.grasp import Grasp, default_grasp
 from setup_tools.parts import make_part

@@ -16,8 +16,9 @@ from setup_tools.parts import make_part
 
 @pytest.fixture(scope="module")
 def built(tmp_path_factory):
-    import numpy as np
     from dataclasses import replace
+
+    import numpy as np
 
     root = tmp_path_factory.mktemp("bundle_loop")
     part = make_part("led5mm")
