@@ -31,8 +31,8 @@ import numpy as np
 from service.core.config_schema import ConfigError, ListOf, Section, Value, non_negative, positive, validate
 from service.core.transforms import is_rigid
 
-SCHEMA_VERSION = 3
-READABLE_SCHEMAS = (2, 3)  # a schema 2 bundle is a one-view bundle of schema 3
+SCHEMA_VERSION = 4
+READABLE_SCHEMAS = (2, 3, 4)  # a schema 2 bundle is a one-view bundle of schema 3, a schema 3 one uncommissioned
 MAX_VIEWS = 3  # views per bundle (the first included): 17 arrays each fit the archive's member cap
 
 # pyramid levels of the matcher's coarse and mid searches (level L: 1/2^L resolution); the build
@@ -137,6 +137,27 @@ def _schema(v) -> str | None:
     return None if v in READABLE_SCHEMAS else f"this software reads {' or '.join(map(str, READABLE_SCHEMAS))}, got {v}"
 
 
+# What commissioning learned and from what (``setup_tools.commission``).  Per pin, for the per-frame
+# visibility check still to come: how often the cell's frames showed it and its straight scatter there.
+COMMISSIONING = Section({
+    "from_version": Value("int", doc="the bundle version commissioned"),
+    "from_sha256": _TEXT,
+    "created": Value("str", doc="ISO 8601 time of the commissioning"),
+    "frames": Value("int", check=non_negative, doc="frames in the IMAGES folder"),
+    "frames_used": Value("int", check=non_negative, doc="frames found and learned from"),
+    "frame_sha256": ListOf(_TEXT, doc="sha256 of every frame file read, in name order"),
+    "excluded": ListOf(Section({"frame": _TEXT, "reason": _TEXT}), default=[], doc="frames not learned from, and why"),
+    "pins": ListOf(Section({
+        "index": Value("int", check=non_negative),
+        "seen_share": Value("number", check=_unit_interval, doc="share of the used frames where the pin was observable"),
+        "bias_mm": Value("number", doc="median signed tip deviation before, removed from the bar offset"),
+        "straight_rms_mm": Value("number", check=non_negative, doc="RMS tip deviation of the straight pins after"),
+        "straight_max_mm": Value("number", check=non_negative, doc="largest tip deviation of the straight pins after"),
+    }), default=[]),
+    "before": Value("any", None, doc="figures on the used frames with the bundle commissioned (for a person)"),
+    "after": Value("any", None, doc="the same with this bundle"),
+}, optional=True, none_if_absent=True)
+
 MANIFEST = Section({
     "schema_version": Value("int", check=_schema),
     "part": Section({
@@ -182,6 +203,7 @@ MANIFEST = Section({
         "max_tilt_deg": Value("number", None, check=positive,
                               doc="several views: a part tilted out of the grasp plane by more is rejected"),
     }),
+    "commissioning": COMMISSIONING,
 })
 
 

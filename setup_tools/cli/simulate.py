@@ -24,6 +24,15 @@ def _range_pair(text: str) -> tuple[float, float]:
     return parts[0], parts[1]
 
 
+def _turn(text: str) -> tuple[float, float]:
+    """'AZ,EL' degrees -> (AZ, EL) floats."""
+    try:
+        az, el = (float(x) for x in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected AZ,EL in degrees, got '{text}'") from None
+    return az, el
+
+
 def _simulate(args) -> Report:
     from setup_tools.cell.description import InHandRange, load_cell
     from setup_tools.sim.contact_sheet import write_contact_sheet
@@ -74,6 +83,7 @@ def _simulate(args) -> Report:
         jitter=1 if args.fast else 4,
         appearance=looks,
         shading=args.appearance_model,
+        camera_turn_deg=args.camera_turn_deg,
     )
     summary = simulate_set(part, cell, grasp, spec, args.out, overwrite=args.overwrite,
                            show_progress=not args.json, part_source=args.part)
@@ -124,6 +134,9 @@ def add_commands(sub) -> None:
     p.add_argument("--appearance-model", choices=["phong", "heldout"], default="phong",
                    help="shading: phong (the set-up's own, default) or heldout (Oren-Nayar + GGX, ring lights; "
                         "never used by a set-up step)")
+    p.add_argument("--camera-turn-deg", type=_turn, default=(0.0, 0.0), metavar="AZ,EL",
+                   help="render with the camera turned about the centre of its view by AZ,EL deg (a real camera off "
+                        "its calibrated pose; the truth files keep the real pose)")
     p.add_argument("--contact-sheet", action="store_true", help="also write contact_sheet.png into the set")
     p.add_argument("--fast", action="store_true",
                    help="one anti-aliasing pass instead of four (~3x faster; edges to 1/4 px: not for accuracy sets)")

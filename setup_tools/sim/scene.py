@@ -8,7 +8,7 @@ violates the stable-grasp model and is zero unless a set asks for it.
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 
 import numpy as np
 
@@ -72,6 +72,18 @@ class CellScene:
                     f"'{self.pose.name}' at offset dx={s.dx_mm:+.2f} mm dy={s.dy_mm:+.2f} mm "
                     f"dtheta={s.dtheta_deg:+.1f} deg (spans u {lo[0]:.0f}..{hi[0]:.0f}, v {lo[1]:.0f}..{hi[1]:.0f})"
                 )
+
+
+def turn_camera(pose: InspectionPose, azimuth_deg: float, elevation_deg: float) -> InspectionPose:
+    """``pose`` with its camera turned about the centre of its view (the grasp origin) by ``azimuth_deg``
+    (about the camera's y axis) and ``elevation_deg`` (about its x axis): a real camera a few degrees off
+    its calibrated pose, the part still in view; nothing the set-up knows moves with it."""
+    if not azimuth_deg and not elevation_deg:
+        return pose
+    centre = pose.cam_T_g[:3, 3]
+    turn = T.rot_y(np.radians(azimuth_deg)) @ T.rot_x(np.radians(elevation_deg))
+    new_T_cam = T.translation(*centre) @ T.invert(turn) @ T.translation(*-centre)
+    return replace(pose, cam_T_g=new_T_cam @ pose.cam_T_g)
 
 
 def range_corners(dx_mm: float, dy_mm: float, dtheta_deg: float) -> list[InHandState]:

@@ -30,7 +30,7 @@ from setup_tools.parts.bending import PinBend, bend_pins
 from setup_tools.progress import progress
 from setup_tools.sim.appearance import AppearanceRange
 from setup_tools.sim.render import SHADING_MODELS, Lighting, Renderer
-from setup_tools.sim.scene import PART_ITEM, CellScene, InHandState, range_corners
+from setup_tools.sim.scene import PART_ITEM, CellScene, InHandState, range_corners, turn_camera
 from setup_tools.sim.sensor import FULL_SCALE_GREY, DisturbanceRange, Sensor
 
 SET_FORMAT = "pinspect-sim-set/1"
@@ -93,6 +93,7 @@ class SimulationSpec:
     jitter: int = 4  # anti-aliasing passes: 4 puts edges to ~1/16 px (accuracy sets), 1 is ~3x faster
     appearance: AppearanceRange | None = None  # None: every frame has the cell's own look
     shading: str = "phong"  # 'heldout': the shading no set-up step renders with
+    camera_turn_deg: tuple = (0.0, 0.0)  # (azimuth, elevation): the real camera off its calibrated pose (turn_camera)
 
     def __post_init__(self):
         if self.frames < 1:
@@ -170,7 +171,7 @@ def simulate_set(
     out_dir = Path(out_dir)
     if out_dir.exists() and any(out_dir.iterdir()) and not overwrite:
         raise UserError(f"{out_dir}: folder exists and is not empty (use --overwrite to replace it)")
-    poses = [cell.pose(n) for n in spec.views] if spec.views else [cell.pose(spec.pose)]
+    poses = [turn_camera(cell.pose(n), *spec.camera_turn_deg) for n in (spec.views or (spec.pose,))]
     pose = poses[0]
     scenes = [CellScene(cell, part, grasp, p) for p in poses]
     scene = scenes[0]

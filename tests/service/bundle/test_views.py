@@ -8,13 +8,13 @@ import pytest
 
 from bundle_support import arrays, manifest, two_view_arrays, two_view_manifest
 from service.bundle.archive import BundleError, read_bundle, write_bundle
-from service.bundle.contract import check_manifest, view_arrays, view_count, view_manifest
+from service.bundle.contract import SCHEMA_VERSION, check_manifest, view_arrays, view_count, view_manifest
 
 
 def test_a_two_view_bundle_round_trips_and_each_view_reads_as_a_one_view_manifest(tmp_path):
     b = read_bundle(write_bundle(tmp_path / "two.pinb", two_view_manifest(), two_view_arrays(fill=1.0)))
     m = b.manifest
-    assert view_count(m) == 2 and m["schema_version"] == 3
+    assert view_count(m) == 2 and m["schema_version"] == SCHEMA_VERSION
     side = view_manifest(m, 1)
     assert side["inspection_pose"]["name"] == "side" and side["inspection"]["guard_band_mm"] == 0.02
     assert side["inspection_pose"]["cam_T_g"][2][3] == 150.0 and side["inspection_pose"]["cam_T_g"][0][2] == -1.0

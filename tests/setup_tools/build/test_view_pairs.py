@@ -3,6 +3,7 @@ wins; a pair that loses a pin in either view ranks below every pair that sees th
 
 import pytest
 
+from service.bundle.contract import SCHEMA_VERSION
 from setup_tools.build.pose_selection import FULLY_VISIBLE, PinVisibility, PoseCandidate, select_pose
 from setup_tools.build.view_pairs import pin_separations, rank_pairs
 from setup_tools.cell.description import CELL_SCHEMA, cell_from_dict
@@ -77,6 +78,6 @@ def test_build_with_two_views_picks_the_pair_90_deg_apart_and_shows_both(tmp_pat
     sheet = cv2.imread(str(report.sheet))
     assert sheet is not None and sheet.shape[0] > 2 * 480  # two rows of poses and the pair's line
     m = read_bundle(report.bundle).manifest
-    assert m["schema_version"] == 3 and [v["name"] for v in m["views"]] == ["right60"]
+    assert m["schema_version"] == SCHEMA_VERSION and [v["name"] for v in m["views"]] == ["right60"]
     assert m["inspection"]["vector_guard_band_mm"] == pytest.approx(pair.vector_guard_band_mm)
     assert m["inspection_pose"]["selection"]["pair"]["views"] == ["left30", "right60"]
