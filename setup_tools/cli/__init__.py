@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 
 from service.core.cli_support import add_version_flag, run
-from setup_tools.cli import bundle, calibrate, parts, segmentation, simulate
+from setup_tools.cli import bundle, calibrate, commission, parts, segmentation, simulate
 
 # The workstation extras of pyproject.toml: extra -> {distribution: top-level module}; a command that
 # imports a missing one is refused naming its extra (a device install has the command, not the packages).
@@ -20,7 +20,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="pinspect-setup", description="pinspect workstation tools")
     add_version_flag(parser)
     sub = parser.add_subparsers(metavar="COMMAND")
-    for group in (parts, simulate, calibrate, segmentation, bundle):
+    for group in (parts, simulate, calibrate, segmentation, bundle, commission):
         group.add_commands(sub)
     return parser
 

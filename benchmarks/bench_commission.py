@@ -1,0 +1,203 @@
+"""Commissioning from the cell's own frames (issue 27): a bundle built from geometry only, before and after.
+
+Per part: a bundle built with the default cell file, which states the geometry (camera, fingers, grasp)
+and a guess of the look; then the "real" cell, which the set-up never rendered: the held-out shading
+(Oren-Nayar + GGX, ring lights), one random look for the cell (materials, background, lights:
+``AppearanceRange``, drawn again while the leads or the body stand out by less than its min_contrast),
+the camera turned ``--camera-turn`` degrees about the centre of its view (unknown to the bundle), the
+standard disturbances per frame (noise 3, blur 1 px, exposure +-30 %).  Its seeds are the benchmark's
+own; the set-up's are untouched.
+
+- commissioning: ``--commission`` frames of straight parts written as a folder and run through
+  ``pinspect-setup commission`` (the same function), timed;
+- scoring, on other frames of the same cell (other seeds, disjoint): ``--straight`` straight parts
+  (false rejects) and ``--bent`` parts with one pin bent over its limit (1.05..2.5 x the allowed
+  deviation) at 15..90 deg from the line of sight, each inspected by the bundle before and after
+  commissioning: missed bends among those whose part across the line of sight (what one view sees) is
+  over the limit, and, for the others, how many were caught all the same; the pose error at the pin tips (max over the pins per frame: mean and max over the
+  straight frames), and the share of pins inspected (observable) on straight parts.
+
+Usage: python benchmarks/bench_commission.py [--parts led5mm header_1x4 dsub9] [--commission 20]
+       [--straight 500] [--bent 200] [--camera-turn 2,-1.5] [--seed 27]
+Writes .cache/bench_commission/results.json (bundles and commissioning folders beside it).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+from service.bundle.archive import read_bundle
+from service.core import transforms as T
+from service.core.errors import UserError
+from service.vision.pipeline import Inspector
+from setup_tools.build.bundle_builder import build_bundle
+from setup_tools.build.pin_models import STANDARD_DISTURBANCES, across_sight_directions
+from setup_tools.cell.description import default_cell
+from setup_tools.cell.grasp import default_grasp
+from setup_tools.commission.next_bundle import commission_bundle
+from setup_tools.parts import make_part
+from setup_tools.parts.bending import PinBend, bend_pins
+from setup_tools.sim.appearance import AppearanceRange
+from setup_tools.sim.render import Renderer
+from setup_tools.sim.scene import CellScene, InHandState, turn_camera
+from setup_tools.sim.sensor import Sensor
+from setup_tools.sim.simulate import SimulationSpec, simulate_set
+
+HOLES = {"led5mm": 0.9, "header_1x4": 1.2, "dsub9": 1.1}
+OUT = Path(".cache/bench_commission")
+MAX_LOOKS = 20
+
+
+def real_cell(name: str, cell, part, grasp, turn, seed: int):
+    """(the real cell: the cell with one random held-out look, a folder of its commissioning frames):
+    the look drawn again while the simulator's measured contrast of the first frame is under min_contrast."""
+    looks = AppearanceRange()
+    rng = np.random.default_rng([seed, 1])
+    for _ in range(MAX_LOOKS):
+        real = replace(cell, lighting=looks.draw(rng, replace(cell.lighting, model="heldout")))
+        folder = OUT / f"{name}.commission"
+        spec = SimulationSpec(frames=1, seed=seed, disturbances=STANDARD_DISTURBANCES, shading="heldout",
+                              camera_turn_deg=turn)
+        simulate_set(part, real, grasp, spec, folder, overwrite=True, show_progress=False)
+        contrast = json.loads((folder / "frame_0000.json").read_text())["contrast"]
+        if min(c for c in contrast.values() if c is not None) >= looks.min_contrast:
+            return real
+    raise UserError(f"{name}: no look with enough contrast in {MAX_LOOKS} draws")
+
+
+class Scorer:
+    """Straight and bent frames of the real cell, inspected by several bundles."""
+
+    def __init__(self, real, part, grasp, pose, turn, renderer):
+        self.scene = CellScene(real, part, grasp, turn_camera(pose, *turn))
+        self.sensor = Sensor(real.camera.width, real.camera.height)
+        self.real, self.part, self.grasp, self.renderer = real, part, grasp, renderer
+        self.tips = np.array([p.tip_mm for p in part.pins])
+
+    def frame(self, mesh, rng):
+        r = self.real.in_hand_range
+        state = InHandState(float(rng.uniform(-r.dx_mm, r.dx_mm)), float(rng.uniform(-r.dy_mm, r.dy_mm)),
+                            float(rng.uniform(-r.dtheta_deg, r.dtheta_deg)))
+        g = state.g_T_obj(self.grasp)
+        res = self.renderer.render(self.scene.items(mesh, g), lighting=self.real.lighting)
+        image = self.sensor.expose(res.gray, STANDARD_DISTURBANCES.draw(rng), bit_depth=8,
+                                   rng=np.random.default_rng(int(rng.integers(2**31 - 1))), content=res.content)
+        return image, g
+
+
+def score(name: str, inspectors: dict, scorer: Scorer, pose, args, limits: dict) -> dict:
+    rng = np.random.default_rng([args.seed, 2])  # not the commissioning frames' seed
+    out = {k: {"false_rejects": 0, "reject_codes": {}, "tip_err": [], "pins_seen": 0, "pins": 0, "missed": 0,
+               "missed_examples": [], "hidden_caught": 0} for k in inspectors}
+    visible = 0  # bent parts whose bend across the line of sight alone is over the limit
+    part = scorer.part
+    for i in range(args.straight):
+        image, g = scorer.frame(part, rng)
+        truth = T.apply(g, scorer.tips)
+        for k, ins in inspectors.items():
+            r = ins.inspect(image)
+            o = out[k]
+            if not r.accept:
+                o["false_rejects"] += 1
+                o["reject_codes"][r.code.name] = o["reject_codes"].get(r.code.name, 0) + 1
+            if r.g_T_obj is not None:
+                o["tip_err"].append(float(np.linalg.norm(T.apply(np.reshape(r.g_T_obj, (4, 4)), scorer.tips) - truth,
+                                                         axis=1).max()))
+            o["pins"] += len(part.pins)
+            o["pins_seen"] += sum(p.observable for p in r.pins)
+    for i in range(args.bent):
+        pin = part.pins[int(rng.integers(len(part.pins)))]
+        phi = float(rng.uniform(15, 90))
+        across = across_sight_directions(part, scorer.real, pose, scorer.grasp, pin)[int(rng.integers(2))]
+        direction = across + float(rng.choice((-1.0, 1.0))) * (90.0 - phi)
+        dev = float(rng.uniform(1.05, 2.5)) * limits[pin.index]
+        angle = float(np.degrees(np.arcsin(min(dev / pin.length_mm, 0.99))))
+        image, _ = scorer.frame(bend_pins(part, [PinBend(pin.index, angle, direction)]).mesh, rng)
+        seen = dev * np.sin(np.radians(phi)) > limits[pin.index]
+        visible += seen
+        for k, ins in inspectors.items():
+            accepted = ins.inspect(image).accept
+            if not seen:
+                out[k]["hidden_caught"] += not accepted
+            elif accepted:
+                out[k]["missed"] += 1
+                if len(out[k]["missed_examples"]) < 5:
+                    out[k]["missed_examples"].append({"pin": pin.index, "deviation_mm": round(dev, 3), "phi_deg": round(phi, 1)})
+    table = {}
+    for k, o in out.items():
+        e = np.array(o["tip_err"]) if o["tip_err"] else np.array([np.nan])
+        table[k] = {"false_rejects": f"{o['false_rejects']}/{args.straight}", "reject_codes": o["reject_codes"],
+                    "missed_bends": f"{o['missed']}/{visible}", "missed_examples": o["missed_examples"],
+                    "caught_under_limit_across_sight": f"{o['hidden_caught']}/{args.bent - visible}",
+                    "pose_mean_mm": round(float(np.nanmean(e)), 4), "pose_max_mm": round(float(np.nanmax(e)), 4),
+                    "pins_inspected_pct": round(100 * o["pins_seen"] / max(o["pins"], 1), 1)}
+        print(f"{name} {k:6s}: false rejects {table[k]['false_rejects']} {o['reject_codes']}, missed bends "
+              f"{table[k]['missed_bends']}, pose mean {table[k]['pose_mean_mm']} max {table[k]['pose_max_mm']} mm, "
+              f"pins inspected {table[k]['pins_inspected_pct']} %", flush=True)
+    return table
+
+
+def bench_part(name: str, args) -> dict:
+    cell = default_cell()  # geometry, and a guess of the look the real cell does not share
+    part = make_part(name)
+    grasp = default_grasp(part, cell.gripper)
+    path = OUT / f"{name}.pinb"
+    if not path.exists():
+        build_bundle(part, cell, grasp, path, hole_diameter_mm=HOLES.get(name), version=1)
+    before = read_bundle(path)
+    pose = cell.pose(before.manifest["inspection_pose"]["name"])
+    turn = tuple(args.camera_turn)
+    real = real_cell(name, cell, part, grasp, turn, args.seed)
+    folder = OUT / f"{name}.commission"
+    spec = SimulationSpec(frames=args.commission, seed=args.seed, disturbances=STANDARD_DISTURBANCES, shading="heldout",
+                          camera_turn_deg=turn)
+    simulate_set(part, real, grasp, spec, folder, overwrite=True, show_progress=False)
+    for f in folder.glob("frame_*.json"):  # the integrator's folder holds frames only
+        f.unlink()
+    out = {"part": name, "look": real.lighting.to_dict(), "camera_turn_deg": list(turn)}
+    t = time.perf_counter()
+    try:
+        report = commission_bundle(path, folder, OUT / f"{name}.commissioned.pinb")
+    except UserError as e:
+        out["commission"] = {"refused": str(e), "seconds": round(time.perf_counter() - t, 2)}
+        print(f"{name}: commissioning refused: {e}", flush=True)
+        report = None
+    else:
+        out["commission"] = {**report, "seconds": round(time.perf_counter() - t, 2)}
+        print(f"{name}: commissioned in {out['commission']['seconds']} s on {report['frames_used']}/{report['frames']} frames; "
+              + "; ".join(report["changes"]), flush=True)
+    inspectors = {"before": Inspector(before)}
+    if report is not None:
+        inspectors["after"] = Inspector(read_bundle(report["bundle"]))
+    limits = {p["index"]: p["allowed_deviation_mm"] for p in before.manifest["pins"]}
+    with Renderer(cell.camera) as renderer:
+        out["scores"] = score(name, inspectors, Scorer(real, part, grasp, pose, turn, renderer), pose, args, limits)
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--parts", nargs="+", default=["led5mm", "header_1x4", "dsub9"])
+    ap.add_argument("--commission", type=int, default=20, help="commissioning frames (straight parts)")
+    ap.add_argument("--straight", type=int, default=500)
+    ap.add_argument("--bent", type=int, default=200)
+    ap.add_argument("--camera-turn", type=lambda s: [float(x) for x in s.split(",")], default=[2.0, -1.5],
+                    metavar="AZ,EL", help="the real camera's turn off its calibrated pose, deg")
+    ap.add_argument("--seed", type=int, default=27)
+    ap.add_argument("--out", type=Path, default=OUT / "results.json")
+    args = ap.parse_args()
+    OUT.mkdir(parents=True, exist_ok=True)
+    results = {"args": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()},
+               "parts": [bench_part(p, args) for p in args.parts]}
+    args.out.write_text(json.dumps(results, indent=1))
+    print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()

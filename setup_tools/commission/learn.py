@@ -1,0 +1,285 @@
+"""Learn from the cell's own frames of good parts what no cell file describes, and write it into the bundle.
+
+The set-up renders its pin models under the look the cell file states; a real cell's leads, plastic,
+fingers and lights are whatever they are.  Frames of straight parts taken in the cell, unlabelled and
+with their natural slips, show that look.  Commissioning measures them with the device's own inspection
+(``service.vision.pipeline.Inspector``) and changes only values the device already reads:
+
+- per pin, the bar's look (polarity, width, contrast, the template across the lead) measured on the
+  cell's frames at each frame's found pose (median over the frames), where the render's look differs;
+- per pin, the bar offset: the median signed tip deviation of the straight pins is a bias of the look
+  (a highlight that sits beside the axis in this light), removed from ``bar_offset_mm``;
+- the guard band from the straight scatter the cell really shows (``GUARD_SIGMAS`` x the worst pin's
+  RMS, plus the set-up's limit-bend shortfall), hence each pin's accept limit;
+- the minimum score from the good parts' scores (lowered only, never above the build's).
+
+Frames are not all good: one the bundle cannot find is listed and left out; a bent part among them
+reads far from the other frames' distribution (robust: median and MAD over the frames, per pin, of the
+signed deviation and of the tilt against the other pins) and is left out, never learned as straight.
+Refused (``UserError``, one line) when too few frames remain, or when a pin's straight readings leave no
+accept margin under its allowed deviation.
+"""
+
+from __future__ import annotations
+
+import copy
+import datetime as _dt
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+
+from service import __version__
+from service.bundle.archive import Bundle
+from service.bundle.contract import SCHEMA_VERSION
+from service.core.errors import UserError
+from service.vision.pins.metric import PinModel, calibrate_pin_look
+from service.vision.pipeline import Inspector
+from service.vision.result import ResultCode
+from setup_tools.build.pin_models import GUARD_SIGMAS
+from setup_tools.commission.frames import Frame
+
+MIN_FRAMES = 12  # frames found and straight that commissioning learns from, at least
+FIND_MIN_SCORE = 0.35  # the score a frame must reach to be found while commissioning (the bundle's may be higher)
+SCORE_MARGIN = 0.1  # the learned minimum score sits this far below the good parts' lowest
+BENT_SIGMAS = 6.0  # a pin this many robust sigmas from the frames' median reads bent ...
+BENT_SHARE = 0.3  # ... if also this share of its allowed deviation away
+_MIN_SIGMA_MM = 0.002  # a floor for the robust sigma (quantised readings on very clean frames)
+
+
+@dataclass(frozen=True)
+class Reading:
+    """One frame as the inspection read it: found?, score, and per inspected pin (signed tip deviation,
+    tilt against the others at the tip; None where the pin was not observable), mm."""
+
+    name: str
+    code: ResultCode
+    score: float
+    g_T_obj: np.ndarray | None
+    signed: dict = field(default_factory=dict)
+    relative: dict = field(default_factory=dict)
+    deviation: dict = field(default_factory=dict)
+    message: str = ""
+
+    @property
+    def found(self) -> bool:
+        return self.g_T_obj is not None
+
+
+@dataclass
+class Commissioned:
+    """The next bundle's manifest and arrays, and what changed (for the report)."""
+
+    manifest: dict
+    arrays: dict
+    preview_png: bytes | None
+    changes: list
+    excluded: list
+    figures: dict
+
+
+def read_all(inspector: Inspector, frames: list[Frame]) -> list[Reading]:
+    """Every frame's first view through the device's inspection."""
+    out = []
+    for f in frames:
+        r = inspector.inspect(f.images[0])
+        signed, relative, deviation = {}, {}, {}
+        for p in r.pins:
+            if p.observable and p.tip_deviation_mm is not None:
+                signed[p.index], relative[p.index] = p.scores["signed_mm"], p.scores["relative_mm"]
+                deviation[p.index] = p.tip_deviation_mm
+        pose = None if r.g_T_obj is None else np.reshape(r.g_T_obj, (4, 4))
+        out.append(Reading(f.name, r.code, float(r.match_score), pose, signed, relative, deviation, r.message))
+    return out
+
+
+def bent_frames(readings: list[Reading], allowed_mm: dict) -> dict:
+    """{frame name: reason} for found frames whose pin reads far from the other frames' distribution."""
+    out = {}
+    for key in ("signed", "relative"):
+        for index, allowed in allowed_mm.items():
+            got = [(r.name, getattr(r, key)[index]) for r in readings if index in getattr(r, key)]
+            if len(got) < 3:
+                continue
+            v = np.array([x for _, x in got])
+            med = float(np.median(v))
+            sigma = max(1.4826 * float(np.median(np.abs(v - med))), _MIN_SIGMA_MM)
+            limit = max(BENT_SIGMAS * sigma, BENT_SHARE * allowed)
+            for (name, x) in got:
+                if abs(x - med) > limit and name not in out:
+                    what = "tip deviation" if key == "signed" else "tilt against the other pins"
+                    out[name] = (f"pin {index} reads bent: {what} {x:+.3f} mm, the frames' median {med:+.3f} mm "
+                                 f"(robust sigma {sigma:.3f} mm)")
+    return out
+
+
+def _with_manifest(bundle: Bundle, manifest: dict) -> Bundle:
+    return replace(bundle, manifest=manifest)
+
+
+def _lenient(manifest: dict) -> dict:
+    """The manifest with the finding score lowered to ``FIND_MIN_SCORE`` (never raised)."""
+    m = copy.deepcopy(manifest)
+    m["search"]["min_score"] = min(m["search"]["min_score"], FIND_MIN_SCORE)
+    return m
+
+
+def learn_looks(frames: list[Frame], readings: list[Reading], inspector: Inspector, pins: list[dict]) -> dict:
+    """{pin index: look} where the cell's frames show the pin's bar: polarity by majority, width, contrast
+    and the template (element-wise median of the frames' templates, centred) over the frames."""
+    by_name = {f.name: f for f in frames}
+    looks: dict = {}
+    for r in readings:
+        image = by_name[r.name].images[0]
+        cam_T_obj = inspector.model.cam_T_g @ r.g_T_obj
+        for p in pins:
+            if not p.get("inspect", True):
+                continue
+            look = calibrate_pin_look(image, inspector.model.camera, cam_T_obj, PinModel.from_manifest(p))
+            if look["bar_profile"] is not None and look["bar_contrast"] > 0:
+                looks.setdefault(p["index"], []).append(look)
+    out = {}
+    for index, got in looks.items():
+        if len(got) < max(3, len(readings) // 2):
+            continue  # the cell rarely shows a bar like this: keep the render's look
+        polarity = 1 if sum(g["bar_polarity"] for g in got) >= 0 else -1
+        got = [g for g in got if g["bar_polarity"] == polarity]
+        half = max(len(g["bar_profile"]) for g in got) // 2
+        profiles = np.zeros((len(got), 2 * half + 1))
+        for row, g in enumerate(got):
+            k = len(g["bar_profile"]) // 2
+            profiles[row, half - k: half + k + 1] = g["bar_profile"]
+        profile = np.median(profiles, axis=0)
+        nz = np.flatnonzero(profile > 0)
+        reach = max(half - nz[0], nz[-1] - half) if len(nz) else half
+        out[index] = {"bar_polarity": polarity,
+                      "bar_width_mm": float(np.median([g["bar_width_mm"] for g in got])),
+                      "bar_contrast": float(np.median([g["bar_contrast"] for g in got])),
+                      "bar_profile": [round(float(x), 3) for x in profile[half - reach: half + reach + 1]]}
+    return out
+
+
+def figures(readings: list[Reading], min_score: float, inspected: list[int]) -> dict:
+    """Figures of a set of readings of good parts: accepted (at ``min_score``), scores, per pin median and
+    max |tip deviation| and the share of frames that observed it."""
+    n = max(len(readings), 1)
+    accepted = sum(r.code == ResultCode.ACCEPT and r.score >= min_score for r in readings)
+    pins = {}
+    for i in inspected:
+        d = [r.deviation[i] for r in readings if i in r.deviation]
+        pins[str(i)] = {"observed": round(len(d) / n, 3),
+                        "median_mm": round(float(np.median(d)), 4) if d else None,
+                        "max_mm": round(float(np.max(d)), 4) if d else None}
+    scores = [r.score for r in readings if r.found]
+    return {"frames": len(readings), "accepted": int(accepted),
+            "score_min": round(float(min(scores)), 3) if scores else None,
+            "score_median": round(float(np.median(scores)), 3) if scores else None, "pins": pins}
+
+
+def commission(bundle: Bundle, frames: list[Frame], *, bundle_sha256: str = "") -> Commissioned:
+    """The next version of ``bundle`` commissioned on ``frames`` (good parts in the cell); ``UserError`` when
+    the frames cannot support it."""
+    m0 = bundle.manifest
+    if m0.get("views"):
+        raise UserError(f"{bundle.path}: a bundle of {1 + len(m0['views'])} views; commissioning learns one-view "
+                        "bundles so far")
+    pins0 = m0["pins"]
+    inspected = [p["index"] for p in pins0 if p.get("inspect", True)]
+    allowed = {p["index"]: float(p["allowed_deviation_mm"]) for p in pins0 if p.get("inspect", True)}
+    finder = Inspector(_with_manifest(bundle, _lenient(m0)))
+    readings = read_all(finder, frames)
+    excluded = [{"frame": r.name, "reason": f"part not found: {r.message or r.code.name.lower()}"}
+                for r in readings if not r.found]
+    found = [r for r in readings if r.found]
+    bent = bent_frames(found, allowed)
+    excluded += [{"frame": name, "reason": why} for name, why in bent.items()]
+    good = [r for r in found if r.name not in bent]
+    if len(good) < MIN_FRAMES:
+        raise UserError(f"{len(good)} of {len(frames)} frames show a straight part the bundle finds "
+                        f"({len(readings) - len(found)} not found, {len(bent)} bent); commissioning needs at least "
+                        f"{MIN_FRAMES}")
+    before = figures(good, m0["search"]["min_score"], inspected)
+    changes = []
+
+    # the bar's look the cell shows, where it differs from the render's
+    looks = learn_looks(frames, good, finder, pins0)
+    pins = copy.deepcopy(pins0)
+    for p in pins:
+        if p["index"] in looks:
+            new = looks[p["index"]]
+            if new["bar_polarity"] != p.get("bar_polarity", 1):
+                changes.append(f"pin {p['index']}: bar polarity {p.get('bar_polarity', 1):+d} -> {new['bar_polarity']:+d}")
+            changes.append(f"pin {p['index']}: bar look from the cell (width {p.get('bar_width_mm') or 0:.3f} -> "
+                           f"{new['bar_width_mm']:.3f} mm, contrast {p.get('bar_contrast') or 0:.0f} -> "
+                           f"{new['bar_contrast']:.0f} grey levels)")
+            p.update(new)
+    m1 = copy.deepcopy(m0)
+    m1["pins"] = pins
+    good_frames = [f for f in frames if f.name in {r.name for r in good}]
+
+    # the bias of the look: what straight pins read, median over the frames
+    second = read_all(Inspector(_with_manifest(bundle, _lenient(m1))), good_frames)
+    bias = {}
+    for p in pins:
+        d = [r.signed[p["index"]] for r in second if p["index"] in r.signed]
+        if d:
+            bias[p["index"]] = float(np.median(d))
+            p["bar_offset_mm"] = float(p.get("bar_offset_mm", 0.0) + bias[p["index"]])
+            if abs(bias[p["index"]]) >= 0.001:
+                changes.append(f"pin {p['index']}: bar offset {bias[p['index']]:+.3f} mm (straight pins' median reading)")
+
+    # the straight scatter with that look: guard band, accept limits
+    after_readings = read_all(Inspector(_with_manifest(bundle, _lenient(m1))), good_frames)
+    shortfall = float((m0["inspection"].get("setup") or {}).get("limit_bend_shortfall_mm", 0.0))
+    per_pin = {}
+    for i in inspected:
+        signed = np.array([r.signed[i] for r in after_readings if i in r.signed])
+        dev = np.array([r.deviation[i] for r in after_readings if i in r.deviation])
+        per_pin[i] = {"seen": len(dev) / len(after_readings),
+                      "rms": float(np.sqrt(np.mean(signed**2))) if len(signed) else 0.0,
+                      "max": float(dev.max()) if len(dev) else 0.0}
+    guard = GUARD_SIGMAS * max(v["rms"] for v in per_pin.values()) + shortfall
+    for i in inspected:
+        if per_pin[i]["max"] + guard >= allowed[i]:
+            raise UserError(f"pin {i}: straight scatter {per_pin[i]['max'] + guard:.3f} mm in this cell (largest straight "
+                            f"reading {per_pin[i]['max']:.3f} mm + guard band {guard:.3f} mm), allowed "
+                            f"{allowed[i]:.3f} mm: no accept margin")
+    old_guard = float(m0["inspection"]["guard_band_mm"])
+    changes.append(f"guard band {old_guard:.4f} -> {guard:.4f} mm ({GUARD_SIGMAS:g} x the worst pin's straight RMS "
+                   f"{(guard - shortfall) / GUARD_SIGMAS:.4f} mm in this cell + the set-up's limit-bend shortfall "
+                   f"{shortfall:.4f} mm)")
+    m1["inspection"]["guard_band_mm"] = guard
+    m1["inspection"]["guard_band_rule"] = (
+        f"commissioned: {GUARD_SIGMAS:g} x the largest per-pin RMS tip deviation of the straight pins on "
+        f"{len(good)} frames of the cell + the set-up's limit-bend shortfall")
+    cutoffs = m1["inspection"].get("cutoffs") or {}
+    if "metric" in cutoffs:
+        cutoffs["metric"] = {"accept_at_most_mm": {str(p["index"]): p["allowed_deviation_mm"] - guard for p in pins}}
+
+    # the good parts' scores: the minimum score, lowered where the cell's look scores lower than the render's
+    scores = [r.score for r in after_readings if r.found]
+    min_score = float(min(m0["search"]["min_score"], max(FIND_MIN_SCORE, min(scores) - SCORE_MARGIN)))
+    if min_score < m0["search"]["min_score"]:
+        changes.append(f"minimum score {m0['search']['min_score']:.2f} -> {min_score:.2f} (good parts' lowest "
+                       f"{min(scores):.2f} in this cell)")
+    m1["search"]["min_score"] = min_score
+    after = figures(read_all(Inspector(_with_manifest(bundle, m1)), good_frames), min_score, inspected)
+
+    m1["schema_version"] = SCHEMA_VERSION
+    m1["part"]["version"] = int(m0["part"]["version"]) + 1
+    now = _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
+    m1["created"], m1["tool_version"] = now, __version__
+    m1["commissioning"] = {
+        "from_version": int(m0["part"]["version"]),
+        "from_sha256": bundle_sha256,
+        "created": now,
+        "frames": len(frames),
+        "frames_used": len(good),
+        "frame_sha256": [s for f in frames for s in f.sha256],
+        "excluded": excluded,
+        "pins": [{"index": i, "seen_share": round(per_pin[i]["seen"], 4), "bias_mm": round(bias.get(i, 0.0), 5),
+                  "straight_rms_mm": round(per_pin[i]["rms"], 5), "straight_max_mm": round(per_pin[i]["max"], 5)}
+                 for i in inspected],
+        "before": before,
+        "after": after,
+    }
+    return Commissioned(m1, bundle.arrays, bundle.preview_png, changes, excluded, {"before": before, "after": after})
