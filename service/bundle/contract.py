@@ -147,6 +147,9 @@ COMMISSIONING = Section({
     "frames_used": Value("int", check=non_negative, doc="frames found and learned from"),
     "frame_sha256": ListOf(_TEXT, doc="sha256 of every frame file read, in name order"),
     "excluded": ListOf(Section({"frame": _TEXT, "reason": _TEXT}), default=[], doc="frames not learned from, and why"),
+    "camera_turn_deg": Value("vector", [0.0, 0.0], length=2,
+                             doc="(azimuth, elevation) the camera was found turned about the centre of its view, "
+                                 "applied to inspection_pose.cam_T_g"),
     "pins": ListOf(Section({
         "index": Value("int", check=non_negative),
         "seen_share": Value("number", check=_unit_interval, doc="share of the used frames where the pin was observable"),

@@ -37,7 +37,12 @@ from service.vision.pipeline import Inspector
 from service.vision.result import ResultCode
 from setup_tools.build.pin_models import GUARD_SIGMAS
 from setup_tools.commission.frames import Frame
+from setup_tools.sim.scene import turned_view
 
+TURN_FRAMES = 6  # frames the camera's turn is fitted on
+TURN_STEP_DEG = 0.5  # the finite difference of that fit
+MAX_TURN_DEG = 6.0  # a larger turn is a calibration to redo, not a correction to learn
+TURN_GAIN = 0.8  # the fit must lower the straight pins' mean |tip deviation| to this share, or it is not kept
 MIN_FRAMES = 12  # frames found and straight that commissioning learns from, at least
 FIND_MIN_SCORE = 0.35  # the score a frame must reach to be found while commissioning (the bundle's may be higher)
 SCORE_MARGIN = 0.1  # the learned minimum score sits this far below the good parts' lowest
@@ -93,9 +98,10 @@ def read_all(inspector: Inspector, frames: list[Frame]) -> list[Reading]:
 
 
 def bent_frames(readings: list[Reading], allowed_mm: dict) -> dict:
-    """{frame name: reason} for found frames whose pin reads far from the other frames' distribution."""
-    out = {}
-    for key in ("signed", "relative"):
+    """{frame name: reason} for found frames with a pin that reads far from the other frames' distribution
+    (the pin furthest beyond its threshold named)."""
+    worst: dict = {}
+    for key, what in (("signed", "tip deviation"), ("relative", "tilt against the other pins")):
         for index, allowed in allowed_mm.items():
             got = [(r.name, getattr(r, key)[index]) for r in readings if index in getattr(r, key)]
             if len(got) < 3:
@@ -104,12 +110,12 @@ def bent_frames(readings: list[Reading], allowed_mm: dict) -> dict:
             med = float(np.median(v))
             sigma = max(1.4826 * float(np.median(np.abs(v - med))), _MIN_SIGMA_MM)
             limit = max(BENT_SIGMAS * sigma, BENT_SHARE * allowed)
-            for (name, x) in got:
-                if abs(x - med) > limit and name not in out:
-                    what = "tip deviation" if key == "signed" else "tilt against the other pins"
-                    out[name] = (f"pin {index} reads bent: {what} {x:+.3f} mm, the frames' median {med:+.3f} mm "
-                                 f"(robust sigma {sigma:.3f} mm)")
-    return out
+            for name, x in got:
+                excess = abs(x - med) / limit
+                if excess > 1 and excess > worst.get(name, (0.0, ""))[0]:
+                    worst[name] = (excess, f"pin {index} reads bent: {what} {x:+.3f} mm, the frames' median {med:+.3f} mm "
+                                           f"(robust sigma {sigma:.3f} mm)")
+    return {name: why for name, (_, why) in worst.items()}
 
 
 def _with_manifest(bundle: Bundle, manifest: dict) -> Bundle:
@@ -121,6 +127,53 @@ def _lenient(manifest: dict) -> dict:
     m = copy.deepcopy(manifest)
     m["search"]["min_score"] = min(m["search"]["min_score"], FIND_MIN_SCORE)
     return m
+
+
+def _turned(manifest: dict, turn_deg) -> dict:
+    m = copy.deepcopy(manifest)
+    m["inspection_pose"]["cam_T_g"] = turned_view(np.asarray(manifest["inspection_pose"]["cam_T_g"]), *turn_deg).tolist()
+    return m
+
+
+def fit_camera_turn(bundle: Bundle, frames: list[Frame]) -> tuple[tuple[float, float], float, float]:
+    """((azimuth, elevation) deg, mean |tip deviation| before, after, mm): the turn of the camera about the
+    centre of its view that makes the straight pins of ``frames`` read straight.
+
+    A camera a few degrees off its calibrated pose sees the pins shifted against the body by parallax
+    (a DE-9's tails 0.3-0.5 mm at 2 deg), alike on every frame: the part, held in a stable grasp, cannot
+    tilt so, the camera can.  Its turn about the optical centre is a slip of the part and its roll a turn
+    in the fingers, which no frame can tell from the robot's own; the turn about the view's centre it can.
+    Gauss-Newton on every pin's signed tip deviation, finite differences of ``TURN_STEP_DEG``; kept when it
+    lowers the mean |deviation| to ``TURN_GAIN`` of what it was, within ``MAX_TURN_DEG``.
+    """
+    def signed(turn):
+        rs = read_all(Inspector(_with_manifest(bundle, _lenient(_turned(bundle.manifest, turn)))), frames)
+        return {(r.name, i): v for r in rs for i, v in r.signed.items()}
+
+    def mean_abs(d):
+        return float(np.mean(np.abs(list(d.values())))) if d else np.inf
+
+    turn = np.zeros(2)
+    at = signed(turn)
+    start = best = mean_abs(at)
+    for _ in range(2):
+        probes = [signed(turn + TURN_STEP_DEG * e) for e in np.eye(2)]
+        keys = [k for k in at if all(k in p for p in probes)]
+        if len(keys) < 3:
+            break
+        y = np.array([at[k] for k in keys])
+        jac = np.stack([[(p[k] - at[k]) / TURN_STEP_DEG for k in keys] for p in probes], axis=1)
+        step = np.linalg.lstsq(jac, -y, rcond=None)[0]
+        new = turn + step
+        if np.abs(new).max() > MAX_TURN_DEG:
+            break
+        trial = signed(new)
+        if mean_abs(trial) >= best:
+            break
+        turn, at, best = new, trial, mean_abs(trial)
+    if best > TURN_GAIN * start:
+        return (0.0, 0.0), start, start
+    return (float(turn[0]), float(turn[1])), start, best
 
 
 def learn_looks(frames: list[Frame], readings: list[Reading], inspector: Inspector, pins: list[dict]) -> dict:
@@ -199,10 +252,20 @@ def commission(bundle: Bundle, frames: list[Frame], *, bundle_sha256: str = "") 
                         f"{MIN_FRAMES}")
     before = figures(good, m0["search"]["min_score"], inspected)
     changes = []
+    good_frames = [f for f in frames if f.name in {r.name for r in good}]
+
+    # the camera's turn off its calibrated pose, where the straight pins show one
+    turn, was, now = fit_camera_turn(bundle, good_frames[:TURN_FRAMES])
+    m1 = _turned(m0, turn)
+    if turn != (0.0, 0.0):
+        changes.append(f"camera turned {turn[0]:+.2f} deg azimuth, {turn[1]:+.2f} deg elevation about the centre of its "
+                       f"view (straight pins' mean |tip deviation| {was:.3f} -> {now:.3f} mm)")
+        finder = Inspector(_with_manifest(bundle, _lenient(m1)))
+        good = read_all(finder, good_frames)
 
     # the bar's look the cell shows, where it differs from the render's
     looks = learn_looks(frames, good, finder, pins0)
-    pins = copy.deepcopy(pins0)
+    pins = m1["pins"]
     for p in pins:
         if p["index"] in looks:
             new = looks[p["index"]]
@@ -212,9 +275,6 @@ def commission(bundle: Bundle, frames: list[Frame], *, bundle_sha256: str = "") 
                            f"{new['bar_width_mm']:.3f} mm, contrast {p.get('bar_contrast') or 0:.0f} -> "
                            f"{new['bar_contrast']:.0f} grey levels)")
             p.update(new)
-    m1 = copy.deepcopy(m0)
-    m1["pins"] = pins
-    good_frames = [f for f in frames if f.name in {r.name for r in good}]
 
     # the bias of the look: what straight pins read, median over the frames
     second = read_all(Inspector(_with_manifest(bundle, _lenient(m1))), good_frames)
@@ -276,6 +336,7 @@ def commission(bundle: Bundle, frames: list[Frame], *, bundle_sha256: str = "") 
         "frames_used": len(good),
         "frame_sha256": [s for f in frames for s in f.sha256],
         "excluded": excluded,
+        "camera_turn_deg": [round(turn[0], 4), round(turn[1], 4)],
         "pins": [{"index": i, "seen_share": round(per_pin[i]["seen"], 4), "bias_mm": round(bias.get(i, 0.0), 5),
                   "straight_rms_mm": round(per_pin[i]["rms"], 5), "straight_max_mm": round(per_pin[i]["max"], 5)}
                  for i in inspected],

@@ -75,15 +75,17 @@ class CellScene:
 
 
 def turn_camera(pose: InspectionPose, azimuth_deg: float, elevation_deg: float) -> InspectionPose:
-    """``pose`` with its camera turned about the centre of its view (the grasp origin) by ``azimuth_deg``
-    (about the camera's y axis) and ``elevation_deg`` (about its x axis): a real camera a few degrees off
-    its calibrated pose, the part still in view; nothing the set-up knows moves with it."""
-    if not azimuth_deg and not elevation_deg:
-        return pose
-    centre = pose.cam_T_g[:3, 3]
+    """``pose`` with its camera turned (``turned_view``): a real camera a few degrees off its calibrated pose,
+    the part still in view; nothing the set-up knows moves with it."""
+    return replace(pose, cam_T_g=turned_view(pose.cam_T_g, azimuth_deg, elevation_deg))
+
+
+def turned_view(cam_T_g: np.ndarray, azimuth_deg: float, elevation_deg: float) -> np.ndarray:
+    """``cam_T_g`` of the camera turned about the centre of its view (the grasp origin) by ``azimuth_deg``
+    (about the camera's y axis) and ``elevation_deg`` (about its x axis)."""
+    centre = cam_T_g[:3, 3]
     turn = T.rot_y(np.radians(azimuth_deg)) @ T.rot_x(np.radians(elevation_deg))
-    new_T_cam = T.translation(*centre) @ T.invert(turn) @ T.translation(*-centre)
-    return replace(pose, cam_T_g=new_T_cam @ pose.cam_T_g)
+    return T.translation(*centre) @ T.invert(turn) @ T.translation(*-centre) @ cam_T_g
 
 
 def range_corners(dx_mm: float, dy_mm: float, dtheta_deg: float) -> list[InHandState]:

@@ -1,0 +1,132 @@
+"""``pinspect-setup commission`` as an integrator runs it: frames of a look the set-up never rendered
+(the held-out shading, the camera turned off its calibrated pose), bent parts among them, bad folders."""
+
+import json
+import shutil
+import subprocess
+import sys
+
+import cv2
+import numpy as np
+import pytest
+
+from service.bundle.archive import read_bundle
+from service.bundle.contract import SCHEMA_VERSION
+from setup_tools.build.bundle_builder import build_bundle
+from setup_tools.build.pin_models import STANDARD_DISTURBANCES, across_sight_directions
+from setup_tools.cell.description import default_cell
+from setup_tools.cell.grasp import default_grasp
+from setup_tools.commission.learn import MIN_FRAMES
+from setup_tools.parts import make_part
+from setup_tools.sim.simulate import BendRange, SimulationSpec, simulate_set
+
+CELL = default_cell()
+TURN = (1.0, -1.0)  # deg: the real camera off its calibrated pose
+GOOD = 14
+
+
+def run(*args):
+    return subprocess.run([sys.executable, "-m", "setup_tools.cli", *map(str, args)], capture_output=True, text=True,
+                          timeout=120)
+
+
+def assert_user_error(p, *fragments):
+    assert p.returncode == 2, p.stderr
+    lines = p.stderr.strip().splitlines()
+    assert len(lines) == 1 and "Traceback" not in p.stderr, p.stderr
+    for f in fragments:
+        assert f in lines[0], lines[0]
+
+
+def held_out_frames(part, grasp, out, *, frames, seed, bends=BendRange()):
+    """Frames as a real cell gives them: held-out shading, camera turned, the standard disturbances; only the
+    images kept (an integrator's folder has no truth)."""
+    spec = SimulationSpec(frames=frames, seed=seed, disturbances=STANDARD_DISTURBANCES, shading="heldout",
+                          camera_turn_deg=TURN, jitter=1, bends=bends)
+    simulate_set(part, CELL, grasp, spec, out, show_progress=False)
+    truth = {}
+    for f in sorted(out.glob("frame_*.json")):
+        truth[f.stem] = json.loads(f.read_text())
+        f.unlink()
+    (out / "set.json").unlink()
+    return truth
+
+
+@pytest.fixture(scope="module")
+def cell(tmp_path_factory):
+    root = tmp_path_factory.mktemp("commission")
+    part = make_part("header_1x4")
+    grasp = default_grasp(part, CELL.gripper)
+    build_bundle(part, CELL, grasp, root / "header.pinb", hole_diameter_mm=1.2, version=1)
+    held_out_frames(part, grasp, root / "good", frames=GOOD, seed=11)
+    # three parts with pin 2 bent well over its limit, straight across the line of sight
+    pin = part.pins[1]
+    direction = across_sight_directions(part, CELL, CELL.pose(None), grasp, pin)[0]
+    held_out_frames(part, grasp, root / "bent", frames=3, seed=12,
+                    bends=BendRange(fraction=1.0, angle_deg=(14.0, 16.0), direction_deg=direction))
+    return root, part, grasp
+
+
+def test_commissions_on_frames_of_a_look_the_set_up_never_rendered(cell, tmp_path):
+    root, _, _ = cell
+    key = tmp_path / "key"
+    assert run("keygen", "-o", key).returncode == 0
+    out = tmp_path / "header-2.pinb"
+    p = run("commission", root / "header.pinb", root / "good", "-o", out, "--sign-key", key, "--json")
+    assert p.returncode == 0, p.stderr
+    r = json.loads(p.stdout)
+    assert (r["version"], r["from_version"], r["frames"], r["frames_used"], r["excluded"]) == (2, 1, GOOD, GOOD, [])
+    assert r["after"]["accepted"] == GOOD and r["changes"]
+    b = read_bundle(out, trusted_keys=(bytes.fromhex((tmp_path / "key.pub").read_text().strip()),))
+    c = b.manifest["commissioning"]
+    assert b.manifest["schema_version"] == SCHEMA_VERSION and b.version == 2 and b.signed_by
+    assert c["frames_used"] == GOOD and len(c["frame_sha256"]) == GOOD and len(set(c["frame_sha256"])) == GOOD
+    assert [q["index"] for q in c["pins"]] == [1, 2, 3, 4] and all(q["seen_share"] == 1.0 for q in c["pins"])
+    # what it learned is what the device reads: the guard band leaves every pin its accept margin
+    guard = b.manifest["inspection"]["guard_band_mm"]
+    assert all(q["straight_max_mm"] < p["allowed_deviation_mm"] - guard for q, p in zip(c["pins"], b.manifest["pins"]))
+    # the text report names the source and the changes
+    text = run("commission", root / "header.pinb", root / "good", "-o", tmp_path / "again.pinb")
+    assert text.returncode == 0 and "from v1" in text.stdout and "guard band" in text.stdout
+
+
+def test_bent_parts_among_the_frames_are_left_out_not_learned(cell, tmp_path):
+    root, _, _ = cell
+    mixed = tmp_path / "mixed"
+    shutil.copytree(root / "good", mixed)
+    for f in sorted((root / "bent").glob("*.png")):
+        shutil.copy(f, mixed / f"bent_{f.name}")
+    p = run("commission", root / "header.pinb", mixed, "-o", tmp_path / "c.pinb", "--json")
+    assert p.returncode == 0, p.stderr
+    r = json.loads(p.stdout)
+    assert sorted(e["frame"] for e in r["excluded"]) == ["bent_frame_0000", "bent_frame_0001", "bent_frame_0002"]
+    assert all("reads bent" in e["reason"] for e in r["excluded"]), r["excluded"]
+    assert r["frames_used"] == GOOD
+
+
+def test_bad_images_folders_get_one_line(cell, tmp_path):
+    root, _, _ = cell
+    bundle = root / "header.pinb"
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    assert_user_error(run("commission", bundle, empty, "-o", tmp_path / "x.pinb"), "no frames")
+    assert_user_error(run("commission", bundle, tmp_path / "missing", "-o", tmp_path / "x.pinb"), "not a folder")
+    small = tmp_path / "small"
+    shutil.copytree(root / "good", small)
+    cv2.imwrite(str(small / "frame_9999.png"), np.zeros((480, 640), np.uint8))
+    assert_user_error(run("commission", bundle, small, "-o", tmp_path / "x.pinb"), "frame_9999.png", "640x480", "1920x1080")
+    few = tmp_path / "few"
+    few.mkdir()
+    for f in sorted((root / "good").glob("*.png"))[:MIN_FRAMES - 3]:
+        shutil.copy(f, few / f.name)
+    assert_user_error(run("commission", bundle, few, "-o", tmp_path / "x.pinb"), f"needs at least {MIN_FRAMES}")
+    assert not (tmp_path / "x.pinb").exists()
+
+
+def test_frames_of_another_part_are_refused(cell, tmp_path):
+    root, _, _ = cell
+    led = make_part("led5mm")
+    held_out_frames(led, default_grasp(led, CELL.gripper), tmp_path / "led", frames=GOOD, seed=13)
+    p = run("commission", root / "header.pinb", tmp_path / "led", "-o", tmp_path / "x.pinb")
+    assert_user_error(p)
+    assert "frames show a straight part the bundle finds" in p.stderr or "no accept margin" in p.stderr
