@@ -39,9 +39,10 @@ from setup_tools.build.pin_models import GUARD_SIGMAS
 from setup_tools.commission.frames import Frame
 from setup_tools.sim.scene import turned_view
 
-TURN_FRAMES = 6  # frames the camera's turn is fitted on
+TURN_FRAMES = 8  # frames the camera's turn is fitted on
 TURN_STEP_DEG = 0.5  # the finite difference of that fit
 MAX_TURN_DEG = 6.0  # a larger turn is a calibration to redo, not a correction to learn
+TURN_CONDITION = 0.2  # a turn direction that moves the pins' readings less than this share of the best seen one is not fitted
 TURN_GAIN = 0.8  # the fit must lower the straight pins' mean |tip deviation| to this share, or it is not kept
 MIN_FRAMES = 12  # frames found and straight that commissioning learns from, at least
 FIND_MIN_SCORE = 0.35  # the score a frame must reach to be found while commissioning (the bundle's may be higher)
@@ -135,7 +136,7 @@ def _turned(manifest: dict, turn_deg) -> dict:
     return m
 
 
-def fit_camera_turn(bundle: Bundle, frames: list[Frame]) -> tuple[tuple[float, float], float, float]:
+def fit_camera_turn(bundle: Bundle, frames: list[Frame], readings: list[Reading]) -> tuple[tuple[float, float], float, float]:
     """((azimuth, elevation) deg, mean |tip deviation| before, after, mm): the turn of the camera about the
     centre of its view that makes the straight pins of ``frames`` read straight.
 
@@ -143,27 +144,33 @@ def fit_camera_turn(bundle: Bundle, frames: list[Frame]) -> tuple[tuple[float, f
     (a DE-9's tails 0.3-0.5 mm at 2 deg), alike on every frame: the part, held in a stable grasp, cannot
     tilt so, the camera can.  Its turn about the optical centre is a slip of the part and its roll a turn
     in the fingers, which no frame can tell from the robot's own; the turn about the view's centre it can.
-    Gauss-Newton on every pin's signed tip deviation, finite differences of ``TURN_STEP_DEG``; kept when it
+    Gauss-Newton on every pin's signed tip deviation, finite differences of ``TURN_STEP_DEG``, directions the
+    pins hardly see (``TURN_CONDITION``) left alone; kept when it
     lowers the mean |deviation| to ``TURN_GAIN`` of what it was, within ``MAX_TURN_DEG``.
     """
-    def signed(turn):
-        rs = read_all(Inspector(_with_manifest(bundle, _lenient(_turned(bundle.manifest, turn)))), frames)
+    def keyed(rs):
         return {(r.name, i): v for r in rs for i, v in r.signed.items()}
+
+    def signed(turn):
+        return keyed(read_all(Inspector(_with_manifest(bundle, _lenient(_turned(bundle.manifest, turn)))), frames))
 
     def mean_abs(d):
         return float(np.mean(np.abs(list(d.values())))) if d else np.inf
 
     turn = np.zeros(2)
-    at = signed(turn)
+    at = keyed(readings)
     start = best = mean_abs(at)
-    for _ in range(2):
+    for _ in range(3):
         probes = [signed(turn + TURN_STEP_DEG * e) for e in np.eye(2)]
         keys = [k for k in at if all(k in p for p in probes)]
         if len(keys) < 3:
             break
         y = np.array([at[k] for k in keys])
         jac = np.stack([[(p[k] - at[k]) / TURN_STEP_DEG for k in keys] for p in probes], axis=1)
-        step = np.linalg.lstsq(jac, -y, rcond=None)[0]
+        # a turn the pins cannot see (about an axis along parallel leads) stays as calibrated
+        u, sv, vt = np.linalg.svd(jac, full_matrices=False)
+        seen = sv > TURN_CONDITION * sv[0]
+        step = vt[seen].T @ ((u[:, seen].T @ -y) / sv[seen])
         new = turn + step
         if np.abs(new).max() > MAX_TURN_DEG:
             break
@@ -255,7 +262,7 @@ def commission(bundle: Bundle, frames: list[Frame], *, bundle_sha256: str = "") 
     good_frames = [f for f in frames if f.name in {r.name for r in good}]
 
     # the camera's turn off its calibrated pose, where the straight pins show one
-    turn, was, now = fit_camera_turn(bundle, good_frames[:TURN_FRAMES])
+    turn, was, now = fit_camera_turn(bundle, good_frames[:TURN_FRAMES], good[:TURN_FRAMES])
     m1 = _turned(m0, turn)
     if turn != (0.0, 0.0):
         changes.append(f"camera turned {turn[0]:+.2f} deg azimuth, {turn[1]:+.2f} deg elevation about the centre of its "
@@ -276,7 +283,7 @@ def commission(bundle: Bundle, frames: list[Frame], *, bundle_sha256: str = "") 
                            f"{new['bar_contrast']:.0f} grey levels)")
             p.update(new)
 
-    # the bias of the look: what straight pins read, median over the frames
+    # the bias of the look: what straight pins read, median over the frames; and their scatter about it
     second = read_all(Inspector(_with_manifest(bundle, _lenient(m1))), good_frames)
     bias = {}
     for p in pins:
@@ -286,27 +293,14 @@ def commission(bundle: Bundle, frames: list[Frame], *, bundle_sha256: str = "") 
             p["bar_offset_mm"] = float(p.get("bar_offset_mm", 0.0) + bias[p["index"]])
             if abs(bias[p["index"]]) >= 0.001:
                 changes.append(f"pin {p['index']}: bar offset {bias[p['index']]:+.3f} mm (straight pins' median reading)")
-
-    # the straight scatter with that look: guard band, accept limits
-    after_readings = read_all(Inspector(_with_manifest(bundle, _lenient(m1))), good_frames)
+    # a bar offset moves every station's centre alike: the tip reading by just as much
+    rms = max(float(np.sqrt(np.mean([(r.signed[i] - bias[i]) ** 2 for r in second if i in r.signed] or [0.0])))
+              for i in inspected)
     shortfall = float((m0["inspection"].get("setup") or {}).get("limit_bend_shortfall_mm", 0.0))
-    per_pin = {}
-    for i in inspected:
-        signed = np.array([r.signed[i] for r in after_readings if i in r.signed])
-        dev = np.array([r.deviation[i] for r in after_readings if i in r.deviation])
-        per_pin[i] = {"seen": len(dev) / len(after_readings),
-                      "rms": float(np.sqrt(np.mean(signed**2))) if len(signed) else 0.0,
-                      "max": float(dev.max()) if len(dev) else 0.0}
-    guard = GUARD_SIGMAS * max(v["rms"] for v in per_pin.values()) + shortfall
-    for i in inspected:
-        if per_pin[i]["max"] + guard >= allowed[i]:
-            raise UserError(f"pin {i}: straight scatter {per_pin[i]['max'] + guard:.3f} mm in this cell (largest straight "
-                            f"reading {per_pin[i]['max']:.3f} mm + guard band {guard:.3f} mm), allowed "
-                            f"{allowed[i]:.3f} mm: no accept margin")
+    guard = GUARD_SIGMAS * rms + shortfall
     old_guard = float(m0["inspection"]["guard_band_mm"])
     changes.append(f"guard band {old_guard:.4f} -> {guard:.4f} mm ({GUARD_SIGMAS:g} x the worst pin's straight RMS "
-                   f"{(guard - shortfall) / GUARD_SIGMAS:.4f} mm in this cell + the set-up's limit-bend shortfall "
-                   f"{shortfall:.4f} mm)")
+                   f"{rms:.4f} mm in this cell + the set-up's limit-bend shortfall {shortfall:.4f} mm)")
     m1["inspection"]["guard_band_mm"] = guard
     m1["inspection"]["guard_band_rule"] = (
         f"commissioned: {GUARD_SIGMAS:g} x the largest per-pin RMS tip deviation of the straight pins on "
@@ -314,15 +308,27 @@ def commission(bundle: Bundle, frames: list[Frame], *, bundle_sha256: str = "") 
     cutoffs = m1["inspection"].get("cutoffs") or {}
     if "metric" in cutoffs:
         cutoffs["metric"] = {"accept_at_most_mm": {str(p["index"]): p["allowed_deviation_mm"] - guard for p in pins}}
-
     # the good parts' scores: the minimum score, lowered where the cell's look scores lower than the render's
-    scores = [r.score for r in after_readings if r.found]
+    scores = [r.score for r in second if r.found]
     min_score = float(min(m0["search"]["min_score"], max(FIND_MIN_SCORE, min(scores) - SCORE_MARGIN)))
     if min_score < m0["search"]["min_score"]:
         changes.append(f"minimum score {m0['search']['min_score']:.2f} -> {min_score:.2f} (good parts' lowest "
                        f"{min(scores):.2f} in this cell)")
     m1["search"]["min_score"] = min_score
-    after = figures(read_all(Inspector(_with_manifest(bundle, m1)), good_frames), min_score, inspected)
+
+    # the commissioned bundle on the same frames, as the device runs it
+    final = read_all(Inspector(_with_manifest(bundle, m1)), good_frames)
+    per_pin = {}
+    for i in inspected:
+        signed = np.array([r.signed[i] for r in final if i in r.signed])
+        dev = np.array([r.deviation[i] for r in final if i in r.deviation])
+        per_pin[i] = {"seen": len(dev) / len(final), "rms": float(np.sqrt(np.mean(signed**2))) if len(signed) else 0.0,
+                      "max": float(dev.max()) if len(dev) else 0.0}
+        if per_pin[i]["max"] + guard >= allowed[i]:
+            raise UserError(f"pin {i}: straight scatter {per_pin[i]['max'] + guard:.3f} mm in this cell (largest straight "
+                            f"reading {per_pin[i]['max']:.3f} mm + guard band {guard:.3f} mm), allowed "
+                            f"{allowed[i]:.3f} mm: no accept margin")
+    after = figures(final, min_score, inspected)
 
     m1["schema_version"] = SCHEMA_VERSION
     m1["part"]["version"] = int(m0["part"]["version"]) + 1
