@@ -11,7 +11,9 @@ with their natural slips, show that look.  Commissioning measures them with the 
   (a highlight that sits beside the axis in this light), removed from ``bar_offset_mm``;
 - the guard band from the straight scatter the cell really shows (``GUARD_SIGMAS`` x the worst pin's
   RMS, plus the set-up's limit-bend shortfall), hence each pin's accept limit;
-- the minimum score from the good parts' scores (lowered only, never above the build's).
+- the minimum score from the good parts' scores (lowered only, never above the build's);
+- the camera's turn off its calibrated pose, where the straight pins show one
+  (``setup_tools.commission.camera_turn``), in ``inspection_pose.cam_T_g``.
 
 Frames are not all good: one the bundle cannot find is listed and left out; a bent part among them
 reads far from the other frames' distribution (robust: median and MAD over the frames, per pin, of the
@@ -22,9 +24,8 @@ accept margin under its allowed deviation.
 
 from __future__ import annotations
 
-import copy
 import datetime as _dt
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -36,39 +37,15 @@ from service.vision.pins.metric import PinModel, calibrate_pin_look
 from service.vision.pipeline import Inspector
 from service.vision.result import ResultCode
 from setup_tools.build.pin_models import GUARD_SIGMAS
+from setup_tools.commission.camera_turn import TURN_FRAMES, fit_camera_turn, turned
 from setup_tools.commission.frames import Frame
-from setup_tools.sim.scene import turned_view
+from setup_tools.commission.readings import FIND_MIN_SCORE, Reading, lenient, read_all, with_manifest
 
-TURN_FRAMES = 8  # frames the camera's turn is fitted on
-TURN_STEP_DEG = 0.5  # the finite difference of that fit
-MAX_TURN_DEG = 6.0  # a larger turn is a calibration to redo, not a correction to learn
-TURN_CONDITION = 0.2  # a turn direction that moves the pins' readings less than this share of the best seen one is not fitted
-TURN_GAIN = 0.8  # the fit must lower the straight pins' mean |tip deviation| to this share, or it is not kept
 MIN_FRAMES = 12  # frames found and straight that commissioning learns from, at least
-FIND_MIN_SCORE = 0.35  # the score a frame must reach to be found while commissioning (the bundle's may be higher)
 SCORE_MARGIN = 0.1  # the learned minimum score sits this far below the good parts' lowest
 BENT_SIGMAS = 6.0  # a pin this many robust sigmas from the frames' median reads bent ...
 BENT_SHARE = 0.3  # ... if also this share of its allowed deviation away
 _MIN_SIGMA_MM = 0.002  # a floor for the robust sigma (quantised readings on very clean frames)
-
-
-@dataclass(frozen=True)
-class Reading:
-    """One frame as the inspection read it: found?, score, and per inspected pin (signed tip deviation,
-    tilt against the others at the tip; None where the pin was not observable), mm."""
-
-    name: str
-    code: ResultCode
-    score: float
-    g_T_obj: np.ndarray | None
-    signed: dict = field(default_factory=dict)
-    relative: dict = field(default_factory=dict)
-    deviation: dict = field(default_factory=dict)
-    message: str = ""
-
-    @property
-    def found(self) -> bool:
-        return self.g_T_obj is not None
 
 
 @dataclass
@@ -81,21 +58,6 @@ class Commissioned:
     changes: list
     excluded: list
     figures: dict
-
-
-def read_all(inspector: Inspector, frames: list[Frame]) -> list[Reading]:
-    """Every frame's first view through the device's inspection."""
-    out = []
-    for f in frames:
-        r = inspector.inspect(f.images[0])
-        signed, relative, deviation = {}, {}, {}
-        for p in r.pins:
-            if p.observable and p.tip_deviation_mm is not None:
-                signed[p.index], relative[p.index] = p.scores["signed_mm"], p.scores["relative_mm"]
-                deviation[p.index] = p.tip_deviation_mm
-        pose = None if r.g_T_obj is None else np.reshape(r.g_T_obj, (4, 4))
-        out.append(Reading(f.name, r.code, float(r.match_score), pose, signed, relative, deviation, r.message))
-    return out
 
 
 def bent_frames(readings: list[Reading], allowed_mm: dict) -> dict:
@@ -117,70 +79,6 @@ def bent_frames(readings: list[Reading], allowed_mm: dict) -> dict:
                     worst[name] = (excess, f"pin {index} reads bent: {what} {x:+.3f} mm, the frames' median {med:+.3f} mm "
                                            f"(robust sigma {sigma:.3f} mm)")
     return {name: why for name, (_, why) in worst.items()}
-
-
-def _with_manifest(bundle: Bundle, manifest: dict) -> Bundle:
-    return replace(bundle, manifest=manifest)
-
-
-def _lenient(manifest: dict) -> dict:
-    """The manifest with the finding score lowered to ``FIND_MIN_SCORE`` (never raised)."""
-    m = copy.deepcopy(manifest)
-    m["search"]["min_score"] = min(m["search"]["min_score"], FIND_MIN_SCORE)
-    return m
-
-
-def _turned(manifest: dict, turn_deg) -> dict:
-    m = copy.deepcopy(manifest)
-    m["inspection_pose"]["cam_T_g"] = turned_view(np.asarray(manifest["inspection_pose"]["cam_T_g"]), *turn_deg).tolist()
-    return m
-
-
-def fit_camera_turn(bundle: Bundle, frames: list[Frame], readings: list[Reading]) -> tuple[tuple[float, float], float, float]:
-    """((azimuth, elevation) deg, mean |tip deviation| before, after, mm): the turn of the camera about the
-    centre of its view that makes the straight pins of ``frames`` read straight.
-
-    A camera a few degrees off its calibrated pose sees the pins shifted against the body by parallax
-    (a DE-9's tails 0.3-0.5 mm at 2 deg), alike on every frame: the part, held in a stable grasp, cannot
-    tilt so, the camera can.  Its turn about the optical centre is a slip of the part and its roll a turn
-    in the fingers, which no frame can tell from the robot's own; the turn about the view's centre it can.
-    Gauss-Newton on every pin's signed tip deviation, finite differences of ``TURN_STEP_DEG``, directions the
-    pins hardly see (``TURN_CONDITION``) left alone; kept when it
-    lowers the mean |deviation| to ``TURN_GAIN`` of what it was, within ``MAX_TURN_DEG``.
-    """
-    def keyed(rs):
-        return {(r.name, i): v for r in rs for i, v in r.signed.items()}
-
-    def signed(turn):
-        return keyed(read_all(Inspector(_with_manifest(bundle, _lenient(_turned(bundle.manifest, turn)))), frames))
-
-    def mean_abs(d):
-        return float(np.mean(np.abs(list(d.values())))) if d else np.inf
-
-    turn = np.zeros(2)
-    at = keyed(readings)
-    start = best = mean_abs(at)
-    for _ in range(3):
-        probes = [signed(turn + TURN_STEP_DEG * e) for e in np.eye(2)]
-        keys = [k for k in at if all(k in p for p in probes)]
-        if len(keys) < 3:
-            break
-        y = np.array([at[k] for k in keys])
-        jac = np.stack([[(p[k] - at[k]) / TURN_STEP_DEG for k in keys] for p in probes], axis=1)
-        # a turn the pins cannot see (about an axis along parallel leads) stays as calibrated
-        u, sv, vt = np.linalg.svd(jac, full_matrices=False)
-        seen = sv > TURN_CONDITION * sv[0]
-        step = vt[seen].T @ ((u[:, seen].T @ -y) / sv[seen])
-        new = turn + step
-        if np.abs(new).max() > MAX_TURN_DEG:
-            break
-        trial = signed(new)
-        if mean_abs(trial) >= best:
-            break
-        turn, at, best = new, trial, mean_abs(trial)
-    if best > TURN_GAIN * start:
-        return (0.0, 0.0), start, start
-    return (float(turn[0]), float(turn[1])), start, best
 
 
 def learn_looks(frames: list[Frame], readings: list[Reading], inspector: Inspector, pins: list[dict]) -> dict:
@@ -235,6 +133,12 @@ def figures(readings: list[Reading], min_score: float, inspected: list[int]) -> 
             "score_median": round(float(np.median(scores)), 3) if scores else None, "pins": pins}
 
 
+def _enough(used: int, frames: int, why: str) -> None:
+    if used < MIN_FRAMES:
+        raise UserError(f"{used} of {frames} frames show a straight part the bundle finds ({why}); commissioning "
+                        f"needs at least {MIN_FRAMES}")
+
+
 def commission(bundle: Bundle, frames: list[Frame], *, bundle_sha256: str = "") -> Commissioned:
     """The next version of ``bundle`` commissioned on ``frames`` (good parts in the cell); ``UserError`` when
     the frames cannot support it."""
@@ -245,7 +149,7 @@ def commission(bundle: Bundle, frames: list[Frame], *, bundle_sha256: str = "") 
     pins0 = m0["pins"]
     inspected = [p["index"] for p in pins0 if p.get("inspect", True)]
     allowed = {p["index"]: float(p["allowed_deviation_mm"]) for p in pins0 if p.get("inspect", True)}
-    finder = Inspector(_with_manifest(bundle, _lenient(m0)))
+    finder = Inspector(with_manifest(bundle, lenient(m0)))
     readings = read_all(finder, frames)
     excluded = [{"frame": r.name, "reason": f"part not found: {r.message or r.code.name.lower()}"}
                 for r in readings if not r.found]
@@ -253,21 +157,18 @@ def commission(bundle: Bundle, frames: list[Frame], *, bundle_sha256: str = "") 
     bent = bent_frames(found, allowed)
     excluded += [{"frame": name, "reason": why} for name, why in bent.items()]
     good = [r for r in found if r.name not in bent]
-    if len(good) < MIN_FRAMES:
-        raise UserError(f"{len(good)} of {len(frames)} frames show a straight part the bundle finds "
-                        f"({len(readings) - len(found)} not found, {len(bent)} bent); commissioning needs at least "
-                        f"{MIN_FRAMES}")
+    _enough(len(good), len(frames), f"{len(readings) - len(found)} not found, {len(bent)} bent")
     before = figures(good, m0["search"]["min_score"], inspected)
     changes = []
     good_frames = [f for f in frames if f.name in {r.name for r in good}]
 
     # the camera's turn off its calibrated pose, where the straight pins show one
     turn, was, now = fit_camera_turn(bundle, good_frames[:TURN_FRAMES], good[:TURN_FRAMES])
-    m1 = _turned(m0, turn)
+    m1 = turned(m0, turn)
     if turn != (0.0, 0.0):
         changes.append(f"camera turned {turn[0]:+.2f} deg azimuth, {turn[1]:+.2f} deg elevation about the centre of its "
                        f"view (straight pins' mean |tip deviation| {was:.3f} -> {now:.3f} mm)")
-        finder = Inspector(_with_manifest(bundle, _lenient(m1)))
+        finder = Inspector(with_manifest(bundle, lenient(m1)))
         good = read_all(finder, good_frames)
 
     # the bar's look the cell shows, where it differs from the render's
@@ -284,7 +185,14 @@ def commission(bundle: Bundle, frames: list[Frame], *, bundle_sha256: str = "") 
             p.update(new)
 
     # the bias of the look: what straight pins read, median over the frames; and their scatter about it
-    second = read_all(Inspector(_with_manifest(bundle, _lenient(m1))), good_frames)
+    second = read_all(Inspector(with_manifest(bundle, lenient(m1))), good_frames)
+    # a bend that the camera's turn or the render's look hid reads out now
+    later = bent_frames(second, allowed)
+    if later:
+        excluded += [{"frame": name, "reason": why} for name, why in later.items()]
+        second = [r for r in second if r.name not in later]
+        good_frames = [f for f in good_frames if f.name not in later]
+        _enough(len(second), len(frames), f"{len(excluded)} left out")
     bias = {}
     for p in pins:
         d = [r.signed[p["index"]] for r in second if p["index"] in r.signed]
@@ -304,7 +212,7 @@ def commission(bundle: Bundle, frames: list[Frame], *, bundle_sha256: str = "") 
     m1["inspection"]["guard_band_mm"] = guard
     m1["inspection"]["guard_band_rule"] = (
         f"commissioned: {GUARD_SIGMAS:g} x the largest per-pin RMS tip deviation of the straight pins on "
-        f"{len(good)} frames of the cell + the set-up's limit-bend shortfall")
+        f"{len(second)} frames of the cell + the set-up's limit-bend shortfall")
     cutoffs = m1["inspection"].get("cutoffs") or {}
     if "metric" in cutoffs:
         cutoffs["metric"] = {"accept_at_most_mm": {str(p["index"]): p["allowed_deviation_mm"] - guard for p in pins}}
@@ -317,7 +225,7 @@ def commission(bundle: Bundle, frames: list[Frame], *, bundle_sha256: str = "") 
     m1["search"]["min_score"] = min_score
 
     # the commissioned bundle on the same frames, as the device runs it
-    final = read_all(Inspector(_with_manifest(bundle, m1)), good_frames)
+    final = read_all(Inspector(with_manifest(bundle, m1)), good_frames)
     per_pin = {}
     for i in inspected:
         signed = np.array([r.signed[i] for r in final if i in r.signed])
@@ -339,7 +247,7 @@ def commission(bundle: Bundle, frames: list[Frame], *, bundle_sha256: str = "") 
         "from_sha256": bundle_sha256,
         "created": now,
         "frames": len(frames),
-        "frames_used": len(good),
+        "frames_used": len(second),
         "frame_sha256": [s for f in frames for s in f.sha256],
         "excluded": excluded,
         "camera_turn_deg": [round(turn[0], 4), round(turn[1], 4)],

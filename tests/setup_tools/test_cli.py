@@ -1,28 +1,15 @@
 """The command lines as a user runs them: real processes, exit codes, one-line errors, --json."""
 
 import json
-import subprocess
-import sys
 
 import numpy as np
 import pytest
+from command_line import assert_user_error, run
 
 from setup_tools.cad.loading import read_cad
 from setup_tools.cell.description import default_cell
 from setup_tools.cell.grasp import default_grasp
 from setup_tools.parts import make_part
-
-
-def run(*args, module="setup_tools.cli"):
-    return subprocess.run([sys.executable, "-m", module, *map(str, args)], capture_output=True, text=True, timeout=120)
-
-
-def assert_user_error(p, *fragments):
-    assert p.returncode == 2, p.stderr
-    lines = p.stderr.strip().splitlines()
-    assert len(lines) == 1 and "Traceback" not in p.stderr, p.stderr
-    for f in fragments:
-        assert f in lines[0], lines[0]
 
 
 def test_parts_list_json_names_every_family():

@@ -3,12 +3,11 @@
 
 import json
 import shutil
-import subprocess
-import sys
 
 import cv2
 import numpy as np
 import pytest
+from command_line import assert_user_error, run
 
 from service.bundle.archive import read_bundle
 from service.bundle.contract import SCHEMA_VERSION
@@ -23,19 +22,6 @@ from setup_tools.sim.simulate import BendRange, SimulationSpec, simulate_set
 CELL = default_cell()
 TURN = (1.0, -1.0)  # deg: the real camera off its calibrated pose
 GOOD = 14
-
-
-def run(*args):
-    return subprocess.run([sys.executable, "-m", "setup_tools.cli", *map(str, args)], capture_output=True, text=True,
-                          timeout=120)
-
-
-def assert_user_error(p, *fragments):
-    assert p.returncode == 2, p.stderr
-    lines = p.stderr.strip().splitlines()
-    assert len(lines) == 1 and "Traceback" not in p.stderr, p.stderr
-    for f in fragments:
-        assert f in lines[0], lines[0]
 
 
 def held_out_frames(part, grasp, out, *, frames, seed, bends=BendRange()):

@@ -1,0 +1,73 @@
+"""The camera a few degrees off its calibrated pose: the turn that makes the cell's straight pins read straight."""
+
+from __future__ import annotations
+
+import copy
+
+import numpy as np
+
+from service.bundle.archive import Bundle
+from service.vision.pipeline import Inspector
+from setup_tools.commission.frames import Frame
+from setup_tools.commission.readings import Reading, lenient, read_all, with_manifest
+from setup_tools.sim.scene import turned_view
+
+TURN_FRAMES = 8  # frames the camera's turn is fitted on
+TURN_STEP_DEG = 0.5  # the finite difference of that fit
+MAX_TURN_DEG = 6.0  # a larger turn is a calibration to redo, not a correction to learn
+TURN_CONDITION = 0.2  # a turn direction that moves the pins' readings less than this share of the best seen one is not fitted
+TURN_GAIN = 0.8  # the fit must lower the straight pins' mean |tip deviation| to this share, or it is not kept
+
+
+def turned(manifest: dict, turn_deg) -> dict:
+    """The manifest with its camera turned by (azimuth, elevation) ``turn_deg`` about the centre of its view."""
+    m = copy.deepcopy(manifest)
+    m["inspection_pose"]["cam_T_g"] = turned_view(np.asarray(manifest["inspection_pose"]["cam_T_g"]), *turn_deg).tolist()
+    return m
+
+
+def fit_camera_turn(bundle: Bundle, frames: list[Frame], readings: list[Reading]) -> tuple[tuple[float, float], float, float]:
+    """((azimuth, elevation) deg, mean |tip deviation| before, after, mm): the turn of the camera about the
+    centre of its view that makes the straight pins of ``frames`` read straight.
+
+    A camera a few degrees off its calibrated pose sees the pins shifted against the body by parallax
+    (a DE-9's tails 0.3-0.5 mm at 2 deg), alike on every frame: the part, held in a stable grasp, cannot
+    tilt so, the camera can.  Its turn about the optical centre is a slip of the part and its roll a turn
+    in the fingers, which no frame can tell from the robot's own; the turn about the view's centre it can.
+    Gauss-Newton on every pin's signed tip deviation, finite differences of ``TURN_STEP_DEG``, directions the
+    pins hardly see (``TURN_CONDITION``) left alone; kept when it
+    lowers the mean |deviation| to ``TURN_GAIN`` of what it was, within ``MAX_TURN_DEG``.
+    """
+    def keyed(rs):
+        return {(r.name, i): v for r in rs for i, v in r.signed.items()}
+
+    def signed(turn):
+        return keyed(read_all(Inspector(with_manifest(bundle, lenient(turned(bundle.manifest, turn)))), frames))
+
+    def mean_abs(d):
+        return float(np.mean(np.abs(list(d.values())))) if d else np.inf
+
+    turn = np.zeros(2)
+    at = keyed(readings)
+    start = best = mean_abs(at)
+    for _ in range(3):
+        probes = [signed(turn + TURN_STEP_DEG * e) for e in np.eye(2)]
+        keys = [k for k in at if all(k in p for p in probes)]
+        if len(keys) < 3:
+            break
+        y = np.array([at[k] for k in keys])
+        jac = np.stack([[(p[k] - at[k]) / TURN_STEP_DEG for k in keys] for p in probes], axis=1)
+        # a turn the pins cannot see (about an axis along parallel leads) stays as calibrated
+        u, sv, vt = np.linalg.svd(jac, full_matrices=False)
+        seen = sv > TURN_CONDITION * sv[0]
+        step = vt[seen].T @ ((u[:, seen].T @ -y) / sv[seen])
+        new = turn + step
+        if np.abs(new).max() > MAX_TURN_DEG:
+            break
+        trial = signed(new)
+        if mean_abs(trial) >= best:
+            break
+        turn, at, best = new, trial, mean_abs(trial)
+    if best > TURN_GAIN * start:
+        return (0.0, 0.0), start, start
+    return (float(turn[0]), float(turn[1])), start, best
