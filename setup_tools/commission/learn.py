@@ -202,10 +202,16 @@ def commission(bundle: Bundle, frames: list[Frame], *, bundle_sha256: str = "") 
             if abs(bias[p["index"]]) >= 0.001:
                 changes.append(f"pin {p['index']}: bar offset {bias[p['index']]:+.3f} mm (straight pins' median reading)")
     # a bar offset moves every station's centre alike: the tip reading by just as much
-    rms = max(float(np.sqrt(np.mean([(r.signed[i] - bias[i]) ** 2 for r in second if i in r.signed] or [0.0])))
-              for i in inspected)
+    pin_rms = {i: float(np.sqrt(np.mean([(r.signed[i] - bias[i]) ** 2 for r in second if i in r.signed] or [0.0])))
+               for i in inspected}
+    rms = max(pin_rms.values())
     shortfall = float((m0["inspection"].get("setup") or {}).get("limit_bend_shortfall_mm", 0.0))
     guard = GUARD_SIGMAS * rms + shortfall
+    worst = max(inspected, key=lambda i: GUARD_SIGMAS * pin_rms[i] + shortfall - allowed[i])
+    if guard >= allowed[worst]:
+        raise UserError(f"pin {worst}: straight scatter {GUARD_SIGMAS * pin_rms[worst] + shortfall:.3f} mm in this cell "
+                        f"({GUARD_SIGMAS:g} x its RMS {pin_rms[worst]:.4f} mm + the set-up's limit-bend shortfall), "
+                        f"allowed {allowed[worst]:.3f} mm: no accept margin")
     old_guard = float(m0["inspection"]["guard_band_mm"])
     changes.append(f"guard band {old_guard:.4f} -> {guard:.4f} mm ({GUARD_SIGMAS:g} x the worst pin's straight RMS "
                    f"{rms:.4f} mm in this cell + the set-up's limit-bend shortfall {shortfall:.4f} mm)")
