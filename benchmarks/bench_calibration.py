@@ -159,12 +159,14 @@ def main() -> None:
             c = r["correction"]
             print(
                 f"seed {seed}: fx {r['fx_pct']:+.4f} % fy {r['fy_pct']:+.4f} % cx {r['cx_px']:+.3f} cy {r['cy_px']:+.3f} px "
-                f"dist {r['dist_px_inner80']:.3f}/{r['dist_px_full']:.3f} px | hand-eye {r['he_trans_mm']:.4f} mm {r['he_rot_deg']:.4f} deg "
+                f"dist {r['dist_px_inner80']:.3f}/{r['dist_px_full']:.3f} px | "
+                f"hand-eye {r['he_trans_mm']:.4f} mm {r['he_rot_deg']:.4f} deg "
                 f"(from {r['he_start']}) | cam_T_g {r['cam_T_g_trans_mm']:.4f} mm {r['cam_T_g_rot_deg']:.4f} deg | "
                 f"correction dx dy dth nominal {np.round(c['nominal'], 4).tolist()} taught {np.round(c['taught'], 4).tolist()} | "
                 f"{r['seconds']['render']:.1f}+{r['seconds']['intrinsics']:.1f}+{r['seconds']['hand_eye']:.2f} s", flush=True,
             )
-    keys = ["fx_pct", "fy_pct", "cx_px", "cy_px", "dist_px_inner80", "dist_px_full", "he_trans_mm", "he_rot_deg", "cam_T_g_trans_mm", "cam_T_g_rot_deg"]
+    keys = ["fx_pct", "fy_pct", "cx_px", "cy_px", "dist_px_inner80", "dist_px_full",
+            "he_trans_mm", "he_rot_deg", "cam_T_g_trans_mm", "cam_T_g_rot_deg"]
     med = {k: statistics.median(abs(r[k]) for r in rows) for k in keys}
     worst = {k: max(abs(r[k]) for r in rows) for k in keys}
     corr = {m: [statistics.median(abs(r["correction"][m][i]) for r in rows) for i in range(3)] for m in ("nominal", "taught")}
@@ -173,7 +175,8 @@ def main() -> None:
         print(json.dumps({"seeds": rows, "median_abs": med, "max_abs": worst, "correction_median_abs": corr, "sensitivity": sens}))
         return
     print(f"\n{args.views} views, noise {args.noise:g}, blur {args.blur:g} px, {args.seeds} seeds: median |error| (max)")
-    print("| focal fx / fy (%) | cx / cy (px) | distortion, inner 80 % / full image (px) | hand-eye translation (mm) | hand-eye rotation (deg) | cam_T_g translation (mm) / rotation (deg) |")
+    print("| focal fx / fy (%) | cx / cy (px) | distortion, inner 80 % / full image (px) "
+          "| hand-eye translation (mm) | hand-eye rotation (deg) | cam_T_g translation (mm) / rotation (deg) |")
     print("|---|---|---|---|---|---|")
     print(
         f"| {med['fx_pct']:.4f} / {med['fy_pct']:.4f} ({max(worst['fx_pct'], worst['fy_pct']):.4f}) "
@@ -184,7 +187,8 @@ def main() -> None:
     )
     print(f"resulting correction error at slip {SLIP}: nominal reference dx dy dth {np.round(corr['nominal'], 4).tolist()}, "
           f"taught reference {np.round(corr['taught'], 4).tolist()} (mm, mm, deg; median |error|)")
-    print(f"\nEffect of one calibration error on the correction at slip dx {SLIP[0]} mm, dy {SLIP[1]} mm, dtheta {SLIP[2]} deg (front view, 150 mm):")
+    print(f"\nEffect of one calibration error on the correction at slip dx {SLIP[0]} mm, dy {SLIP[1]} mm, "
+          f"dtheta {SLIP[2]} deg (front view, 150 mm):")
     print("| calibration error | dx / dy / dtheta vs nominal grasp (mm, mm, deg) | vs taught reference |")
     print("|---|---|---|")
     for s in sens:

@@ -390,8 +390,9 @@ def compare(args) -> None:
                 cells.append(f"{statistics.median(r['device_cycle_ms_median'] for r in runs):.1f}")
                 if args.baseline:
                     cells.append(f"{statistics.median(r['device_cycle_ms_median'] for r in per['baseline']):.1f}")
-                cells += [f"{statistics.median(r['start_s'] for r in runs):.2f} / {statistics.median(r['kernels_warm_s'] for r in runs):.2f}",
-                          json.dumps(runs[0]["codes"])]
+                start_s = statistics.median(r["start_s"] for r in runs)
+                warm_s = statistics.median(r["kernels_warm_s"] for r in runs)
+                cells += [f"{start_s:.2f} / {warm_s:.2f}", json.dumps(runs[0]["codes"])]
                 if args.baseline:
                     cells.append(json.dumps(per["baseline"][0]["codes"]))
                 print(f"| {name} | " + " | ".join(cells) + " |", flush=True)

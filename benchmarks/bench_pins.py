@@ -256,7 +256,8 @@ def main() -> None:
         two = sum(p["part_rejected"] or math.sqrt(max(p["tip_deviation_mm"] ** 2 - p["in_view_mm"] ** 2, 0.0)) > p["allowed_mm"] - g
                   for p, g in sel)
         directions.append({"bin_deg": [lo_deg, hi_deg], "bends": len(sel), "one_view": one, "two_views": two})
-        print(f"| {lo_deg}-{hi_deg} | {len(sel)} | {one} ({100 * one / max(len(sel), 1):.0f} %) | {two} ({100 * two / max(len(sel), 1):.0f} %) |")
+        print(f"| {lo_deg}-{hi_deg} | {len(sel)} | {one} ({100 * one / max(len(sel), 1):.0f} %) "
+              f"| {two} ({100 * two / max(len(sel), 1):.0f} %) |")
 
     print("\nthe paper's gradient check (max bent / min straight): "
           + ", ".join(f"{n} {a:.2f} / {b:.2f}" for n, (a, b) in PAPER.items()))

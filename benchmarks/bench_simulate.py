@@ -80,9 +80,10 @@ def main() -> None:
                       f"({s['frames_per_s']:.1f} frames/s)", flush=True)
             med = statistics.median(seconds)
             rows.append((name, len(part.faces), jitter, render_ms(part, cell, grasp, jitter=jitter), args.frames / med, med))
-    print("\n| part | triangles | anti-aliasing passes | render only, ms (median) | frames/s, whole set (median of runs) | 200-frame set, s |")
+    print("\n| part | triangles | anti-aliasing passes | render only, ms (median) "
+          "| frames/s, whole set (median of runs) | 200-frame set, s |")
     print("|---|---|---|---|---|---|")
-    for name, tris, jitter, rms, fps, med in rows:
+    for name, tris, jitter, rms, fps, _set_s in rows:
         print(f"| {name} | {tris} | {jitter} | {rms:.1f} | {fps:.1f} | {200 / fps:.1f} |")
 
 

@@ -139,7 +139,7 @@ def bench_part(name: str, args) -> dict:
         # bent parts, the bend at phi to the first view's line of sight
         caught = {b: [0, 0, 0] for b in BINS[:-1]}  # bin: [parts, caught one view, caught two views]
         pose0 = cell.pose(names[0])
-        for i in range(args.bent):
+        for _ in range(args.bent):
             pin = part.pins[int(rng.integers(len(part.pins)))]
             limit = next(p["allowed_deviation_mm"] for p in m["pins"] if p["index"] == pin.index)
             phi = float(rng.uniform(0, 90))

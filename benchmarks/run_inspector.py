@@ -77,7 +77,8 @@ def time_inspections(bundle_path: str, set_dir: str, frames: int) -> dict:
         frame = model.prepare(image)
         model.polish(frame, model.match(frame))
         pose_cpu.append(1000 * (time.thread_time() - t))
-    return {"start_s": start_s, "pose_cpu_ms": pose_cpu, "compiled": compiled, "warm_s": warm_s, "loaded_mb": loaded_mb, "rss_loaded_mb": rss_loaded,
+    return {"start_s": start_s, "pose_cpu_ms": pose_cpu, "compiled": compiled, "warm_s": warm_s,
+            "loaded_mb": loaded_mb, "rss_loaded_mb": rss_loaded,
             "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, "pose_ms": pose,
             "pins_ms": pins, "inspect_ms": total, "inspect_cpu_ms": cpu, "codes": codes}
 

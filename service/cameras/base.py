@@ -57,7 +57,7 @@ class Camera(ABC):
         picture.  File sources override it to show the frame the next trigger gets without using it up."""
         return self.grab(after_ns=time.monotonic_ns(), timeout_s=timeout_s)
 
-    def prefetch(self) -> None:
+    def prefetch(self) -> None:  # noqa: B027 - an optional hook, empty by design: a live camera has nothing to prepare
         """Prepare the next frame while this one is inspected (file sources decode ahead); may do nothing.
 
         Called on the camera's thread right after a grab; errors are ignored here

@@ -87,8 +87,10 @@ def add_commands(sub) -> None:
     p.add_argument("--activate", action="store_true", help="make it the part's active version")
     p.add_argument("--host", help="install on this device instead, through the system's scp and ssh")
     action("list", _bundle_list, "installed parts and versions, the active one marked")
-    for name, func, help in (("activate", _bundle_activate, "make an installed version active (the daemon takes it before its next trigger)"),
-                             ("remove", _bundle_remove, "delete an installed version (never the active one)")):
+    for name, func, help in (
+        ("activate", _bundle_activate, "make an installed version active (the daemon takes it before its next trigger)"),
+        ("remove", _bundle_remove, "delete an installed version (never the active one)"),
+    ):
         p = action(name, func, help)
         p.add_argument("part")
         p.add_argument("version", type=int)

@@ -46,7 +46,8 @@ def _inspect(args) -> Report:
             rows[-1]["overlay"] = str(picture)
         verdict = "ACCEPT" if r.accept else f"REJECT {r.code.name.lower()}"
         tilt = f"  tilt {r.tilt_deg:.2f} deg" if views > 1 else ""
-        lines.append(f"{group[0].name}: {verdict}  dx {r.correction_dx_mm:+.3f} mm  dy {r.correction_dy_mm:+.3f} mm  dtheta {r.correction_dtheta_deg:+.3f} deg{tilt}  "
+        lines.append(f"{group[0].name}: {verdict}  dx {r.correction_dx_mm:+.3f} mm  dy {r.correction_dy_mm:+.3f} mm  "
+                     f"dtheta {r.correction_dtheta_deg:+.3f} deg{tilt}  "
                      f"score {r.match_score:.2f}  {r.timings_ms.get('total', 0):.0f} ms" + (f"  ({r.message})" if r.message else ""))
     accepted = sum(r["accept"] for r in rows)
     lines.append(f"{accepted}/{len(rows)} accepted")

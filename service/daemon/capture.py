@@ -178,7 +178,8 @@ class Capture:
         name = f"frame_{s.taken:04d}"
         s.taken += 1
         self._pending += 1
-        record = {k: result.get(k) for k in ("result_id", "tag", "code_name", "accept", "correction_dx_mm", "correction_dy_mm", "correction_dtheta_deg",
+        record = {k: result.get(k) for k in ("result_id", "tag", "code_name", "accept",
+                                              "correction_dx_mm", "correction_dy_mm", "correction_dtheta_deg",
                                               "match_score", "worst_pin_score", "failed_pins", "message", "at")}
         self._spawn(self._save(s, name, list(frames), record))
 

@@ -121,7 +121,8 @@ SCHEMA = Section(
                                       doc="addresses/networks that may write (the PLC); also the unit's IPAddressAllow="),
                 "read_allow": ListOf(Value("str", check=_network), default=list,
                                      doc="further addresses/networks that may connect read-only (HMI); 0.0.0.0/0 = any IPv4"),
-                "max_connections": Value("int", 16, check=_connections, doc="open TCP connections; at the limit the oldest unused one is closed"),
+                "max_connections": Value("int", 16, check=_connections,
+                                         doc="open TCP connections; at the limit the oldest unused one is closed"),
                 "max_connections_per_source": Value("int", 4, check=_connections,
                                                     doc="open TCP connections from one address; beyond, its own least used one is closed"),
                 "idle_timeout_s": Value("number", 60.0, check=positive, doc="a connection without a request for this long is closed"),
@@ -150,7 +151,8 @@ SCHEMA = Section(
                 {
                     "number": Value("int", check=_recipe_number, doc="the PLC's RECIPE value"),
                     "bundle": Value("str", "", doc="part bundle file (.pinb); or part:"),
-                    "part": Value("str", "", check=_part_id, doc="part id: its active version in the bundle store (pinspect bundle activate)"),
+                    "part": Value("str", "", check=_part_id,
+                                  doc="part id: its active version in the bundle store (pinspect bundle activate)"),
                     "min_score": Value("number", None, check=_score,
                                        doc="minimum match score 0..1 for this recipe; null = the bundle's own (search.min_score)"),
                 }

@@ -79,7 +79,8 @@ class ModbusEndpoint:
         self.tcp_address = self.tcp.address
         t = self.tcp.settings
         log.info("modbus tcp listening on %s:%d (units %s, writes from %s, read-only from %s, at most %d connections)",
-                 *self.tcp_address, ", ".join(map(str, sorted(t.unit_ids))), _networks(t.write_allow), _networks(t.read_allow), t.max_connections)
+                 *self.tcp_address, ", ".join(map(str, sorted(t.unit_ids))),
+                 _networks(t.write_allow), _networks(t.read_allow), t.max_connections)
         if self._rtu is not None:
             if not await self._open_rtu(report=True):
                 self._rtu_task = asyncio.create_task(self._retry_rtu(), name="modbus-rtu-retry")

@@ -87,7 +87,8 @@ class TcpSettings:
     @classmethod
     def from_config(cls, m: dict, *, other_fds: int = 0) -> "TcpSettings":
         """From the validated ``modbus:`` section (addresses and networks as strings)."""
-        return cls(m["host"], m["port"], frozenset((m["unit_id"], *m["accept_unit_ids"])), _networks(m["write_allow"]), _networks(m["read_allow"]),
+        return cls(m["host"], m["port"], frozenset((m["unit_id"], *m["accept_unit_ids"])),
+                   _networks(m["write_allow"]), _networks(m["read_allow"]),
                    m["max_connections"], m["idle_timeout_s"], m["max_connections_per_source"], other_fds)
 
 

@@ -111,7 +111,8 @@ def _band(result: InspectionResult, width: int) -> np.ndarray:
     verdict = "ACCEPT" if result.accept else f"REJECT {result.code.name}"
     lines = [f"{verdict} (RESULT_CODE {int(result.code)})   match score {result.match_score:.3f}   "
              f"WORST_PIN {result.worst_pin_score:.2f}   failed pins {list(result.failed_pins) or 'none'}",
-             f"correction dx {result.correction_dx_mm:+.3f} mm   dy {result.correction_dy_mm:+.3f} mm   dtheta {result.correction_dtheta_deg:+.3f} deg"]
+             f"correction dx {result.correction_dx_mm:+.3f} mm   dy {result.correction_dy_mm:+.3f} mm   "
+             f"dtheta {result.correction_dtheta_deg:+.3f} deg"]
     if result.message:
         lines.append(result.message[:160])
     band = np.zeros((22 * len(lines) + 10, width, 3), np.uint8)

@@ -2,7 +2,8 @@
 
 The found pose is first refitted with the whole leads (``MatchModel.polish``; a lead that disagrees
 with the rest, a bent one, is left out), then the pins are judged at it (``service.vision.pins.metric``:
-the metric verdict; the paper's four scores, ``pins.scores``, reported beside it).  When pins fail, the pose is a suspect too: on a part whose body hides in the fingers a wrong angle
+the metric verdict; the paper's four scores, ``pins.scores``, reported beside it).
+When pins fail, the pose is a suspect too: on a part whose body hides in the fingers a wrong angle
 makes straight leads look bent, or pushes a lead out of its corridor.  The pose from the whole-pin
 search is the second opinion, kept only if every pin is straight there *and* the pins agree with each
 other (``pins_agree``: each one's tilt against the others, which no pose changes, within half the

@@ -14,7 +14,8 @@ from collections import Counter, deque
 from service.daemon.state import dumps
 from service.vision.result import ResultCode
 
-ROW_KEYS = ("result_id", "tag", "recipe", "code", "code_name", "accept", "correction_dx_mm", "correction_dy_mm", "correction_dtheta_deg", "match_score",
+ROW_KEYS = ("result_id", "tag", "recipe", "code", "code_name", "accept",
+            "correction_dx_mm", "correction_dy_mm", "correction_dtheta_deg", "match_score",
             "worst_pin_score", "failed_pins", "cycle_ms", "error_code", "message", "at")
 
 

@@ -51,7 +51,8 @@ def write_hand_eye(cell_path: str | Path, base_T_cam: np.ndarray) -> dict:
     written = {}
     with_tcp = [p for p in cell.inspection_poses if p.base_T_tcp is not None]
     if with_tcp and cell.tcp_T_g is None:
-        raise ConfigError(f"{path}: robot.tcp_T_g: missing: cam_T_g of the inspection poses needs the grasp frame on the tool (from the gripper's drawing)")
+        raise ConfigError(f"{path}: robot.tcp_T_g: missing: cam_T_g of the inspection poses needs the grasp frame on the tool "
+                          "(from the gripper's drawing)")
     cam_T_base = T.invert(base_T_cam)
     for pose, entry in zip(cell.inspection_poses, raw.get("inspection_poses") or []):
         if pose.base_T_tcp is None:

@@ -137,7 +137,8 @@ def match_poses(poses: list[RobotPose], images: list[str], *, source: str) -> li
         by_name = {Path(p.image).name: p.base_T_tcp for p in poses}
         lacking = [i for i in images if Path(i).name not in by_name]
         if lacking:
-            raise UserError(f"{source}: no robot pose for {len(lacking)} image(s): {', '.join(Path(i).name for i in lacking[:5])}: export a pose for every image")
+            raise UserError(f"{source}: no robot pose for {len(lacking)} image(s): {', '.join(Path(i).name for i in lacking[:5])}: "
+                            "export a pose for every image")
         return [by_name[Path(i).name] for i in images]
     if len(poses) != len(images):
         raise UserError(
@@ -186,7 +187,8 @@ def check_rotations(base_T_tcp: list[np.ndarray]) -> None:
     spread = float(np.degrees(np.arccos(np.clip(np.abs(a @ principal), 0, 1)).max()))
     if spread < MIN_AXIS_SPREAD_DEG:
         axis = ", ".join(f"{x:.2f}" for x in principal)
-        raise UserError(f"all robot rotations are about one axis (tool frame [{axis}], within {spread:.1f} deg): the camera position along it cannot be solved: {hint}")
+        raise UserError(f"all robot rotations are about one axis (tool frame [{axis}], within {spread:.1f} deg): "
+                        f"the camera position along it cannot be solved: {hint}")
 
 
 def calibrate_hand_eye(

@@ -51,7 +51,9 @@ def render_board(
     u, v = _ideal_grid(c["fx"], c["fy"], c["cx"], c["cy"], tuple(c["dist"]), c["width"], c["height"], supersample)
     margin = round(margin_squares * _PX_PER_SQUARE)
     # ideal pixel -> board (x, y) mm (inverse homography) -> pattern texel (centre of texel 0 at 0.5 texel)
-    texel_T_board = np.array([[_PX_PER_SQUARE / board.square_mm, 0, margin - 0.5], [0, _PX_PER_SQUARE / board.square_mm, margin - 0.5], [0, 0, 1]])
+    texel_T_board = np.array([[_PX_PER_SQUARE / board.square_mm, 0, margin - 0.5],
+                              [0, _PX_PER_SQUARE / board.square_mm, margin - 0.5],
+                              [0, 0, 1]])
     Hinv = (texel_T_board @ np.linalg.inv(camera.K @ cam_T_board[:3][:, [0, 1, 3]])).astype(np.float32)
     w = u * Hinv[2, 0] + v * Hinv[2, 1] + Hinv[2, 2]
     mx = (u * Hinv[0, 0] + v * Hinv[0, 1] + Hinv[0, 2]) / w

@@ -110,7 +110,8 @@ def _material_schema(m: Material) -> Section:
         {
             "albedo": Value("number", m.albedo, "diffuse reflectance, 0..1", check=_unit_interval),
             "specular": Value("number", m.specular, "specular strength (held-out model: Fresnel F0), >= 0", check=non_negative),
-            "shininess": Value("number", m.shininess, "Blinn-Phong exponent (held-out model: GGX roughness sqrt(2/(n+2))), > 0", check=positive),
+            "shininess": Value("number", m.shininess, "Blinn-Phong exponent (held-out model: GGX roughness sqrt(2/(n+2))), > 0",
+                               check=positive),
         },
         optional=True,
     )
@@ -124,7 +125,8 @@ CELL_SCHEMA = Section(
         "gripper": GRIPPER_SCHEMA,
         "lighting": Section(
             {
-                "mode": Value("str", "front", "front (panel behind the part, lit from the camera) or backlight", choices=("front", "backlight")),
+                "mode": Value("str", "front", "front (panel behind the part, lit from the camera) or backlight",
+                              choices=("front", "backlight")),
                 "background": Value("number", None, "radiance of the background, 0..1 (default per mode)", check=non_negative),
                 "ambient": Value("number", Lighting.ambient, "radiance without any light, share of the albedo", check=non_negative),
                 "lights": ListOf(

@@ -119,7 +119,8 @@ def _inspect_bundle(args) -> Report:
                            for c in selection["candidates"])
         chosen = f" ({'forced' if selection['forced'] else 'chosen'}; worst pin visible: {scores})"
     text = "\n".join([
-        f"{b.path}: {m['part']['id']} version {m['part']['version']} (created {m.get('created')}, tool {m.get('tool_version')}); {signature}",
+        f"{b.path}: {m['part']['id']} version {m['part']['version']} "
+        f"(created {m.get('created')}, tool {m.get('tool_version')}); {signature}",
         f"  inspection pose {data['inspection_pose']}{chosen}",
         f"  search +-{s['dx_mm']} mm, +-{s['dy_mm']} mm, +-{s['dtheta_deg']} deg; {len(b.array('tmpl_angles_deg'))} templates",
         *(f"  pin {p['index']}: diameter {p['diameter_mm']:.2f} mm, hole {p['hole_diameter_mm']:.2f} mm, "

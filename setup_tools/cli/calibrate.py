@@ -71,15 +71,18 @@ def _calibrate_hand_eye(args) -> Report:
         )
     notes = []
     if cell.raw["camera"]["rms_px"] is None:
-        notes.append(f"{args.cell}: the camera section carries no rms_px, i.e. it is not from 'calibrate intrinsics': the result is only as good as those intrinsics")
+        notes.append(f"{args.cell}: the camera section carries no rms_px, i.e. it is not from 'calibrate intrinsics': "
+                     "the result is only as good as those intrinsics")
     result = calibrate_hand_eye(cell.camera, board, detections, base_T_tcp, list(args.images))
     written = write_hand_eye(args.cell, result.base_T_cam)
     notes.append(f"{args.cell} rewritten: robot.base_T_cam" + (f" and cam_T_g of {', '.join(written)}" if written else "")
                  + " (YAML comments in that file are not kept)")
     if result.rms_px > 0.5:
-        notes.append(f"RMS {result.rms_px:.2f} px is high: check the intrinsics, the board spec and that each robot pose belongs to its image")
+        notes.append(f"RMS {result.rms_px:.2f} px is high: "
+                     "check the intrinsics, the board spec and that each robot pose belongs to its image")
     if not written:
-        notes.append("no inspection pose has base_T_tcp: add the robot's tool pose per inspection pose and robot.tcp_T_g, then run again to get cam_T_g")
+        notes.append("no inspection pose has base_T_tcp: "
+                     "add the robot's tool pose per inspection pose and robot.tcp_T_g, then run again to get cam_T_g")
     cam_centre = result.base_T_cam[:3, 3]
     data = {
         "board": board.describe(), "base_T_cam": result.base_T_cam.tolist(), "tcp_T_board": result.tcp_T_board.tolist(),
@@ -120,7 +123,8 @@ def add_commands(sub) -> None:
     p.add_argument("-o", "--output", required=True, help="camera YAML to write (a cell file holding the camera section)")
     p.add_argument("--cell", help="also replace the camera section of this cell file (created when missing)")
     p.add_argument("--coverage", help="coverage picture PNG (default: OUTPUT with .coverage.png)")
-    p.add_argument("--dist-coeffs", type=int, choices=[4, 5, 8], default=5, help="distortion model: k1 k2 p1 p2 [k3] or rational (default 5)")
+    p.add_argument("--dist-coeffs", type=int, choices=[4, 5, 8], default=5,
+                   help="distortion model: k1 k2 p1 p2 [k3] or rational (default 5)")
     p.add_argument("--drop-outliers", action="store_true", help="solve again without views whose error exceeds 3x the median")
     add_json_flag(p)
     p.set_defaults(func=_calibrate_intrinsics)

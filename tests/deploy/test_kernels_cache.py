@@ -49,4 +49,5 @@ def test_staging_root_needs_the_cache_dir_and_the_sources_under_it(tmp_path):
     env = {k: v for k, v in os.environ.items() if k != "NUMBA_CACHE_DIR"}
     out = subprocess.run([sys.executable, "-m", "service.cli", "kernels", "--compile", "--staging-root", str(tmp_path)],
                          capture_output=True, text=True, timeout=60, env=env)
-    assert out.returncode == 2 and out.stderr.strip() == "pinspect: error: --staging-root needs NUMBA_CACHE_DIR (the unit's cache folder, staged)"
+    assert out.returncode == 2
+    assert out.stderr.strip() == "pinspect: error: --staging-root needs NUMBA_CACHE_DIR (the unit's cache folder, staged)"

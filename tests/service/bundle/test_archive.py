@@ -42,7 +42,8 @@ def test_same_inputs_same_bytes(tmp_path):
 
 def test_one_changed_byte_fails_verification(tmp_path):
     p = write_bundle(tmp_path / "a.pinb", MANIFEST, ARRAYS)
-    bad = _rewrite(p, tmp_path / "bad.pinb", lambda n, d: (n, d[:-1] + bytes([d[-1] ^ 1])) if n.startswith("arrays/tmpl_labels") else (n, d))
+    bad = _rewrite(p, tmp_path / "bad.pinb",
+                   lambda n, d: (n, d[:-1] + bytes([d[-1] ^ 1])) if n.startswith("arrays/tmpl_labels") else (n, d))
     with pytest.raises(BundleError, match="checksum mismatch for 'arrays/tmpl_labels.npy'"):
         read_bundle(bad)
 

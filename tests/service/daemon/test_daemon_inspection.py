@@ -1,7 +1,7 @@
 """The daemon with the real inspection: a bundle from `pinspect-setup build`, a set from `pinspect-setup
 simulate` replayed as the camera, the real ``service.vision.pipeline.Inspector`` from the default factory
 (wrapped only to keep its results for the comparison with the truth), and the PLC handshake over
-Modbus TCP. 
+Modbus TCP.
 """
 
 import asyncio

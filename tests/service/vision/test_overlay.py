@@ -31,7 +31,7 @@ def inspected(led):
 def test_pins_are_green_or_red_by_verdict_and_the_model_is_drawn(inspected):
     inspector, frames = inspected
     seen = set()
-    for frame, result, truth in frames:
+    for frame, result, _truth in frames:
         if result.g_T_obj is None:
             continue
         picture = overlay.draw_overlay(frame, result, inspector)
@@ -54,7 +54,7 @@ def test_the_measured_tip_of_a_bent_lead_is_where_the_lead_ends(inspected):
     the truth's bent tip within a few tenths of a mm, and outside the allowed circle."""
     inspector, frames = inspected
     model, checked = inspector.model, 0
-    for frame, result, truth in frames:
+    for _frame, result, truth in frames:
         bent = {p["index"]: p for p in truth["pins"] if p["bent"]}
         if result.g_T_obj is None or not bent:
             continue

@@ -81,7 +81,8 @@ def test_the_page_honours_the_modbus_allow_lists(tmp_path, log_bytes):
     """Reading from write_allow or read_allow only; actions from write_allow only (and with the token)."""
     nobody = _config(tmp_path / "a")
     reader = _config(tmp_path / "b", {"read_allow": [INTRUDER]})
-    trigger = b"POST /api/action/trigger HTTP/1.1\r\nAuthorization: Bearer " + TOKEN.encode() + b"\r\nContent-Length: 0\r\nConnection: close\r\n\r\n"
+    trigger = (b"POST /api/action/trigger HTTP/1.1\r\nAuthorization: Bearer " + TOKEN.encode()
+               + b"\r\nContent-Length: 0\r\nConnection: close\r\n\r\n")
     device = b"GET /api/device HTTP/1.1\r\nConnection: close\r\n\r\n"
     metrics = b"GET /metrics HTTP/1.1\r\nConnection: close\r\n\r\n"
 

@@ -96,7 +96,8 @@ def test_hand_eye_needs_enough_poses_with_the_board_in_view(capture):
     [
         ("robot: {tcp_T_g: [[2,0,0,0],[0,1,0,0],[0,0,1,0],[0,0,0,1]]}\n", "robot.tcp_T_g: not a rigid transform"),
         ("robot: {base_T_cam: [[1,0,0]]}\n", "robot.base_T_cam: expected a 4x4 matrix"),
-        ("inspection_poses: [{name: a, view: {}, base_T_tcp: [[1,0,0,0],[0,1,0,0],[0,0,1,0],[0,0,1,1]]}]\n", "inspection_poses[0].base_T_tcp: not a rigid"),
+        ("inspection_poses: [{name: a, view: {}, base_T_tcp: [[1,0,0,0],[0,1,0,0],[0,0,1,0],[0,0,1,1]]}]\n",
+         "inspection_poses[0].base_T_tcp: not a rigid"),
         ("camera: {rms_px: -1}\n", "camera.rms_px: must be >= 0"),
     ],
 )
@@ -134,7 +135,8 @@ def test_robot_pose_files_in_every_format_agree(tmp_path):
     m = T.translation(400.0, -20.0, 250.0) @ T.rotation((1.0, 2.0, 3.0), np.radians(40.0))
     rv = np.degrees(cv2.Rodrigues(m[:3, :3])[0].ravel())
     (tmp_path / "a.csv").write_text("x,y,z,rx,ry,rz\n" + ",".join(map(str, [*m[:3, 3], *rv])) + "\n")
-    (tmp_path / "b.csv").write_text("image,x_m,y_m,z_m,rx_rad,ry_rad,rz_rad\nv.png," + ",".join(map(str, [*m[:3, 3] / 1000, *np.radians(rv)])) + "\n")
+    (tmp_path / "b.csv").write_text("image,x_m,y_m,z_m,rx_rad,ry_rad,rz_rad\n"
+                                    "v.png," + ",".join(map(str, [*m[:3, 3] / 1000, *np.radians(rv)])) + "\n")
     (tmp_path / "c.csv").write_text(",".join(f"m{i}{j}" for i in range(4) for j in range(4)) + "\n" + ",".join(map(str, m.ravel())) + "\n")
     (tmp_path / "d.yaml").write_text(yaml.safe_dump({"poses": [{"image": "v.png", "base_T_tcp": m.tolist()}]}))
     for name in ("a.csv", "b.csv", "c.csv", "d.yaml"):

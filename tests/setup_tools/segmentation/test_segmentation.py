@@ -129,7 +129,7 @@ def test_label_rule_on_shipped_step():
 def test_split_file_is_fixed_and_only_uses_allowed_libraries():
     split = load_split(SPLIT_FILE)
     assert set(split["libraries"]) == set(ALLOWED_LIBRARIES)
-    for lib, part in split["libraries"].items():
+    for part in split["libraries"].values():
         chosen = len(part["train"]) + len(part["test"])
         assert len(part["test"]) >= 0.15 * chosen and not set(part["train"]) & set(part["test"])
 
