@@ -177,7 +177,8 @@ MANIFEST = Section({
     "schema_version": Value("int", check=_schema),
     "part": Section({
         "id": Value("str", check=part_id_problem),
-        "version": Value("int", check=_part_version, doc="1..2**31-1: a register, a file name and a log line hold it"),
+        "version": Value("int", check=_part_version,
+                         doc="1..2**31-1: a register, a file name and a log line hold it"),
         "name": _TEXT,
     }),
     "created": Value("str", doc="ISO 8601 time of the build"),
@@ -201,7 +202,8 @@ MANIFEST = Section({
         "dy_mm": Value("number", check=non_negative),
         "dtheta_deg": Value("number", check=non_negative),
         "angle_step_deg": Value("number", check=positive),
-        "coarse_level": Value("int", check=lambda v: None if v == COARSE_LEVEL else f"this software searches at level {COARSE_LEVEL}, got {v}"),
+        "coarse_level": Value("int", check=lambda v: None if v == COARSE_LEVEL
+                              else f"this software searches at level {COARSE_LEVEL}, got {v}"),
         "min_score": Value("number", check=_unit_interval),
         "window": Value("vector", length=4, check=_window, doc="search window [u0, v0, u1, v1], px"),
     }),

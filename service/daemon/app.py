@@ -154,8 +154,6 @@ class Daemon:
         # default 5 ms while a Modbus request waits: hand it over every 0.5 ms (restored at stop)
         self._switch_interval = sys.getswitchinterval()
         sys.setswitchinterval(_SWITCH_INTERVAL_S)
-        for c in self.cameras.values():
-            c.start()
         m = self.cfg["modbus"]
         rtu = RtuSettings(**m["rtu"]) if m["rtu"] else None
         w = self.cfg["web"]
@@ -164,6 +162,8 @@ class Daemon:
         try:
             await self.endpoint.start()
             await self._start_web()
+            for c in self.cameras.values():  # after the ports: a start that fails on a port says only why
+                c.start()
             if self.store.allow_unsigned:  # said once the port is open: a start that fails says only why
                 log.warning("bundles.allow_unsigned: true: bundles without a signature are accepted (a lab setting)")
             elif not self.store.trusted_keys:
