@@ -130,6 +130,7 @@ def summary(runs: list[dict]) -> dict:
             "stages": {k: float(np.mean([f["timings"].get(k, 0.0) for f in frames])) for k in stages if k != "total"},
             "runs_pose_p50": [float(np.percentile([f["pose_ms"] for f in r["frames"]], 50)) for r in runs],
             "runs_inspect_p50": [float(np.percentile([f["inspect_ms"] for f in r["frames"]], 50)) for r in runs],
+            "runs_pose_cpu_p50": [float(np.percentile([f["pose_cpu_ms"] for f in r["frames"]], 50)) for r in runs],
             "fallbacks": {k: float(np.mean([k in f["timings"] for f in frames])) if k in reported or k in (
                 "match_second_search", "second_opinion") else None for k in FALLBACKS},
             "tip_p50": float(np.median(tip)) if tip else float("nan"), "tip_max": float(np.max(tip)) if tip else float("nan"),
@@ -182,6 +183,7 @@ def main() -> None:
             if args.baseline:
                 row["speedup_pose_p50"] = pair_ratio(row["baseline"]["runs_pose_p50"], row["current"]["runs_pose_p50"])
                 row["speedup_inspect_p50"] = pair_ratio(row["baseline"]["runs_inspect_p50"], row["current"]["runs_inspect_p50"])
+                row["speedup_pose_cpu_p50"] = pair_ratio(row["baseline"]["runs_pose_cpu_p50"], row["current"]["runs_pose_cpu_p50"])
             results.append(row)
             print(f"{name}: " + json.dumps({k: {q: row[k][q] for q in ("pose_p50", "pose_p99", "inspect_p50")} for k in trees}),
                   file=sys.stderr, flush=True)
@@ -196,7 +198,7 @@ def print_tables(results: list[dict], names: dict, args) -> None:
           f"`taskset -c {args.cpu}`, numba/OpenMP/BLAS threads 1; {args.runs} fresh processes per code, in turns; "
           "medians over runs\n")
     head = ["pose p50 / p99 (ms)", "pose CPU p50 / p99 (ms)", "inspection p50 / p99 (ms)", "inspection CPU p50 (ms)"]
-    cols = [f"{h} {c}" for h in head for c in codes] + (["speed-up pose p50", "speed-up inspection p50"] if len(codes) > 1 else [])
+    cols = [f"{h} {c}" for h in head for c in codes] + (["speed-up pose p50 / CPU p50", "speed-up inspection p50"] if len(codes) > 1 else [])
     print("| part | " + " | ".join(cols) + " |\n" + "|---" * (len(cols) + 1) + "|")
     for row in results:
         cells = [f"{row[c]['pose_p50']:.1f} / {row[c]['pose_p99']:.1f}" for c in codes]
@@ -204,7 +206,7 @@ def print_tables(results: list[dict], names: dict, args) -> None:
         cells += [f"{row[c]['inspect_p50']:.1f} / {row[c]['inspect_p99']:.1f}" for c in codes]
         cells += [f"{row[c]['inspect_cpu_p50']:.1f}" for c in codes]
         if len(codes) > 1:
-            cells += [f"{row['speedup_pose_p50']:.2f}x", f"{row['speedup_inspect_p50']:.2f}x"]
+            cells += [f"{row['speedup_pose_p50']:.2f}x / {row['speedup_pose_cpu_p50']:.2f}x", f"{row['speedup_inspect_p50']:.2f}x"]
         print(f"| {row['part']} | " + " | ".join(cells) + " |")
     print("\nfallbacks (share of frames) and accuracy (tip error: the largest over the pins, mm)\n")
     cols = ["code"] + [k.removeprefix("match_") for k in FALLBACKS] + ["tip err p50 / max", "not found", "decisions right"]

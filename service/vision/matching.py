@@ -131,15 +131,8 @@ class MatchModel(PartModel):
         if result.found and result.score >= p.second_search_below:
             return result
         t = time.perf_counter()
-        # short pins (a DE-9's tails) are whole in the first fit already: a whole-pin start that converges
-        # to the first pose would only refine it again
-        k = self.template_of(np.radians(result.dtheta_deg))
-        same_points = result.found and len(self.refine_rows[k]) == self.offsets[k + 1] - self.offsets[k]
-        known = ((result.dx_mm, result.dy_mm, np.radians(result.dtheta_deg)),) if same_points else ()
-        second = self._search(frame, True, {}, known)
+        second = self._search(frame, True, {})
         timings["second_search"] = _ms(t)
-        if second is None:
-            return result
         # the whole model decides (tips included), but a point the two fits share lost costs five
         # gained elsewhere: a whole-pin fit that leans towards a bent lead gains a little on that
         # lead and loses on the body and the pin bases
@@ -149,10 +142,8 @@ class MatchModel(PartModel):
             return second
         return result
 
-    def _search(self, frame: SearchFrame, whole_pins: bool, timings: dict, known: tuple = ()) -> MatchResult | None:
-        """Coarse, mid and fine stages on one prepared frame; ``timings`` (ms) filled per stage.  ``known``:
-        poses another search refined with the same points; a start that converges to one of them is not
-        refined again, and None says every start did."""
+    def _search(self, frame: SearchFrame, whole_pins: bool, timings: dict) -> MatchResult:
+        """Coarse, mid and fine stages on one prepared frame; ``timings`` (ms) filled per stage."""
         p = self.params
         t = time.perf_counter()
         candidates = self.search.coarse(frame, whole_pins=whole_pins)
@@ -172,25 +163,19 @@ class MatchModel(PartModel):
             # neighbours (an angle step or a pixel apart) converge to the same pose: refine one of them
             if not any(self._neighbours(start, q) for q in tried):
                 tried.append(start)
-        best, refined = None, list(known)
+        best = None
         for start in tried[: p.hypotheses_refined]:
-            if any(self._converges_to(start, q) for q in refined):
-                continue  # refined already (a look the set-up never rendered scores every right pose
-                # lower, which alone asked for this start)
             t_start = time.perf_counter()
             pose, residual, n_points, bent = self.refiner.refine(frame.level0, start, whole_pins=whole_pins)
-            refined.append(pose)
-            if best is not None:
+            if best is not None:  # the first start's fit scored below a right pose's
                 timings["second_hypothesis"] = _ms(t_start)
             fit = self.refiner.score(frame, pose, drop_labels=bent, whole=False)
             if best is None or fit > best[0] + 0.01:
                 best = (fit, pose, residual, n_points, bent)
             if best[0] >= p.second_search_below:
                 break  # a right pose's score: the other hypothesis cannot do better
-        if best is None:
-            return None
         fit, pose, residual, n_points, bent = best
-        score = self.refiner.score(frame, pose, drop_labels=bent)
+        score = fit if self.first_fit_whole(pose[2]) else self.refiner.score(frame, pose, drop_labels=bent)
         timings["refine"] = _ms(t)
         dx, dy, dth = pose
         in_range = self.in_range(pose)
@@ -217,13 +202,8 @@ class MatchModel(PartModel):
 
     def _neighbours(self, a, b) -> bool:
         """Whether two start poses (dx mm, dy mm, dtheta rad) lie within an angle step and a half and 0.5 mm:
-        neighbours of the mid search that converge to the same pose."""
+        neighbours of the mid search, which converge to the same pose."""
         return abs(a[2] - b[2]) < 1.5 * self.angle_step and np.hypot(a[0] - b[0], a[1] - b[1]) < 0.5
-
-    def _converges_to(self, start, pose) -> bool:
-        """Whether a start lies within half an angle step and 0.2 mm of a refined pose: its refinement
-        ends there (the wider ``_neighbours`` does not always, measured on a DE-9's held-out frames)."""
-        return abs(start[2] - pose[2]) < 0.5 * self.angle_step and np.hypot(start[0] - pose[0], start[1] - pose[1]) < 0.2
 
     def _without_one_pin(self, frame: SearchFrame, result: MatchResult) -> MatchResult:
         """The pin-base pose refitted and scored without each pin in turn, the best if it scores: a lead
@@ -262,9 +242,8 @@ class MatchModel(PartModel):
         """
         if not result.found:
             return result
-        k = self.template_of(np.radians(result.dtheta_deg))
-        if len(self.refine_rows[k]) == self.offsets[k + 1] - self.offsets[k]:
-            return result  # short pins (a DE-9's tails, a header's): the first fit used them whole already
+        if self.first_fit_whole(np.radians(result.dtheta_deg)):
+            return result  # short pins: the first fit used them whole already
         frame = image if isinstance(image, SearchFrame) else self.prepare(image)
         start = (result.dx_mm, result.dy_mm, np.radians(result.dtheta_deg))
         pose, residual, n, bent = self.refiner.refine(frame.level0, start, whole_pins=True)

@@ -108,6 +108,12 @@ class PartModel:
             rows = rows[~np.isin(self.labels[rows], drop_labels)]
         return rows
 
+    def first_fit_whole(self, dtheta_rad: float) -> bool:
+        """Whether the first fit's rows at ``dtheta_rad`` are the whole template: short pins (a DE-9's
+        tails, a header's) are used whole from the start, so a whole-pin fit or score repeats it."""
+        k = self.template_of(dtheta_rad)
+        return len(self.refine_rows[k]) == self.offsets[k + 1] - self.offsets[k]
+
     def search_rows(self, level: int, k: int, whole_pins: bool) -> np.ndarray:
         """Template k's model rows for a search at ``level`` (pins near their base, or whole)."""
         index, offsets = self.level_rows[(level, whole_pins)]
