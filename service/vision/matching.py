@@ -156,7 +156,11 @@ class MatchModel(PartModel):
         timings["mid"] = _ms(t)
 
         # refine the best distinct hypotheses and keep the better fit: when little of the part is
-        # visible (pushed into the fingers, a pin bent) the coarse ranking alone can be wrong
+        # visible (pushed into the fingers, a pin bent) the coarse ranking alone can be wrong.  A part
+        # whose body hides in the fingers is searched with its whole leads first, and their length fixes
+        # the ranking: its best start only (held-out looks: a second start on 32 % of an LED's frames,
+        # the same poses without it; a DE-9's whole-pin second search still needs its second start)
+        refined = 1 if whole_pins and self.whole_pins_first else p.hypotheses_refined
         t = time.perf_counter()
         tried = []
         for _, start in hypotheses:
@@ -164,7 +168,7 @@ class MatchModel(PartModel):
             if not any(self._neighbours(start, q) for q in tried):
                 tried.append(start)
         best = None
-        for start in tried[: p.hypotheses_refined]:
+        for start in tried[:refined]:
             t_start = time.perf_counter()
             pose, residual, n_points, bent = self.refiner.refine(frame.level0, start, whole_pins=whole_pins)
             if best is not None:  # the first start's fit scored below a right pose's
