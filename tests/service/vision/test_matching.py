@@ -1,5 +1,6 @@
 """The device's matcher and pin check on simulated frames: accuracy, determinism, 'not found'."""
 
+import dataclasses
 import json
 
 import cv2
@@ -67,6 +68,19 @@ def test_noisy_blurred_frames_stay_within_the_noise_goal(header):
 def test_a_part_with_its_body_in_view_searches_pin_bases_first(header):
     """A bent lead must not steer the first search where the body can fix the pose (header, DE-9)."""
     assert not Inspector(header["bundle"]).model.whole_pins_first
+
+
+def test_short_pins_score_the_first_fit_once_and_every_fallback_is_a_stage(header):
+    """A header's pins are whole in the first fit: its whole-model score is the fit's (computed once), the
+    polish has nothing to add, and a second search forced by a high bar shows in ``timings_ms``."""
+    model = Inspector(header["bundle"]).model
+    _, image = next(_frames(header["root"] / "noisy"))
+    r = model.match(image)
+    assert model.first_fit_whole(np.radians(r.dtheta_deg)) and r.score == r.fit_score
+    assert model.polish(image, r) is r
+    strict = Inspector(header["bundle"]).model
+    strict.params = dataclasses.replace(strict.params, second_search_below=1.01)
+    assert "second_search" in strict.match(image).timings_ms and "second_search" not in r.timings_ms
 
 
 def test_same_frame_same_answer(header):
