@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import inspect
 import json
 import os
 import sys
@@ -111,7 +112,9 @@ def worker(bundle_path: str, set_dir: str, frames: int) -> dict:
         frame = model.prepare(image)
         model.polish(frame, model.match(frame))
         row["pose_cpu_ms"] = 1000 * (time.thread_time() - t)
-    return {"compiled": compiled, "frames": rows}
+    source = inspect.getsource(sys.modules[Inspector.__module__]) + inspect.getsource(sys.modules[type(model).__module__])
+    return {"compiled": compiled, "frames": rows,  # the fallbacks this code would report as stages when they run
+            "reports": [k for k in FALLBACKS if f'"{k.removeprefix("match_")}"' in source]}
 
 
 def summary(runs: list[dict]) -> dict:
@@ -121,7 +124,7 @@ def summary(runs: list[dict]) -> dict:
         return float(np.median([np.percentile([f[key] for f in r["frames"]], q) for r in runs]))
 
     frames = runs[0]["frames"]
-    reported = set().union(*(f["timings"] for f in frames))
+    reported = set().union(*(f["timings"] for f in frames))  # every stage that ran
     tip = [f["tip_err_mm"] for f in frames if "tip_err_mm" in f]
     stages = sorted(reported, key=lambda k: -sum(f["timings"].get(k, 0.0) for f in frames))
     return {"pose_p50": pct("pose_ms", 50), "pose_p99": pct("pose_ms", 99), "inspect_p50": pct("inspect_ms", 50),
@@ -131,8 +134,8 @@ def summary(runs: list[dict]) -> dict:
             "runs_pose_p50": [float(np.percentile([f["pose_ms"] for f in r["frames"]], 50)) for r in runs],
             "runs_inspect_p50": [float(np.percentile([f["inspect_ms"] for f in r["frames"]], 50)) for r in runs],
             "runs_pose_cpu_p50": [float(np.percentile([f["pose_cpu_ms"] for f in r["frames"]], 50)) for r in runs],
-            "fallbacks": {k: float(np.mean([k in f["timings"] for f in frames])) if k in reported or k in (
-                "match_second_search", "second_opinion") else None for k in FALLBACKS},
+            "fallbacks": {k: float(np.mean([k in f["timings"] for f in frames])) if k in runs[0]["reports"] else None
+                          for k in FALLBACKS},
             "tip_p50": float(np.median(tip)) if tip else float("nan"), "tip_max": float(np.max(tip)) if tip else float("nan"),
             "not_found": sum(not f["found"] for f in frames), "decisions_ok": sum(f["decision_ok"] for f in frames),
             "frames": len(frames), "compiled": all(r["compiled"] for r in runs)}
