@@ -120,15 +120,19 @@ class MatchModel(PartModel):
             # pin check then names the lead (a reject for a pin defect, not a missing part)
             if result.found:
                 return result
+            t = time.perf_counter()
             second = self._search(frame, False, {})
+            timings["second_search"] = _ms(t)
             if second.failure is MatchFailure.LOW_SCORE:
+                t = time.perf_counter()
                 second = self._without_one_pin(frame, second)
-            timings["second_search"] = sum(second.timings_ms.values())
+                timings["without_one_pin"] = _ms(t)
             return second if second.found else result
         if result.found and result.score >= p.second_search_below:
             return result
+        t = time.perf_counter()
         second = self._search(frame, True, {})
-        timings["second_search"] = sum(second.timings_ms.values())
+        timings["second_search"] = _ms(t)
         # the whole model decides (tips included), but a point the two fits share lost costs five
         # gained elsewhere: a whole-pin fit that leans towards a bent lead gains a little on that
         # lead and loses on the body and the pin bases
@@ -152,25 +156,30 @@ class MatchModel(PartModel):
         timings["mid"] = _ms(t)
 
         # refine the best distinct hypotheses and keep the better fit: when little of the part is
-        # visible (pushed into the fingers, a pin bent) the coarse ranking alone can be wrong
+        # visible (pushed into the fingers, a pin bent) the coarse ranking alone can be wrong.  A part
+        # whose body hides in the fingers is searched with its whole leads first, and their length fixes
+        # the ranking: its best start only (held-out looks: a second start on 32 % of an LED's frames,
+        # the same poses without it; a DE-9's whole-pin second search still needs its second start)
+        refined = 1 if whole_pins and self.whole_pins_first else p.hypotheses_refined
         t = time.perf_counter()
         tried = []
         for _, start in hypotheses:
             # neighbours (an angle step or a pixel apart) converge to the same pose: refine one of them
-            if any(abs(start[2] - q[2]) < 1.5 * self.angle_step and np.hypot(start[0] - q[0], start[1] - q[1]) < 0.5
-                   for q in tried):
-                continue
-            tried.append(start)
+            if not any(self._neighbours(start, q) for q in tried):
+                tried.append(start)
         best = None
-        for start in tried[: p.hypotheses_refined]:
+        for start in tried[:refined]:
+            t_start = time.perf_counter()
             pose, residual, n_points, bent = self.refiner.refine(frame.level0, start, whole_pins=whole_pins)
+            if best is not None:  # the first start's fit scored below a right pose's
+                timings["second_hypothesis"] = _ms(t_start)
             fit = self.refiner.score(frame, pose, drop_labels=bent, whole=False)
             if best is None or fit > best[0] + 0.01:
                 best = (fit, pose, residual, n_points, bent)
             if best[0] >= p.second_search_below:
                 break  # a right pose's score: the other hypothesis cannot do better
         fit, pose, residual, n_points, bent = best
-        score = self.refiner.score(frame, pose, drop_labels=bent)
+        score = fit if self.first_fit_whole(pose[2]) else self.refiner.score(frame, pose, drop_labels=bent)
         timings["refine"] = _ms(t)
         dx, dy, dth = pose
         in_range = self.in_range(pose)
@@ -194,6 +203,11 @@ class MatchModel(PartModel):
             failure=failure,
             reason=reason,
         )
+
+    def _neighbours(self, a, b) -> bool:
+        """Whether two start poses (dx mm, dy mm, dtheta rad) lie within an angle step and a half and 0.5 mm:
+        neighbours of the mid search, which converge to the same pose."""
+        return abs(a[2] - b[2]) < 1.5 * self.angle_step and np.hypot(a[0] - b[0], a[1] - b[1]) < 0.5
 
     def _without_one_pin(self, frame: SearchFrame, result: MatchResult) -> MatchResult:
         """The pin-base pose refitted and scored without each pin in turn, the best if it scores: a lead
@@ -232,9 +246,8 @@ class MatchModel(PartModel):
         """
         if not result.found:
             return result
-        k = self.template_of(np.radians(result.dtheta_deg))
-        if len(self.refine_rows[k]) == self.offsets[k + 1] - self.offsets[k]:
-            return result  # short pins (a DE-9's tails, a header's): the first fit used them whole already
+        if self.first_fit_whole(np.radians(result.dtheta_deg)):
+            return result  # short pins: the first fit used them whole already
         frame = image if isinstance(image, SearchFrame) else self.prepare(image)
         start = (result.dx_mm, result.dy_mm, np.radians(result.dtheta_deg))
         pose, residual, n, bent = self.refiner.refine(frame.level0, start, whole_pins=True)
