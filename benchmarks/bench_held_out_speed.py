@@ -201,7 +201,8 @@ def print_tables(results: list[dict], names: dict, args) -> None:
           f"`taskset -c {args.cpu}`, numba/OpenMP/BLAS threads 1; {args.runs} fresh processes per code, in turns; "
           "medians over runs\n")
     head = ["pose p50 / p99 (ms)", "pose CPU p50 / p99 (ms)", "inspection p50 / p99 (ms)", "inspection CPU p50 (ms)"]
-    cols = [f"{h} {c}" for h in head for c in codes] + (["speed-up pose p50 / CPU p50", "speed-up inspection p50"] if len(codes) > 1 else [])
+    speed_ups = ["speed-up pose p50 / CPU p50", "speed-up inspection p50"] if len(codes) > 1 else []
+    cols = [f"{h} {c}" for h in head for c in codes] + speed_ups
     print("| part | " + " | ".join(cols) + " |\n" + "|---" * (len(cols) + 1) + "|")
     for row in results:
         cells = [f"{row[c]['pose_p50']:.1f} / {row[c]['pose_p99']:.1f}" for c in codes]

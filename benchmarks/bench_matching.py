@@ -77,7 +77,7 @@ def not_found_rate(bundle, part, other, cell, frames: int, seed: int) -> dict:
     with Renderer(cell.camera) as r:
         fingers = [RenderItem(finger_mesh(cell.gripper, grasp.gap_mm), pose.cam_T_g)]
         scene = CellScene(cell, other, other_grasp, pose)
-        for i in range(frames):
+        for _ in range(frames):
             d = NOISY.draw(rng)
             for kind in found:
                 if kind == "empty":
