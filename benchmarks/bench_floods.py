@@ -30,6 +30,7 @@ import argparse
 import asyncio
 import contextlib
 import json
+import logging
 import os
 import signal
 import socket
@@ -299,6 +300,7 @@ def main() -> None:
     ap.add_argument("--json", type=Path, default=CACHE / "floods.json", help="every figure (default %(default)s)")
     args = ap.parse_args()
     args.window = args.window or (5.0 if args.quick else 20.0)
+    logging.getLogger("pymodbus").setLevel(logging.CRITICAL)  # plc-sim's failures are counted; its frame dumps are noise
     if bool(args.bundle) != bool(args.set):
         ap.error("give --bundle and --set together")
     CACHE.mkdir(parents=True, exist_ok=True)
