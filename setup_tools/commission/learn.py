@@ -33,9 +33,10 @@ from service import __version__
 from service.bundle.archive import Bundle
 from service.bundle.contract import SCHEMA_VERSION
 from service.core.errors import UserError
-from service.vision.pins.metric import PinModel, calibrate_pin_look
+from service.vision.pins.model import PinModel
 from service.vision.pipeline import Inspector
 from service.vision.result import ResultCode
+from setup_tools.build.pin_look import calibrate_pin_look
 from setup_tools.build.pin_models import GUARD_SIGMAS
 from setup_tools.commission.camera_turn import TURN_FRAMES, fit_camera_turn, turned
 from setup_tools.commission.frames import Frame
