@@ -14,8 +14,8 @@ own; the set-up's are untouched.
   (false rejects) and ``--bent`` parts with one pin bent over its limit (1.05..2.5 x the allowed
   deviation) at 15..90 deg from the line of sight, each inspected by the bundle before and after
   commissioning: missed bends among those whose part across the line of sight (what one view sees) is
-  over the limit, and, for the others, how many were caught all the same; the pose error at the pin tips (max over the pins per frame: mean and max over the
-  straight frames), and the share of pins inspected (observable) on straight parts.
+  over the limit, and, for the others, how many were caught all the same; the pose error at the pin
+  tips (max over the pins per frame: mean and max over the straight frames), and the share of pins inspected (observable) on straight parts.
 
 Usage: python benchmarks/bench_commission.py [--parts led5mm header_1x4 dsub9] [--commission 20]
        [--straight 500] [--bent 200] [--camera-turn 2,-1.5] [--seed 27]
@@ -97,7 +97,7 @@ def score(name: str, inspectors: dict, scorer: Scorer, pose, args, limits: dict)
                "missed_examples": [], "hidden_caught": 0} for k in inspectors}
     visible = 0  # bent parts whose bend across the line of sight alone is over the limit
     part = scorer.part
-    for i in range(args.straight):
+    for _ in range(args.straight):
         image, g = scorer.frame(part, rng)
         truth = T.apply(g, scorer.tips)
         for k, ins in inspectors.items():
@@ -111,7 +111,7 @@ def score(name: str, inspectors: dict, scorer: Scorer, pose, args, limits: dict)
                                                          axis=1).max()))
             o["pins"] += len(part.pins)
             o["pins_seen"] += sum(p.observable for p in r.pins)
-    for i in range(args.bent):
+    for _ in range(args.bent):
         pin = part.pins[int(rng.integers(len(part.pins)))]
         phi = float(rng.uniform(15, 90))
         across = across_sight_directions(part, scorer.real, pose, scorer.grasp, pin)[int(rng.integers(2))]
