@@ -422,7 +422,9 @@ def test_a_connection_flood_at_1024_fds_from_a_host_in_no_list_leaves_the_plcs_c
     with fd_limit(1024):
         cycles, most, closed = asyncio.run(main())
     assert [c["code_name"] for c in cycles] == ["accept"] * len(cycles)
-    assert most <= 16 + BACKLOG and closed == 1100
+    # this process's fds: the daemon's 16 connections and one backlog being accepted and closed, plus a few
+    # of its own (plc-sim's client socket, the replay camera's file, a state file being written); ~1,024 before
+    assert most <= 16 + BACKLOG + 4 and closed == 1100
     assert sum(len(line) for line in log_bytes.lines if " pinspect.cycle: " not in line) < 5000
 
 
