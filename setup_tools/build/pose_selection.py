@@ -473,11 +473,11 @@ def _state_visibility(scene: CellScene, bare_part: PartMesh | None, state: tuple
     """``_classify`` of the part at in-hand ``state`` (dx mm, dy mm, dtheta deg) in ``scene``'s pose."""
     part, pose = scene.part, scene.pose
     g_T_obj = InHandState(*state).g_T_obj(scene.grasp)
-    full = renderer.render(scene.items(part, g_T_obj), lighting=scene.cell.lighting)
+    full = renderer.render(scene.items(part, g_T_obj), lighting=scene.cell.lighting, gray=False)  # ids and depth decide
     bare_items = [RenderItem(scene.fingers, pose.cam_T_g)]
     if bare_part is not None:
         bare_items.insert(0, RenderItem(bare_part, pose.cam_T_g @ g_T_obj))
-    bare = renderer.render(bare_items, lighting=scene.cell.lighting)
+    bare = renderer.render(bare_items, lighting=scene.cell.lighting, gray=False)
     return _classify(samples, pose.cam_T_g @ g_T_obj, renderer.camera, full, bare, _winner_codes(part, scene.fingers),
                      0 if bare_part is None else len(bare_part.faces))
 

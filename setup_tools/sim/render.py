@@ -59,11 +59,12 @@ void main() {
 }
 """
 
+# compiled once per shading model (MODEL 0: Lambert + Blinn-Phong, 1: held-out Oren-Nayar + GGX with ring
+# lights) and once unshaded (MODEL -1) for the id / depth pass: llvmpipe runs every branch a shader holds, so a
+# program with one model shades twice as fast, and a pass that keeps only ids and depth needs no light at all
 _FRAGMENT_SHADER = """
-#version 410
 uniform vec3 material;      // albedo, specular, shininess
 uniform int id_offset;
-uniform int model;          // 0: Lambert + Blinn-Phong, 1: held-out (Oren-Nayar + GGX, ring lights)
 uniform int light_count;
 uniform vec3 light_dirs[4]; // unit vectors towards the lights, camera frame
 uniform float light_power[4];
@@ -114,18 +115,26 @@ float ggx(vec3 n, vec3 view, vec3 l) {
 }
 
 void main() {
+    f_id = id_offset + gl_PrimitiveID + 1;
+    f_depth = v_pos.z;
+#if MODEL < 0
+    f_gray = 0.0;
+#else
     vec3 view = normalize(-v_pos);
     vec3 n = dot(v_normal, v_normal) > 1e-12 ? normalize(v_normal) : normalize(cross(dFdx(v_pos), dFdy(v_pos)));
     n = faceforward(n, -view, n);
     float g = ambient * material.x;
     for (int i = 0; i < light_count; ++i) {
         vec3 l = light_dirs[i];
-        if (model == 0) {
+#if MODEL == 0
+        {
             float diffuse = max(dot(n, l), 0.0);
             vec3 h = normalize(l + view);
             float spec = diffuse > 0.0 ? pow(max(dot(n, h), 0.0), material.z) : 0.0;
             g += light_power[i] * (material.x * diffuse + material.y * spec);
-        } else {
+        }
+#else
+        {
             vec3 e1 = normalize(abs(l.x) < 0.9 ? cross(l, vec3(1.0, 0.0, 0.0)) : cross(l, vec3(0.0, 1.0, 0.0)));
             vec3 e2 = cross(l, e1);
             float spec = 0.0;  // the ring matters for highlights; diffuse light from a small ring is the centre's
@@ -135,12 +144,17 @@ void main() {
             }
             g += light_power[i] * (oren_nayar(n, view, l) + spec / float(RING));
         }
+#endif
     }
     f_gray = g;
-    f_id = id_offset + gl_PrimitiveID + 1;
-    f_depth = v_pos.z;
+#endif
 }
 """
+
+
+def _fragment_shader(model: int) -> str:
+    """The fragment shader of shading model ``model`` (an index into SHADING_MODELS; -1: ids and depth only)."""
+    return f"#version 410\n#define MODEL {model}\n{_FRAGMENT_SHADER}"
 
 
 @dataclass(frozen=True)
@@ -257,7 +271,8 @@ class RenderItem:
 class RenderResult:
     """Images of one frame, (H, W) each, rows = v, columns = u.
 
-    gray : float32 linear radiance (background included), anti-aliased
+    gray : float32 linear radiance (background included), anti-aliased; None where the render was asked
+        for ids and depth only
     depth_mm : float32 camera-frame z of the visible surface, 0 on background
     face_id : int32 index into the concatenated faces of the rendered items, -1 on background
     face_offsets : (len(items) + 1,) start of each item's faces in ``face_id``
@@ -265,7 +280,7 @@ class RenderResult:
         background (radiance = the background constant), which lets later stages skip it
     """
 
-    gray: np.ndarray
+    gray: np.ndarray | None
     depth_mm: np.ndarray
     face_id: np.ndarray
     face_offsets: np.ndarray
@@ -308,7 +323,9 @@ class Renderer:
                 "libegl1 libgl1 libegl-mesa0 libgl1-mesa-dri"
             ) from None
         ctx = self._ctx
-        self._prog = ctx.program(vertex_shader=_VERTEX_SHADER, fragment_shader=_FRAGMENT_SHADER)
+        # one program per shading model, and the unshaded one (key -1) for the id / depth pass
+        self._progs = {m: ctx.program(vertex_shader=_VERTEX_SHADER, fragment_shader=_fragment_shader(m))
+                       for m in (-1, *range(len(SHADING_MODELS)))}
         self._samples = min(samples, ctx.max_samples)
         self._targets: dict[tuple[int, int], _Targets] = {}
         self._vaos: dict[int, tuple] = {}
@@ -330,8 +347,8 @@ class Renderer:
         if hit is not None and hit[0] is mesh:
             return hit
         if len(self._vaos) > 16:  # bent variants come and go; keep the cache small
-            for _, vbo, ibo, vao, _ in self._vaos.values():
-                vao.release(), vbo.release(), ibo.release()
+            for _, vbo, ibo, vaos, _ in self._vaos.values():
+                [vao.release() for vao in vaos.values()], vbo.release(), ibo.release()
             self._vaos.clear()
         normals = mesh.vertex_normals
         if normals is None:
@@ -340,42 +357,45 @@ class Renderer:
         order = np.argsort(mesh.face_materials, kind="stable")
         vbo = self._ctx.buffer(np.hstack([mesh.vertices_mm, normals]).astype("f4").tobytes())
         ibo = self._ctx.buffer(mesh.faces[order].astype("i4").tobytes())
-        vao = self._ctx.vertex_array(self._prog, [(vbo, "3f 3f", "in_pos", "in_normal")], index_buffer=ibo)
+        # the unshaded program has no normals: skip_errors lets its vertex array leave them out
+        vaos = {m: self._ctx.vertex_array(prog, [(vbo, "3f 3f", "in_pos", "in_normal")], index_buffer=ibo, skip_errors=True)
+                for m, prog in self._progs.items()}
         mats = mesh.face_materials[order]
         runs = []
         for m in np.unique(mats):
             idx = np.flatnonzero(mats == m)
             runs.append((int(m), int(idx[0]), int(idx[-1] + 1)))
-        entry = (mesh, vbo, ibo, vao, (order, runs))
+        entry = (mesh, vbo, ibo, vaos, (order, runs))
         self._vaos[key] = entry
         return entry
 
-    def render(self, items: list[RenderItem], *, lighting: Lighting = Lighting()) -> RenderResult:
-        """Render ``items`` (all in one depth buffer) and return the frame's images."""
+    def render(self, items: list[RenderItem], *, lighting: Lighting = Lighting(), gray: bool = True) -> RenderResult:
+        """Render ``items`` (all in one depth buffer) and return the frame's images; ``gray`` False leaves
+        out the grey image (its jittered multisampled passes are most of a frame's cost), for callers
+        that need only ids and depth."""
         # GL calls go to the current context, which is the last one created: with two renderers
         # alive, the older one would draw into the newer one's buffers
         with self._ctx:
-            return self._render(items, lighting)
+            return self._render(items, lighting, gray)
 
-    def _render(self, items: list[RenderItem], lighting: Lighting) -> RenderResult:
+    def _render(self, items: list[RenderItem], lighting: Lighting, with_gray: bool) -> RenderResult:
         ctx = self._ctx
-        K = self.camera.K
-        prog = self._prog
-        prog["intrinsics"].value = (K[0, 0], K[1, 1], K[0, 2], K[1, 2])
-        prog["depth_range"].value = self._near_far
-        lights = lighting.active_lights
-        pad = MAX_LIGHTS - len(lights)
-        prog["light_count"].value = len(lights)
-        prog["light_dirs"].value = [light.direction() for light in lights] + [(0.0, 0.0, -1.0)] * pad
-        prog["light_power"].value = [float(light.power) for light in lights] + [0.0] * pad
-        prog["ambient"].value = lighting.ambient
-        prog["model"].value = SHADING_MODELS.index(lighting.model)
-
         roi = self._roi(items)
         targets = self._targets_for(roi[2], roi[3])
         origin = (self._canvas_origin[0] + roi[0], self._canvas_origin[1] + roi[1])
-        prog["canvas"].value = (targets.size[0], targets.size[1])
-        targets.clear_ids()
+        K = self.camera.K
+        for prog in self._progs.values():
+            prog["intrinsics"].value = (K[0, 0], K[1, 1], K[0, 2], K[1, 2])
+            prog["depth_range"].value = self._near_far
+            prog["canvas"].value = (targets.size[0], targets.size[1])
+        model = SHADING_MODELS.index(lighting.model)
+        shaded = self._progs[model]
+        lights = lighting.active_lights
+        pad = MAX_LIGHTS - len(lights)
+        shaded["light_count"].value = len(lights)
+        shaded["light_dirs"].value = [light.direction() for light in lights] + [(0.0, 0.0, -1.0)] * pad
+        shaded["light_power"].value = [float(light.power) for light in lights] + [0.0] * pad
+        shaded["ambient"].value = lighting.ambient
         ctx.enable(ctx.DEPTH_TEST)
         ctx.disable(ctx.CULL_FACE)
 
@@ -385,29 +405,33 @@ class Renderer:
             permutations.append(self._vao(item.mesh)[4][0])
             offsets.append(offsets[-1] + len(item.mesh.faces))
 
-        def draw(fbo):
+        def draw(fbo, m):
+            prog = self._progs[m]
             fbo.use()
             for item, offset in zip(items, offsets):
-                _, _, _, vao, (_, runs) = self._vao(item.mesh)
+                _, _, _, vaos, (_, runs) = self._vao(item.mesh)
                 prog["cam_T_obj"].write(np.asarray(item.cam_T_obj, dtype="f4").T.tobytes())
                 for material, start, stop in runs:
-                    m = lighting.materials.of(material)
-                    prog["material"].value = (m.albedo, m.specular, m.shininess)
+                    if m >= 0:
+                        look = lighting.materials.of(material)
+                        prog["material"].value = (look.albedo, look.specular, look.shininess)
                     prog["id_offset"].value = offset + start
-                    vao.render(vertices=3 * (stop - start), first=3 * start)
+                    vaos[m].render(vertices=3 * (stop - start), first=3 * start)
 
         # grey: multisampled passes at sub-pixel jitters, averaged (a finer edge than 4 samples give)
         gray_roi = None
-        for ju, jv in self._jitter:
-            prog["origin"].value = (origin[0] + ju, origin[1] + jv)
+        for ju, jv in self._jitter if with_gray else ():
+            shaded["origin"].value = (origin[0] + ju, origin[1] + jv)
             targets.clear_gray(lighting.background_radiance)
-            draw(targets.passes[0])
+            draw(targets.passes[0], model)
             g = targets.read_gray(ctx)
             gray_roi = g.copy() if gray_roi is None else gray_roi + g
-        gray_roi *= np.float32(1.0 / len(self._jitter))
-        # ids and depth: one pass, the face under each pixel centre
-        prog["origin"].value = origin
-        draw(targets.passes[1])
+        if gray_roi is not None:
+            gray_roi *= np.float32(1.0 / len(self._jitter))
+        # ids and depth: one unshaded pass, the face under each pixel centre
+        self._progs[-1]["origin"].value = origin
+        targets.clear_ids()
+        draw(targets.passes[1], -1)
         ids_roi, depth_roi = targets.read_ids_depth()
         gray, ids, depth, content = self._compose(roi, gray_roi, ids_roi, depth_roi, lighting.background_radiance)
 
@@ -457,13 +481,15 @@ class Renderer:
     def _compose(self, roi, gray_roi, ids_roi, depth_roi, background: float):
         """Full-size images from the rendered canvas rectangle, lens distortion applied."""
         H, W = self.camera.height, self.camera.width
-        gray = np.full((H, W), background, dtype=np.float32)
+        gray = None if gray_roi is None else np.full((H, W), background, dtype=np.float32)
         ids = np.zeros((H, W), dtype=np.int32)
         depth = np.zeros((H, W), dtype=np.float32)
         u0, v0, w, h = roi
         if self._distortion_maps is None:
             sl = np.s_[v0 : v0 + h, u0 : u0 + w]
-            gray[sl], ids[sl], depth[sl] = gray_roi, ids_roi, depth_roi
+            ids[sl], depth[sl] = ids_roi, depth_roi
+            if gray is not None:
+                gray[sl] = gray_roi
             return gray, ids, depth, sl
         sl = self._distorted_rects.get(roi)
         if sl is None:
@@ -472,7 +498,8 @@ class Renderer:
             return gray, ids, depth, sl
         mx, my = self._distortion_maps
         sx, sy = mx[sl] - np.float32(u0), my[sl] - np.float32(v0)
-        gray[sl] = cv2.remap(gray_roi, sx, sy, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=background)
+        if gray is not None:
+            gray[sl] = cv2.remap(gray_roi, sx, sy, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=background)
         ids[sl] = cv2.remap(ids_roi.astype(np.float32), sx, sy, cv2.INTER_NEAREST).astype(np.int32)
         depth[sl] = cv2.remap(depth_roi, sx, sy, cv2.INTER_NEAREST)
         return gray, ids, depth, sl

@@ -112,3 +112,19 @@ def test_two_renderers_alive_at_once_each_draw_their_own_frame():
         with Renderer(camera, jitter=1) as second:  # the newest context is the current one
             second.render([RenderItem(mesh, _pose(33.0))])
             assert np.array_equal(first.render(items).gray, alone)
+
+
+@pytest.mark.parametrize("model", ["phong", "heldout"])
+def test_ids_and_depth_alone_are_those_of_the_full_render(model):
+    """``gray=False`` skips the grey passes only: the unshaded id / depth pass gives the same ids and depth
+    as a full render, with either shading model drawn before it (each model is its own program)."""
+    camera = CameraModel.default()
+    mesh = _mesh()
+    items = [RenderItem(mesh, _pose(12.0))]
+    with Renderer(camera) as r:
+        full = r.render(items, lighting=Lighting(model=model))
+        alone = r.render(items, lighting=Lighting(model=model), gray=False)
+        again = r.render(items, lighting=Lighting(model=model))
+    assert alone.gray is None and (full.face_id >= 0).sum() > 5000
+    assert np.array_equal(alone.face_id, full.face_id) and np.array_equal(alone.depth_mm, full.depth_mm)
+    assert np.array_equal(again.gray, full.gray)  # an ids-only frame leaves no state behind
