@@ -6,7 +6,8 @@ the process time).  Goal (issue 4): a whole build <= 10 s per part on the 2-core
 ``--vendor N`` adds the first N vendor-like test meshes (``setup_tools.segmentation.vendor``; cached by
 ``pinspect-setup dataset``), written as PLY files that state no units and placed at random (issue 28:
 the set-up finds their frame and units); a refused build is reported, not timed.  ``--views 2`` times
-two-view builds (goal <= 20 s).
+two-view builds (goal <= 20 s).  For the one-core goal run it as ``taskset -c 0 python benchmarks/bench_build.py``
+and read the CPU time next to the wall time: on a shared machine the wall time carries the other jobs.
 Usage: python benchmarks/bench_build.py [--parts led5mm header_1x4 dsub9] [--vendor N] [--views 1|2] [--runs 3]
 [--out DIR]
 Prints the median of the runs per stage next to the paper's figures (laptop i7-10610U), and the load
@@ -109,10 +110,13 @@ def main() -> None:
     print(table(medians))
     print(f"median of {args.runs} runs per part; load average before {load_before[0]:.2f}, after {load_after[0]:.2f} "
           f"(1 min) on {os.cpu_count()} cores")
+    goal = GOAL_S * args.views  # per view: <= 10 s for one, <= 20 s for two
     for name, m in medians.items():
-        verdict = "meets" if m["total"] <= GOAL_S else "MISSES"
+        verdict = "meets" if m["total"] <= goal else "MISSES"
+        # on a shared machine the wall time carries the other jobs; the process's CPU time is what one free core needs
+        cpu_verdict = "meets" if m["process_cpu"] <= goal else "misses"
         print(f"{name}: whole build {m['total']:.2f} s (process {m['process']:.2f} s, CPU {m['process_cpu']:.2f} s) "
-              f"{verdict} the {GOAL_S:.0f} s goal")
+              f"{verdict} the {goal:.0f} s goal (CPU time {cpu_verdict} it)")
     (args.out / "bench_build.json").write_text(json.dumps(
         {"runs": runs, "medians": medians, "refused": refused, "loadavg_before": load_before, "loadavg_after": load_after},
         indent=1) + "\n")
