@@ -126,7 +126,7 @@ def test_a_canary_that_rejects_good_parts_is_rolled_back_and_the_rest_keep_the_o
     assert canary.returncode != 0, canary.stdout[-5000:]
     verdict = r"led5mm v2: (\d+) of \1 cycles rejected, READY; v1 before: 0 of \d+: worse, rolled back to v1"
     assert re.search(verdict, canary.stdout), canary.stdout[-5000:]
-    assert _active(boxes[0]) == {"led5mm": (1, [1, 2])}  # the canary: v2 installed, v1 active again
+    assert _active(boxes[0]) == {"led5mm": (1, [1, 2])}, canary.stdout[-5000:]  # the canary: v2 installed, v1 active
     assert _active(boxes[1]) == {"led5mm": (1, [1])}  # never reached
     summary = recap(canary)
     assert summary[boxes[0].name]["failed"] == 1 and summary[boxes[1].name]["changed"] == 0, canary.stdout[-3000:]
