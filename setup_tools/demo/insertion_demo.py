@@ -450,7 +450,7 @@ def format_table(report: dict) -> str:
         lines.append(f"  {name}: hole {p['hole_mm']} mm; one pin bent {p['bend_deg'][0]:.1f}..{p['bend_deg'][1]:.1f} deg towards "
                      f"obj +x or -x (bend dir 0/180 deg), across the line of sight (camera looks along obj ({los}))")
     lines.append("WORST_PIN = worst measured tip deviation / (hole clearance - guard band) (> 1 rejects; a pin whose tip "
-                 "leaves the check's search corridor fails as not observable and adds no value); bent pin flagged = rejected "
+                 "leaves the check's search corridor fails as not observable and reads 1000, the sentinel); bent pin flagged = rejected "
                  "as pin_defect with "
                  "the bent pin among the failed ones; pose error = mean distance of the pin tips between measured and true "
                  "pose (found parts); cycle = PLC trigger -> RESULT_VALID")
