@@ -54,8 +54,9 @@ def correction_angles_deg(c: np.ndarray) -> tuple[float, float, float]:
     """(rx, ry, dtheta) deg of a correction's rotation ``c[:3, :3] = Rot_z(dtheta) @ Rot_y(ry) @ Rot_x(rx)``:
     Z-Y'-X'' Euler angles (yaw, pitch, roll; KUKA's A, B, C), so dtheta is also the planar atan2 angle."""
     r = c[:3, :3]
+    dtheta = T.in_hand_params(c)[2]
     return (float(np.degrees(np.arctan2(r[2, 1], r[2, 2]))), float(np.degrees(np.arcsin(np.clip(-r[2, 0], -1.0, 1.0)))),
-            float(np.degrees(np.arctan2(r[1, 0], r[0, 0]))))
+            float(np.degrees(dtheta)))
 
 
 def planar_correction(g_T_obj_ref: np.ndarray, g_T_obj_cur: np.ndarray, tcp_T_g: np.ndarray) -> tuple[float, float, float]:
