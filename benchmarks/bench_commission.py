@@ -15,10 +15,13 @@ own; the set-up's are untouched.
   deviation) at 15..90 deg from the line of sight, each inspected by the bundle before and after
   commissioning: missed bends among those whose part across the line of sight (what one view sees) is
   over the limit, and, for the others, how many were caught all the same; the pose error at the pin
-  tips (max over the pins per frame: mean and max over the straight frames), and the share of pins inspected (observable) on straight parts.
+  tips (max over the pins per frame: mean and max over the straight frames), the same for the correction
+  once the reference is taught on one frame of a part at the nominal grasp (where the corrected tips go
+  against where the taught part's went: what the robot gets, a camera's fixed bias cancelled), and the
+  share of pins inspected (observable) on straight parts.
 
 Usage: python benchmarks/bench_commission.py [--parts led5mm header_1x4 dsub9] [--commission 20]
-       [--straight 500] [--bent 200] [--camera-turn 2,-1.5] [--seed 27]
+       [--straight 500] [--bent 200] [--camera-turn 2,-1.5] [--view AZ,EL] [--seed 27]
 Writes .cache/bench_commission/results.json (bundles and commissioning folders beside it).
 """
 
@@ -38,7 +41,7 @@ from service.core.errors import UserError
 from service.vision.pipeline import Inspector
 from setup_tools.build.bundle_builder import build_bundle
 from setup_tools.build.pin_models import STANDARD_DISTURBANCES, across_sight_directions
-from setup_tools.cell.description import default_cell
+from setup_tools.cell.description import InspectionPose, default_cell, view_pose
 from setup_tools.cell.grasp import default_grasp
 from setup_tools.commission.next_bundle import commission_bundle
 from setup_tools.parts import make_part
@@ -80,10 +83,12 @@ class Scorer:
         self.real, self.part, self.grasp, self.renderer = real, part, grasp, renderer
         self.tips = np.array([p.tip_mm for p in part.pins])
 
-    def frame(self, mesh, rng):
+    def frame(self, mesh, rng, state: InHandState | None = None):
+        """(image, true g_T_obj) of ``mesh`` at ``state`` (default: a random slip in the cell's range)."""
         r = self.real.in_hand_range
-        state = InHandState(float(rng.uniform(-r.dx_mm, r.dx_mm)), float(rng.uniform(-r.dy_mm, r.dy_mm)),
-                            float(rng.uniform(-r.dtheta_deg, r.dtheta_deg)))
+        if state is None:
+            state = InHandState(float(rng.uniform(-r.dx_mm, r.dx_mm)), float(rng.uniform(-r.dy_mm, r.dy_mm)),
+                                float(rng.uniform(-r.dtheta_deg, r.dtheta_deg)))
         g = state.g_T_obj(self.grasp)
         res = self.renderer.render(self.scene.items(mesh, g), lighting=self.real.lighting)
         image = self.sensor.expose(res.gray, STANDARD_DISTURBANCES.draw(rng), bit_depth=8,
@@ -93,10 +98,14 @@ class Scorer:
 
 def score(name: str, inspectors: dict, scorer: Scorer, pose, args, limits: dict) -> dict:
     rng = np.random.default_rng([args.seed, 2])  # not the commissioning frames' seed
-    out = {k: {"false_rejects": 0, "reject_codes": {}, "tip_err": [], "pins_seen": 0, "pins": 0, "missed": 0,
-               "missed_examples": [], "hidden_caught": 0} for k in inspectors}
+    out = {k: {"false_rejects": 0, "reject_codes": {}, "tip_err": [], "taught_err": [], "pins_seen": 0, "pins": 0,
+               "missed": 0, "missed_examples": [], "hidden_caught": 0} for k in inspectors}
     visible = 0  # bent parts whose bend across the line of sight alone is over the limit
     part = scorer.part
+    # the integrator teaches the reference on one frame of a part at the nominal grasp (pinspect teach --frame):
+    # the robot's correction is then taken against what this camera measured there
+    image, g_ref = scorer.frame(part, rng, InHandState())
+    taught = {k: ins.inspect(image).g_T_obj for k, ins in inspectors.items()}
     for _ in range(args.straight):
         image, g = scorer.frame(part, rng)
         truth = T.apply(g, scorer.tips)
@@ -107,8 +116,12 @@ def score(name: str, inspectors: dict, scorer: Scorer, pose, args, limits: dict)
                 o["false_rejects"] += 1
                 o["reject_codes"][r.code.name] = o["reject_codes"].get(r.code.name, 0) + 1
             if r.g_T_obj is not None:
-                o["tip_err"].append(float(np.linalg.norm(T.apply(np.reshape(r.g_T_obj, (4, 4)), scorer.tips) - truth,
-                                                         axis=1).max()))
+                measured = np.reshape(r.g_T_obj, (4, 4))
+                o["tip_err"].append(float(np.linalg.norm(T.apply(measured, scorer.tips) - truth, axis=1).max()))
+                if taught[k] is not None:  # where the correction puts the tips against where the taught part's went
+                    moved = np.reshape(taught[k], (4, 4)) @ T.invert(measured) @ g
+                    o["taught_err"].append(float(np.linalg.norm(T.apply(moved, scorer.tips) - T.apply(g_ref, scorer.tips),
+                                                                axis=1).max()))
             o["pins"] += len(part.pins)
             o["pins_seen"] += sum(p.observable for p in r.pins)
     for _ in range(args.bent):
@@ -132,38 +145,45 @@ def score(name: str, inspectors: dict, scorer: Scorer, pose, args, limits: dict)
     table = {}
     for k, o in out.items():
         e = np.array(o["tip_err"]) if o["tip_err"] else np.array([np.nan])
+        t = np.array(o["taught_err"]) if o["taught_err"] else np.array([np.nan])
         table[k] = {"false_rejects": f"{o['false_rejects']}/{args.straight}", "reject_codes": o["reject_codes"],
                     "missed_bends": f"{o['missed']}/{visible}", "missed_examples": o["missed_examples"],
                     "caught_under_limit_across_sight": f"{o['hidden_caught']}/{args.bent - visible}",
                     "pose_mean_mm": round(float(np.nanmean(e)), 4), "pose_max_mm": round(float(np.nanmax(e)), 4),
+                    "taught_mean_mm": round(float(np.nanmean(t)), 4), "taught_max_mm": round(float(np.nanmax(t)), 4),
                     "pins_inspected_pct": round(100 * o["pins_seen"] / max(o["pins"], 1), 1)}
         print(f"{name} {k:6s}: false rejects {table[k]['false_rejects']} {o['reject_codes']}, missed bends "
               f"{table[k]['missed_bends']}, pose mean {table[k]['pose_mean_mm']} max {table[k]['pose_max_mm']} mm, "
+              f"after a teach {table[k]['taught_mean_mm']} / {table[k]['taught_max_mm']} mm, "
               f"pins inspected {table[k]['pins_inspected_pct']} %", flush=True)
     return table
 
 
 def bench_part(name: str, args) -> dict:
     cell = default_cell()  # geometry, and a guess of the look the real cell does not share
+    tag = name
+    if args.view is not None:  # the cell's camera off the closing axis (a pose the set-up knows)
+        cell = replace(cell, inspection_poses=(InspectionPose("off_axis", view_pose(*args.view)),))
+        tag = f"{name}.view{args.view[0]:+g}{args.view[1]:+g}"
     part = make_part(name)
     grasp = default_grasp(part, cell.gripper)
-    path = OUT / f"{name}.pinb"
+    path = OUT / f"{tag}.pinb"
     if not path.exists():
         build_bundle(part, cell, grasp, path, hole_diameter_mm=HOLES.get(name), version=1)
     before = read_bundle(path)
     pose = cell.pose(before.manifest["inspection_pose"]["name"])
     turn = tuple(args.camera_turn)
-    real = real_cell(name, cell, part, grasp, turn, args.seed)
-    folder = OUT / f"{name}.commission"
+    real = real_cell(tag, cell, part, grasp, turn, args.seed)
+    folder = OUT / f"{tag}.commission"
     spec = SimulationSpec(frames=args.commission, seed=args.seed, disturbances=STANDARD_DISTURBANCES, shading="heldout",
                           camera_turn_deg=turn)
     simulate_set(part, real, grasp, spec, folder, overwrite=True, show_progress=False)
     for f in folder.glob("frame_*.json"):  # the integrator's folder holds frames only
         f.unlink()
-    out = {"part": name, "look": real.lighting.to_dict(), "camera_turn_deg": list(turn)}
+    out = {"part": name, "view_deg": args.view, "look": real.lighting.to_dict(), "camera_turn_deg": list(turn)}
     t = time.perf_counter()
     try:
-        report = commission_bundle(path, folder, OUT / f"{name}.commissioned.pinb")
+        report = commission_bundle(path, folder, OUT / f"{tag}.commissioned.pinb")
     except UserError as e:
         out["commission"] = {"refused": str(e), "seconds": round(time.perf_counter() - t, 2)}
         print(f"{name}: commissioning refused: {e}", flush=True)
@@ -189,6 +209,8 @@ def main() -> None:
     ap.add_argument("--bent", type=int, default=200)
     ap.add_argument("--camera-turn", type=lambda s: [float(x) for x in s.split(",")], default=[2.0, -1.5],
                     metavar="AZ,EL", help="the real camera's turn off its calibrated pose, deg")
+    ap.add_argument("--view", type=lambda s: [float(x) for x in s.split(",")], default=None, metavar="AZ,EL",
+                    help="build and score at a camera this far off the closing axis (deg; default: the cell's first pose)")
     ap.add_argument("--seed", type=int, default=27)
     ap.add_argument("--out", type=Path, default=OUT / "results.json")
     args = ap.parse_args()

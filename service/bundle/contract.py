@@ -19,6 +19,11 @@ Schema history (a change of a declared section or array is a new ``SCHEMA_VERSIO
    views, each with its camera, pose, search window, per-pin look and guard band; its arrays are the
    first view's names prefixed ``view{k}_``), ``inspection.vector_guard_band_mm`` (the circle rule's
    guard band over all views) and ``inspection.max_tilt_deg``.  Schema 2 bundles (one view) still load.
+4. ``commissioning`` (what the cell's own frames taught, and from which frames) and ``body_outline``;
+5. what commissioning may set beside the look: ``inspection.pin_reference`` (each pin read against the
+   pose, or against the other pins' common shift) and ``search.second_search_below`` (the score under which
+   the whole-pin second search runs, learned from the cell's good parts).  Older schemas read as "pose" and
+   the matcher's own threshold.
 """
 
 from __future__ import annotations
@@ -30,10 +35,11 @@ import numpy as np
 
 from service.core.config_schema import ConfigError, ListOf, Section, Value, non_negative, positive, validate
 from service.core.transforms import is_rigid
+from service.vision.pins.metric import PIN_REFERENCES
 from service.vision.pins.scores import METHODS
 
-SCHEMA_VERSION = 4
-READABLE_SCHEMAS = (2, 3, 4)  # a schema 2 bundle is a one-view bundle of schema 3, a schema 3 one uncommissioned
+SCHEMA_VERSION = 5
+READABLE_SCHEMAS = (2, 3, 4, 5)  # a schema 2 bundle is a one-view bundle of schema 3, a schema 3 one uncommissioned
 MAX_VIEWS = 3  # views per bundle (the first included): 17 arrays each fit the archive's member cap
 
 # pyramid levels of the matcher's coarse and mid searches (level L: 1/2^L resolution); the build
@@ -205,6 +211,8 @@ MANIFEST = Section({
         "coarse_level": Value("int", check=lambda v: None if v == COARSE_LEVEL
                               else f"this software searches at level {COARSE_LEVEL}, got {v}"),
         "min_score": Value("number", check=_unit_interval),
+        "second_search_below": Value("number", None, check=_unit_interval,
+                                     doc="a first search scoring below this is followed by the whole-pin search (None: the matcher's own)"),
         "window": Value("vector", length=4, check=_window, doc="search window [u0, v0, u1, v1], px"),
     }),
     "pins": ListOf(PIN, min_items=1),
@@ -216,6 +224,8 @@ MANIFEST = Section({
         "rule": _TEXT,
         "guard_band_mm": Value("number", check=non_negative),
         "guard_band_rule": _TEXT,
+        "pin_reference": Value("str", "pose", choices=PIN_REFERENCES,
+                               doc="pose: a pin's deviation from where the pose puts it; pins: from the other pins' common shift"),
         "setup": Value("any", None, doc="the set-up simulation's figures (for a person)"),
         "cutoffs": Section({
             "metric": Section({"accept_at_most_mm": Value("any", None, doc="per pin index: limit minus guard band (for a person)")},

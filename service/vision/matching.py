@@ -65,12 +65,16 @@ class MatchModel(PartModel):
 
     params: the matcher's tuning; kernels: a kernels form (``service.vision.kernels.numpy_form`` or
     ``.compiled``) for every search and fit, or None for the one ``kernels.current`` picks per call
-    (the compiled form once warm).  The manifest's ``search.min_score`` is what a found pose must score.
+    (the compiled form once warm).  The manifest's ``search.min_score`` is what a found pose must score;
+    its ``search.second_search_below``, where commissioning learned one from the cell's good parts, replaces
+    the parameters' (a look that scores right poses lower than the set-up's would run the second search
+    on most frames).
     """
 
     def __init__(self, manifest: dict, arrays: dict, params: MatchParameters = DEFAULT, kernels=None):
         super().__init__(manifest, arrays)
-        self.params = params
+        learned = manifest["search"].get("second_search_below")
+        self.params = params if learned is None else replace(params, second_search_below=float(learned))
         self.min_score = float(manifest["search"]["min_score"])
         self.search = PyramidSearch(self, params, kernels)
         self.refiner = Refiner(self, params, kernels)
@@ -111,6 +115,11 @@ class MatchModel(PartModel):
         if not whole_pins and result.failure is not MatchFailure.NO_EDGES:
             result = self._second_search(frame, result, timings)
         return replace(result, timings_ms={**timings, "total": _ms(t0)})
+
+    def first_search(self, frame: SearchFrame) -> MatchResult:
+        """The first search alone, as ``match`` runs it before deciding on a second: what commissioning
+        holds the second search's answers against."""
+        return self._search(frame, self.whole_pins_first, {})
 
     def _second_search(self, frame: SearchFrame, result: MatchResult, timings: dict) -> MatchResult:
         """The other kind of search where the first may have gone wrong, and the better of the two."""

@@ -31,16 +31,18 @@ gives none, i.e. TCP axes = grasp axes).
 from __future__ import annotations
 
 import time
+from dataclasses import replace
 
 import numpy as np
 
 from service.bundle.archive import Bundle
 from service.core import transforms as T
 from service.vision.matching import MatchFailure, MatchModel, MatchResult
-from service.vision.pins.metric import check_pins, pins_agree
+from service.vision.pins.metric import MIN_PINS_FOR_REFERENCE, check_pins, pins_agree
 from service.vision.pins.model import PinModel, inspection_crop
 from service.vision.pins.occlusion import BodyOutline
 from service.vision.pins.scores import score_pins, with_scores
+from service.vision.pins.stations import deviation_directions
 from service.vision.result import InspectionResult, PinVerdict, ResultCode, worst_pin
 
 
@@ -93,6 +95,7 @@ class Inspector:
         self.pins = [PinModel.from_manifest(p) for p in bundle.manifest["pins"]]
         self.body = BodyOutline.from_manifest(bundle.manifest.get("body_outline"))  # hides pins per frame, with the fingers
         self.guard_band_mm = float(bundle.manifest["inspection"]["guard_band_mm"])
+        self.pin_reference = bundle.manifest["inspection"].get("pin_reference", "pose")
         # per template: each pin's model edge rows (the paper's scores look at the whole pin)
         labels, offsets = self.model.labels, self.model.offsets
         self._pin_rows = []
@@ -110,9 +113,28 @@ class Inspector:
                  for i, rows in self._pin_rows[self.model.template_of(pose[2])].items()}
         cam_T_obj = self.model.cam_T_g @ m.g_T_obj
         crop = inspection_crop(image, self.model.camera, cam_T_obj, self.pins, unseen=self.model.finger_mask, body=self.body)
-        verdicts = check_pins(crop, self.model.camera, cam_T_obj, self.pins, guard_band_mm=self.guard_band_mm)
+        verdicts = check_pins(crop, self.model.camera, cam_T_obj, self.pins, guard_band_mm=self.guard_band_mm,
+                              reference=self.pin_reference)
         active = [p for p in self.pins if p.inspect]
         return with_scores(verdicts, score_pins(crop, self.model.camera, cam_T_obj, active, edges))
+
+    def moved_to_the_pins(self, m: MatchResult, pins: list[PinVerdict]) -> MatchResult:
+        """With ``pin_reference: pins``: the pose shifted in the grasp plane to where the pins' tips are.
+
+        Each observed pin's reference, the other pins' common shift against the pose, is how far the
+        tips sit from where the pose puts them along that pin's measuring direction; the shift is their
+        least-squares fit over the grasp plane (a direction no pin measures is left as the pose has it).
+        Insertion needs the tips over their holes: read against each other, the pins say where they are
+        better than a pose that scatters by more than their allowance."""
+        seen = [(model, v) for model, v in zip(self.pins, pins) if v.observable and "pose_signed_mm" in v.scores]
+        if len(seen) < MIN_PINS_FOR_REFERENCE:
+            return m
+        directions = deviation_directions(self.model.camera, self.model.cam_T_g @ m.g_T_obj, [p for p, _ in seen])
+        across = T.rotate_vectors(m.g_T_obj, directions)[:, :2]
+        common = np.array([v.scores["pose_signed_mm"] - v.scores["signed_mm"] for _, v in seen])
+        shift = np.linalg.lstsq(across, common, rcond=0.05)[0]
+        dx, dy, dth = m.dx_mm + float(shift[0]), m.dy_mm + float(shift[1]), np.radians(m.dtheta_deg)
+        return replace(m, dx_mm=dx, dy_mm=dy, g_T_obj=self.model.g_T_obj(dx, dy, dth))
 
     def reference_pose(self, reference_g_T_obj) -> np.ndarray:
         """The reference in-hand pose of the correction: the taught one, or the bundle's nominal grasp."""
@@ -154,6 +176,8 @@ class Inspector:
             again = self.check_pins(image, second) if second.found else []
             if again and all(p.ok for p in again) and pins_agree(again, self.pins, guard_band_mm=self.guard_band_mm):
                 m, pins = second, again
+        if self.pin_reference == "pins":
+            m = self.moved_to_the_pins(m, pins)
         timings["pins"] = _ms(t)
         failed = [p for p in pins if not p.ok]
         dx, dy, dth = planar_correction(self.reference_pose(reference_g_T_obj), m.g_T_obj, self.tcp_T_g)

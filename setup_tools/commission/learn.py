@@ -11,7 +11,10 @@ with their natural slips, show that look.  Commissioning measures them with the 
   (a highlight that sits beside the axis in this light), removed from ``bar_offset_mm``;
 - the guard band from the straight scatter the cell really shows (``GUARD_SIGMAS`` x the worst pin's
   RMS, plus the set-up's limit-bend shortfall), hence each pin's accept limit;
-- the minimum score from the good parts' scores (lowered only, never above the build's);
+- what the pins are read against: the pose, or the other pins' common shift where the cell's pose
+  scatters more than its pins (``inspection.pin_reference``, ``PINS_REFERENCE_GAIN``);
+- the minimum score from the good parts' scores (lowered only, never above the build's), and the score
+  under which the second search runs (``setup_tools.commission.search_gate``);
 - the camera's turn off its calibrated pose, where the straight pins show one
   (``setup_tools.commission.camera_turn``), in ``inspection_pose.cam_T_g``.
 
@@ -33,6 +36,8 @@ from service import __version__
 from service.bundle.archive import Bundle
 from service.bundle.contract import SCHEMA_VERSION
 from service.core.errors import UserError
+from service.vision.match_parameters import DEFAULT
+from service.vision.pins.metric import MIN_PINS_FOR_REFERENCE
 from service.vision.pins.model import PinModel
 from service.vision.pipeline import Inspector
 from service.vision.result import ResultCode
@@ -41,11 +46,13 @@ from setup_tools.build.pin_models import GUARD_SIGMAS
 from setup_tools.commission.camera_turn import TURN_FRAMES, fit_camera_turn, turned
 from setup_tools.commission.frames import Frame
 from setup_tools.commission.readings import FIND_MIN_SCORE, Reading, lenient, read_all, with_manifest
+from setup_tools.commission.search_gate import learn_second_search
 
 MIN_FRAMES = 12  # frames found and straight that commissioning learns from, at least
 SCORE_MARGIN = 0.1  # the learned minimum score sits this far below the good parts' lowest
 BENT_SIGMAS = 6.0  # a pin this many robust sigmas from the frames' median reads bent ...
 BENT_SHARE = 0.3  # ... if also this share of its allowed deviation away
+PINS_REFERENCE_GAIN = 0.8  # pins are read against the others' common shift when that cuts the worst straight RMS to this share
 _MIN_SIGMA_MM = 0.002  # a floor for the robust sigma (quantised readings on very clean frames)
 
 
@@ -80,6 +87,21 @@ def bent_frames(readings: list[Reading], allowed_mm: dict) -> dict:
                     worst[name] = (excess, f"pin {index} reads bent: {what} {x:+.3f} mm, the frames' median {med:+.3f} mm "
                                            f"(robust sigma {sigma:.3f} mm)")
     return {name: why for name, (_, why) in worst.items()}
+
+
+def pins_referenced_rms(readings: list[Reading], bias: dict, inspected: list[int]) -> dict | None:
+    """{pin: RMS of its straight signed deviation taken against the other pins' median} (as the device's
+    ``pin_reference: pins`` reads it, each pin's ``bias`` removed first), or None for a part of fewer pins
+    than that reference needs."""
+    if len(inspected) < MIN_PINS_FOR_REFERENCE:
+        return None
+    sq: dict = {i: [] for i in inspected}
+    for r in readings:
+        d = {i: r.signed[i] - bias.get(i, 0.0) for i in inspected if i in r.signed}
+        for i, v in d.items():
+            others = [x for j, x in d.items() if j != i]
+            sq[i].append((v - float(np.median(others))) ** 2 if len(d) >= MIN_PINS_FOR_REFERENCE else v**2)
+    return {i: float(np.sqrt(np.mean(v or [0.0]))) for i, v in sq.items()}
 
 
 def learn_looks(frames: list[Frame], readings: list[Reading], inspector: Inspector, pins: list[dict]) -> dict:
@@ -205,6 +227,12 @@ def commission(bundle: Bundle, frames: list[Frame], *, bundle_sha256: str = "") 
     # a bar offset moves every station's centre alike: the tip reading by just as much
     pin_rms = {i: float(np.sqrt(np.mean([(r.signed[i] - bias[i]) ** 2 for r in second if i in r.signed] or [0.0])))
                for i in inspected}
+    against_pins = pins_referenced_rms(second, bias, inspected)
+    if against_pins and max(against_pins.values()) < PINS_REFERENCE_GAIN * max(pin_rms.values()):
+        changes.append(f"pins read against the other pins' common shift, not the pose (worst straight RMS "
+                       f"{max(pin_rms.values()):.4f} -> {max(against_pins.values()):.4f} mm: the pose scatters more than the pins)")
+        pin_rms = against_pins
+        m1["inspection"]["pin_reference"] = "pins"
     rms = max(pin_rms.values())
     shortfall = float((m0["inspection"].get("setup") or {}).get("limit_bend_shortfall_mm", 0.0))
     guard = GUARD_SIGMAS * rms + shortfall
@@ -230,6 +258,12 @@ def commission(bundle: Bundle, frames: list[Frame], *, bundle_sha256: str = "") 
         changes.append(f"minimum score {m0['search']['min_score']:.2f} -> {min_score:.2f} (good parts' lowest "
                        f"{min(scores):.2f} in this cell)")
     m1["search"]["min_score"] = min_score
+    gate, gate_figures = learn_second_search(with_manifest(bundle, m1), good_frames)
+    if gate is not None:
+        changes.append(f"second search below score {gate:.3f}, was {DEFAULT.second_search_below:.2f} (good parts' lowest "
+                       f"first-search score {gate_figures['first_score_min']:.3f}; the second search moved "
+                       f"{gate_figures['second_search_moved']} of {gate_figures['frames']})")
+    m1["search"]["second_search_below"] = gate
 
     # the commissioned bundle on the same frames, as the device runs it
     final = read_all(Inspector(with_manifest(bundle, m1)), good_frames)

@@ -23,6 +23,16 @@ pins, each pin's tilt against its projection is also measured against the median
 (``_relative_tilts``; the tilts are residuals against each pin's own projected line, so parallel
 pins converging in perspective have equal ones), and the larger of the two deviations counts.
 
+What a pin's deviation is taken against (the bundle's ``inspection.pin_reference``): ``pose``, where the
+found pose puts the straight pin (the set-up's rule); ``pins``, the other pins' common shift: each pin's
+signed deviation minus the median of the others' (``MIN_PINS_FOR_REFERENCE`` observed pins at least, else
+the pose).  Under a look the set-up never rendered the pose can scatter by more than a tight pin's whole
+allowance (a DE-9's 0.05 mm) while moving every lead alike; a lead bent alone still reads its bend, and
+leads bent all alike, like a shifted part, are what the correction brings to the holes.  Commissioning
+chooses ``pins`` only where the cell's frames show it reads straight parts tighter.  Against the pins the
+tilt against the others (above) does not count: a turned pose tilts every lead alike and so shifts their
+tips alike, which that reading already takes out, and a short lead's tilt is the noisier measurement.
+
 The rule (ISO 14253-1 style): a pin passes when its measured deviation is at most its allowed
 deviation (hole clearance, (hole - pin) / 2) minus the guard band, the measurement uncertainty the
 set-up derived from simulated straight pins of this part; a bend just above the limit is then
@@ -43,6 +53,8 @@ from service.vision.pins.model import SEARCH_MM, Crop, PinModel
 from service.vision.pins.stations import FRACTIONS, bar_centres, bent_angles, row_medians
 from service.vision.result import PinVerdict
 
+PIN_REFERENCES = ("pose", "pins")
+MIN_PINS_FOR_REFERENCE = 3  # observed pins the "pins" reference needs: with two, a bent one drags the other's reference
 MIN_STATIONS = 18  # fewer measured stations than this, or none beyond 60 % of the length: not observable
 
 
@@ -110,15 +122,18 @@ def _robust_lines(s: np.ndarray, y: np.ndarray):
 
 
 def check_pins(crop: Crop, camera: CameraModel, cam_T_obj: np.ndarray, pins: list[PinModel], *,
-               guard_band_mm: float = 0.0, search_mm: float = SEARCH_MM) -> list[PinVerdict]:
+               guard_band_mm: float = 0.0, search_mm: float = SEARCH_MM, reference: str = "pose") -> list[PinVerdict]:
     """Per pin: measured tip deviation (mm, image plane) against its limit minus the guard band;
     unobservable pins fail, excluded pins pass unchecked.  The paper's scores are not part of the
     verdict: ``pins.scores.with_scores`` adds them.
 
-    crop : ``model.inspection_crop`` of the frame at the pose; cam_T_obj : (4, 4) refined pose
+    crop : ``model.inspection_crop`` of the frame at the pose; cam_T_obj : (4, 4) refined pose;
+    reference : what a deviation is taken against (``PIN_REFERENCES``, the module docstring)
     """
     active = [p for p in pins if p.inspect]
     metric = dict(zip((p.index for p in active), measure_pins(crop, camera, cam_T_obj, active, search_mm=search_mm)))
+    if reference == "pins":
+        metric = _against_the_others(metric)
     relative = _relative_tilts(active, [metric[p.index] for p in active])
     verdicts = []
     for pin in pins:
@@ -133,13 +148,30 @@ def check_pins(crop: Crop, camera: CameraModel, cam_T_obj: np.ndarray, pins: lis
                                        scores={"stations": m["stations"], "accept_mm": accept_mm}))
             continue
         rel, counts = relative.get(pin.index, (0.0, False))
-        dev = max(abs(m["deviation_mm"]), rel if counts else 0.0)
+        against_pins = "pose_deviation_mm" in m  # too few observed pins: read against the pose, tilts counted
+        dev = max(abs(m["deviation_mm"]), rel if counts and not against_pins else 0.0)
         verdicts.append(PinVerdict(
             index=pin.index, ok=bool(dev <= accept_mm), observable=True, tip_deviation_mm=dev, limit_mm=pin.limit_mm,
-            scores={"metric_mm": dev, "signed_mm": m["deviation_mm"], "tilt": m["tilt"], "relative_mm": rel, "fit_rms_mm": m["fit_rms_mm"],
+            scores={"metric_mm": dev, "signed_mm": m["deviation_mm"], "pose_signed_mm": m.get("pose_deviation_mm", m["deviation_mm"]),
+                    "tilt": m["tilt"], "relative_mm": rel, "fit_rms_mm": m["fit_rms_mm"],
                     "stations": m["stations"], "accept_mm": accept_mm},
         ))
     return verdicts
+
+
+def _against_the_others(metric: dict) -> dict:
+    """``metric`` with each observed pin's signed deviation taken against the median of the other observed
+    pins' (its pose-referenced one kept as ``pose_deviation_mm``); unchanged with fewer than
+    ``MIN_PINS_FOR_REFERENCE`` observed pins."""
+    seen = [i for i, m in metric.items() if m["deviation_mm"] is not None]
+    if len(seen) < MIN_PINS_FOR_REFERENCE:
+        return metric
+    dev = np.array([metric[i]["deviation_mm"] for i in seen])
+    others = _medians_of_the_others(dev)
+    out = dict(metric)
+    for i, d, o in zip(seen, dev, others):
+        out[i] = {**metric[i], "deviation_mm": float(d - o), "pose_deviation_mm": float(d)}
+    return out
 
 
 def _relative_tilts(pins: list[PinModel], metric: list[dict]) -> dict:

@@ -8,17 +8,16 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
+from frame_support import frames_at
 
 from service.vision.pins.metric import check_pins
 from service.vision.pins.model import PinModel, inspection_crop
-from setup_tools.build.pin_models import STANDARD_DISTURBANCES, across_sight_directions, build_pin_models, pins_with_limits
+from setup_tools.build.pin_models import across_sight_directions, build_pin_models, pins_with_limits
 from setup_tools.cell.description import InspectionPose, default_cell, view_pose
 from setup_tools.cell.grasp import default_grasp
 from setup_tools.parts import make_part
 from setup_tools.parts.bending import PinBend, bend_pins
 from setup_tools.sim.render import Lighting, Renderer
-from setup_tools.sim.scene import CellScene, InHandState
-from setup_tools.sim.sensor import Sensor
 
 VIEWS = {"front": (0.0, 0.0, "front"), "off_axis": (5.0, 3.0, "front"), "left30": (-30.0, 0.0, "front"),
          "left30_backlight": (-30.0, 0.0, "backlight")}
@@ -44,14 +43,8 @@ def view(request):
         pin = part.pins[BENT - 1]
         angle = float(np.degrees(np.arcsin(limit / pin.length_mm)))
         bent = bend_pins(part, [PinBend(BENT, angle, across_sight_directions(part, cell, pose, grasp, pin)[0])]).mesh
-        scene, sensor = CellScene(cell, part, grasp, pose), Sensor(cell.camera.width, cell.camera.height)
-        frames = {"straight": [], "bent": []}
-        for kind, mesh in (("straight", part), ("bent", bent)):
-            for off in OFFSETS:
-                g_T_obj = InHandState(*off).g_T_obj(grasp)
-                r = renderer.render(scene.items(mesh, g_T_obj), lighting=cell.lighting)
-                image = sensor.expose(r.gray, STANDARD_DISTURBANCES.draw(rng), bit_depth=8, rng=rng, content=r.content)
-                frames[kind].append((image, pose.cam_T_g @ g_T_obj))
+        rendered = frames_at(renderer, cell, part, grasp, pose, {"straight": part, "bent": bent}, OFFSETS, rng)
+        frames = {k: [(image, pose.cam_T_g @ g_T_obj) for image, g_T_obj in v] for k, v in rendered.items()}
     models = [PinModel.from_manifest(p) for p in pins]
     verdicts = {k: [check_pins(inspection_crop(image, cell.camera, cam_T_obj, models), cell.camera, cam_T_obj, models,
                                 guard_band_mm=section["guard_band_mm"])

@@ -3,6 +3,7 @@
 
 import json
 import shutil
+from dataclasses import replace
 
 import cv2
 import numpy as np
@@ -11,6 +12,10 @@ from command_line import assert_user_error, run
 
 from service.bundle.archive import read_bundle
 from service.bundle.contract import SCHEMA_VERSION
+from service.core import transforms as T
+from service.vision.match_parameters import DEFAULT
+from service.vision.pins.stations import deviation_directions
+from service.vision.pipeline import Inspector
 from setup_tools.build.bundle_builder import build_bundle
 from setup_tools.build.pin_models import STANDARD_DISTURBANCES, across_sight_directions
 from setup_tools.cell.description import default_cell
@@ -116,3 +121,44 @@ def test_frames_of_another_part_are_refused(cell, tmp_path):
     p = run("commission", root / "header.pinb", tmp_path / "led", "-o", tmp_path / "x.pinb")
     assert_user_error(p)
     assert "frames show a straight part the bundle finds" in p.stderr or "no accept margin" in p.stderr
+
+
+def test_a_de9_whose_pose_scatters_more_than_its_pins_commissions_against_its_pins(tmp_path):
+    """Under the held-out look a DE-9's pose scatters by more than its 0.05 mm allowance moving every lead
+    alike: read against the pose no accept margin is left (refused before), read against the other pins
+    the cell's straight parts pass.  The second search's threshold is learned from the same frames."""
+    part = make_part("dsub9")
+    grasp = default_grasp(part, CELL.gripper)
+    build_bundle(part, CELL, grasp, tmp_path / "dsub9.pinb", hole_diameter_mm=1.1, version=1)
+    truth = held_out_frames(part, grasp, tmp_path / "good", frames=20, seed=21)
+    p = run("commission", tmp_path / "dsub9.pinb", tmp_path / "good", "-o", tmp_path / "dsub9-2.pinb", "--json")
+    assert p.returncode == 0, p.stderr
+    r = json.loads(p.stdout)
+    assert r["after"]["accepted"] == r["frames_used"] >= 18, r["after"]
+    assert any("against the other pins" in c for c in r["changes"]), r["changes"]
+    m = read_bundle(tmp_path / "dsub9-2.pinb").manifest
+    assert m["inspection"]["pin_reference"] == "pins"
+    gate = m["search"]["second_search_below"]
+    assert gate is None or gate < DEFAULT.second_search_below
+    # the commissioned bundle on the cell's frames: every straight part accepted, the second search rare
+    bundle = read_bundle(tmp_path / "dsub9-2.pinb")
+    ins = Inspector(bundle)
+    images = {f.stem: cv2.imread(str(f), cv2.IMREAD_UNCHANGED) for f in sorted((tmp_path / "good").glob("*.png"))}
+    results = {name: ins.inspect(image) for name, image in images.items()}
+    assert all(x.accept for x in results.values()), [x.message for x in results.values() if not x.accept]
+    assert sum("match_second_search" in x.timings_ms for x in results.values()) <= 1, [x.match_score for x in results.values()]
+    # read against the pins, the pose goes where the tips are: along the pins' measuring directions the tips'
+    # error is smaller than the pose's own (0.0030 against 0.0045 mm when written)
+    m = bundle.manifest
+    as_posed = Inspector(replace(bundle, manifest={**m, "inspection": {**m["inspection"], "pin_reference": "pose"}}))
+
+    def across_error(inspector, result, name):
+        g = np.reshape(result.g_T_obj, (4, 4))
+        d = deviation_directions(inspector.model.camera, inspector.model.cam_T_g @ g, inspector.pins)
+        tips = np.array([q.tip_mm for q in inspector.pins])
+        error = T.apply(T.invert(g) @ np.asarray(truth[name]["g_T_obj"]), tips) - tips  # true tips in the measured object frame
+        return float(np.mean(np.abs(np.einsum("ij,ij->i", error, d))))
+
+    moved = np.mean([across_error(ins, r, n) for n, r in results.items()])
+    posed = np.mean([across_error(as_posed, as_posed.inspect(images[n]), n) for n in results])
+    assert moved < 0.85 * posed, (moved, posed)
