@@ -18,7 +18,9 @@ own; the set-up's are untouched.
   tips (max over the pins per frame: mean and max over the straight frames), the same for the correction
   once the reference is taught on one frame of a part at the nominal grasp (where the corrected tips go
   against where the taught part's went: what the robot gets, a camera's fixed bias cancelled), and the
-  share of pins inspected (observable) on straight parts.
+  share of pins inspected (observable) on straight parts; on the straight frames, the pose's time (wall,
+  this process, p50 / p99: a loaded machine's, for the one-core figures see bench_held_out_speed) and how
+  often each fallback ran.
 
 Usage: python benchmarks/bench_commission.py [--parts led5mm header_1x4 dsub9] [--commission 20]
        [--straight 500] [--bent 200] [--camera-turn 2,-1.5] [--view AZ,EL] [--seed 27]
@@ -34,6 +36,7 @@ from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
+from bench_held_out_speed import FALLBACKS, POSE_STAGES
 
 from service.bundle.archive import read_bundle
 from service.core import transforms as T
@@ -99,7 +102,8 @@ class Scorer:
 def score(name: str, inspectors: dict, scorer: Scorer, pose, args, limits: dict) -> dict:
     rng = np.random.default_rng([args.seed, 2])  # not the commissioning frames' seed
     out = {k: {"false_rejects": 0, "reject_codes": {}, "tip_err": [], "taught_err": [], "pins_seen": 0, "pins": 0,
-               "missed": 0, "missed_examples": [], "hidden_caught": 0} for k in inspectors}
+               "missed": 0, "missed_examples": [], "hidden_caught": 0, "pose_ms": [], "fallbacks": dict.fromkeys(FALLBACKS, 0)}
+           for k in inspectors}
     visible = 0  # bent parts whose bend across the line of sight alone is over the limit
     part = scorer.part
     # the integrator teaches the reference on one frame of a part at the nominal grasp (pinspect teach --frame):
@@ -112,6 +116,9 @@ def score(name: str, inspectors: dict, scorer: Scorer, pose, args, limits: dict)
         for k, ins in inspectors.items():
             r = ins.inspect(image)
             o = out[k]
+            o["pose_ms"].append(sum(r.timings_ms.get(stage, 0.0) for stage in POSE_STAGES))
+            for f in FALLBACKS:
+                o["fallbacks"][f] += f in r.timings_ms
             if not r.accept:
                 o["false_rejects"] += 1
                 o["reject_codes"][r.code.name] = o["reject_codes"].get(r.code.name, 0) + 1
@@ -151,11 +158,16 @@ def score(name: str, inspectors: dict, scorer: Scorer, pose, args, limits: dict)
                     "caught_under_limit_across_sight": f"{o['hidden_caught']}/{args.bent - visible}",
                     "pose_mean_mm": round(float(np.nanmean(e)), 4), "pose_max_mm": round(float(np.nanmax(e)), 4),
                     "taught_mean_mm": round(float(np.nanmean(t)), 4), "taught_max_mm": round(float(np.nanmax(t)), 4),
-                    "pins_inspected_pct": round(100 * o["pins_seen"] / max(o["pins"], 1), 1)}
+                    "pins_inspected_pct": round(100 * o["pins_seen"] / max(o["pins"], 1), 1),
+                    "pose_ms_p50": round(float(np.percentile(o["pose_ms"], 50)), 2) if o["pose_ms"] else None,
+                    "pose_ms_p99": round(float(np.percentile(o["pose_ms"], 99)), 2) if o["pose_ms"] else None,
+                    "fallbacks_pct": {f.removeprefix("match_"): round(100 * n / max(args.straight, 1), 1)
+                                      for f, n in o["fallbacks"].items()}}
         print(f"{name} {k:6s}: false rejects {table[k]['false_rejects']} {o['reject_codes']}, missed bends "
               f"{table[k]['missed_bends']}, pose mean {table[k]['pose_mean_mm']} max {table[k]['pose_max_mm']} mm, "
               f"after a teach {table[k]['taught_mean_mm']} / {table[k]['taught_max_mm']} mm, "
-              f"pins inspected {table[k]['pins_inspected_pct']} %", flush=True)
+              f"pins inspected {table[k]['pins_inspected_pct']} %; pose {table[k]['pose_ms_p50']} / {table[k]['pose_ms_p99']} ms "
+              f"p50 / p99 wall, fallbacks {table[k]['fallbacks_pct']} % of straight frames", flush=True)
     return table
 
 
