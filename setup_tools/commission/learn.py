@@ -37,7 +37,7 @@ from service.bundle.archive import Bundle
 from service.bundle.contract import SCHEMA_VERSION
 from service.core.errors import UserError
 from service.vision.match_parameters import DEFAULT
-from service.vision.pins.metric import MIN_PINS_FOR_REFERENCE
+from service.vision.pins.metric import MIN_PINS_FOR_REFERENCE, against_the_others
 from service.vision.pins.model import PinModel
 from service.vision.pipeline import Inspector
 from service.vision.result import ResultCode
@@ -90,17 +90,15 @@ def bent_frames(readings: list[Reading], allowed_mm: dict) -> dict:
 
 
 def pins_referenced_rms(readings: list[Reading], bias: dict, inspected: list[int]) -> dict | None:
-    """{pin: RMS of its straight signed deviation taken against the other pins' median} (as the device's
-    ``pin_reference: pins`` reads it, each pin's ``bias`` removed first), or None for a part of fewer pins
-    than that reference needs."""
+    """{pin: RMS of its straight signed deviation taken against the other pins} (as the device's
+    ``pin_reference: pins`` reads it, ``metric.against_the_others``, each pin's ``bias`` removed first), or
+    None for a part of fewer pins than that reference needs."""
     if len(inspected) < MIN_PINS_FOR_REFERENCE:
         return None
     sq: dict = {i: [] for i in inspected}
     for r in readings:
-        d = {i: r.signed[i] - bias.get(i, 0.0) for i in inspected if i in r.signed}
-        for i, v in d.items():
-            others = [x for j, x in d.items() if j != i]
-            sq[i].append((v - float(np.median(others))) ** 2 if len(d) >= MIN_PINS_FOR_REFERENCE else v**2)
+        for i, v in against_the_others({i: r.signed[i] - bias.get(i, 0.0) for i in inspected if i in r.signed}).items():
+            sq[i].append(v**2)
     return {i: float(np.sqrt(np.mean(v or [0.0]))) for i, v in sq.items()}
 
 

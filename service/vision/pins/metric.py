@@ -24,14 +24,14 @@ pins, each pin's tilt against its projection is also measured against the median
 pins converging in perspective have equal ones), and the larger of the two deviations counts.
 
 What a pin's deviation is taken against (the bundle's ``inspection.pin_reference``): ``pose``, where the
-found pose puts the straight pin (the set-up's rule); ``pins``, the other pins' common shift: each pin's
-signed deviation minus the median of the others' (``MIN_PINS_FOR_REFERENCE`` observed pins at least, else
-the pose).  Under a look the set-up never rendered the pose can scatter by more than a tight pin's whole
-allowance (a DE-9's 0.05 mm) while moving every lead alike; a lead bent alone still reads its bend, and
-leads bent all alike, like a shifted part, are what the correction brings to the holes.  Commissioning
-chooses ``pins`` only where the cell's frames show it reads straight parts tighter.  Against the pins the
-tilt against the others (above) does not count: a turned pose tilts every lead alike and so shifts their
-tips alike, which that reading already takes out, and a short lead's tilt is the noisier measurement.
+found pose puts the straight pin (the set-up's rule); ``pins``, the other pins (``against_the_others``:
+the median of the others' signed deviations; of two pins, the one nearer the pose).  Under a look the
+set-up never rendered the pose can scatter by more than a tight pin's whole allowance (a DE-9's 0.05 mm)
+while moving every lead alike; a lead bent alone still reads its bend, and leads bent all alike, like a
+shifted part, are what the correction brings to the holes.  Commissioning chooses ``pins`` only where
+the cell's frames show it reads straight parts tighter.  Against the pins the tilt against the others
+(above) does not count: a turned pose tilts every lead alike and so shifts their tips alike, which that
+reading already takes out, and a short lead's tilt is the noisier measurement.
 
 The rule (ISO 14253-1 style): a pin passes when its measured deviation is at most its allowed
 deviation (hole clearance, (hole - pin) / 2) minus the guard band, the measurement uncertainty the
@@ -54,7 +54,7 @@ from service.vision.pins.stations import FRACTIONS, bar_centres, bent_angles, ro
 from service.vision.result import PinVerdict
 
 PIN_REFERENCES = ("pose", "pins")
-MIN_PINS_FOR_REFERENCE = 3  # observed pins the "pins" reference needs: with two, a bent one drags the other's reference
+MIN_PINS_FOR_REFERENCE = 2  # observed pins the "pins" reference needs
 MIN_STATIONS = 18  # fewer measured stations than this, or none beyond 60 % of the length: not observable
 
 
@@ -159,18 +159,30 @@ def check_pins(crop: Crop, camera: CameraModel, cam_T_obj: np.ndarray, pins: lis
     return verdicts
 
 
+def against_the_others(signed: dict) -> dict:
+    """{pin: its signed deviation (mm) against the others'}: with three or more pins minus the median of
+    the others'; with two the one nearer the pose is the other's reference (it reads 0, the other their
+    difference: which of two parallel leads is bent one view cannot tell, the pair is judged whole); with
+    one, as given."""
+    if len(signed) < MIN_PINS_FOR_REFERENCE:
+        return dict(signed)
+    keys = list(signed)
+    dev = np.array([signed[k] for k in keys])
+    if len(keys) == 2:
+        far = int(abs(dev[1]) > abs(dev[0]))
+        return {keys[far]: float(dev[far] - dev[1 - far]), keys[1 - far]: 0.0}
+    return {k: float(d - o) for k, d, o in zip(keys, dev, _medians_of_the_others(dev))}
+
+
 def _against_the_others(metric: dict) -> dict:
-    """``metric`` with each observed pin's signed deviation taken against the median of the other observed
-    pins' (its pose-referenced one kept as ``pose_deviation_mm``); unchanged with fewer than
-    ``MIN_PINS_FOR_REFERENCE`` observed pins."""
-    seen = [i for i, m in metric.items() if m["deviation_mm"] is not None]
+    """``metric`` with each observed pin's signed deviation taken ``against_the_others`` (its pose-referenced
+    one kept as ``pose_deviation_mm``); unchanged with fewer than ``MIN_PINS_FOR_REFERENCE`` observed pins."""
+    seen = {i: m["deviation_mm"] for i, m in metric.items() if m["deviation_mm"] is not None}
     if len(seen) < MIN_PINS_FOR_REFERENCE:
         return metric
-    dev = np.array([metric[i]["deviation_mm"] for i in seen])
-    others = _medians_of_the_others(dev)
     out = dict(metric)
-    for i, d, o in zip(seen, dev, others):
-        out[i] = {**metric[i], "deviation_mm": float(d - o), "pose_deviation_mm": float(d)}
+    for i, d in against_the_others(seen).items():
+        out[i] = {**metric[i], "deviation_mm": d, "pose_deviation_mm": seen[i]}
     return out
 
 

@@ -2,8 +2,8 @@
 
 Real renders of the 1x4 header measured at a pose 0.04 mm off the truth (what a look the set-up never
 rendered does to the pose): against the pose every straight lead reads the pose's error; against the
-others it reads ~0, and a lead bent by its limit still reads its limit and is rejected.  A 2-lead part
-has no common shift to read against: both references read alike."""
+others it reads ~0, and a lead bent by its limit still reads its limit and is rejected.  Of a 2-lead
+part (the 5 mm LED) each lead is read against the other: the pair reads the bend."""
 
 import numpy as np
 import pytest
@@ -77,9 +77,15 @@ def test_against_the_pins_a_lead_bent_by_its_limit_still_reads_its_limit(header)
         assert all(v.ok for i, v in pins.items() if i != BENT), {i: v.scores["signed_mm"] for i, v in pins.items()}
 
 
-def test_two_leads_have_no_common_shift_to_read_against():
-    models, _, camera, out, _ = frames("led5mm", 0.9)
-    image, cam_T_obj = out["straight"][0]
-    pose = verdicts(models, camera, image, cam_T_obj, "pose")
-    pins = verdicts(models, camera, image, cam_T_obj, "pins")
-    assert {i: v.scores["signed_mm"] for i, v in pins.items()} == {i: v.scores["signed_mm"] for i, v in pose.items()}
+def test_of_two_leads_each_is_read_against_the_other_and_the_pair_judged_whole():
+    models, limit, camera, out, guard = frames("led5mm", 0.9)
+    for image, cam_T_obj in out["straight"]:
+        pose = verdicts(models, camera, image, cam_T_obj, "pose")
+        pins = verdicts(models, camera, image, cam_T_obj, "pins", guard)
+        assert max(abs(v.scores["signed_mm"]) for v in pose.values()) > 0.02
+        assert all(v.ok and abs(v.scores["signed_mm"]) < 0.01 for v in pins.values()), {i: v.scores for i, v in pins.items()}
+    for image, cam_T_obj in out["bent"]:
+        pins = verdicts(models, camera, image, cam_T_obj, "pins", guard)
+        # which of two parallel leads is bent one view cannot tell: the pair reads the bend and fails
+        assert max(abs(v.scores["signed_mm"]) for v in pins.values()) == pytest.approx(limit, abs=0.012)
+        assert not all(v.ok for v in pins.values())
