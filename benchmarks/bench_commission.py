@@ -17,9 +17,16 @@ own; the set-up's are untouched.
   over the limit, and, for the others, how many were caught all the same; the pose error at the pin
   tips (max over the pins per frame: mean and max over the straight frames), and the share of pins inspected (observable) on straight parts.
 
+``--views``: the two-view bundle (``build --views 2``: the cell's pair the set-up ranks first, or ``--pose
+A,B``), every camera of the real cell turned alike, the commissioning folder ``NAME.png`` + ``NAME.view1.png``,
+each part inspected with both views (``MultiViewInspector``); the bends at 0..90 deg from the first view's
+line of sight (every direction: each one over the limit counts), rejects as TILTED counted apart, and the
+measured tilt of the straight parts (truth 0) as the tilt error.
+
 Usage: python benchmarks/bench_commission.py [--parts led5mm header_1x4 dsub9] [--commission 20]
-       [--straight 500] [--bent 200] [--camera-turn 2,-1.5] [--seed 27]
-Writes .cache/bench_commission/results.json (bundles and commissioning folders beside it).
+       [--straight 500] [--bent 200] [--camera-turn 2,-1.5] [--seed 27] [--views [--pose A,B]]
+Writes .cache/bench_commission/results.json (results_views.json with --views; bundles and commissioning
+folders beside it).
 """
 
 from __future__ import annotations
@@ -35,6 +42,7 @@ import numpy as np
 from service.bundle.archive import read_bundle
 from service.core import transforms as T
 from service.core.errors import UserError
+from service.vision.multi_view import MultiViewInspector
 from service.vision.pipeline import Inspector
 from setup_tools.build.bundle_builder import build_bundle
 from setup_tools.build.pin_models import STANDARD_DISTURBANCES, across_sight_directions
@@ -54,16 +62,16 @@ OUT = Path(".cache/bench_commission")
 MAX_LOOKS = 20
 
 
-def real_cell(name: str, cell, part, grasp, turn, seed: int):
-    """(the real cell: the cell with one random held-out look, a folder of its commissioning frames):
-    the look drawn again while the simulator's measured contrast of the first frame is under min_contrast."""
+def real_cell(name: str, cell, part, grasp, turn, seed: int, views: tuple):
+    """The real cell: the cell with one random held-out look, drawn again while the simulator's measured
+    contrast of a first frame is under min_contrast."""
     looks = AppearanceRange()
     rng = np.random.default_rng([seed, 1])
     for _ in range(MAX_LOOKS):
         real = replace(cell, lighting=looks.draw(rng, replace(cell.lighting, model="heldout")))
-        folder = OUT / f"{name}.commission"
+        folder = OUT / f"{name}.look"
         spec = SimulationSpec(frames=1, seed=seed, disturbances=STANDARD_DISTURBANCES, shading="heldout",
-                              camera_turn_deg=turn)
+                              camera_turn_deg=turn, views=views)
         simulate_set(part, real, grasp, spec, folder, overwrite=True, show_progress=False)
         contrast = json.loads((folder / "frame_0000.json").read_text())["contrast"]
         if min(c for c in contrast.values() if c is not None) >= looks.min_contrast:
@@ -72,10 +80,10 @@ def real_cell(name: str, cell, part, grasp, turn, seed: int):
 
 
 class Scorer:
-    """Straight and bent frames of the real cell, inspected by several bundles."""
+    """Straight and bent frames of the real cell (every view of one in-hand state), inspected by several bundles."""
 
-    def __init__(self, real, part, grasp, pose, turn, renderer):
-        self.scene = CellScene(real, part, grasp, turn_camera(pose, *turn))
+    def __init__(self, real, part, grasp, poses, turn, renderer):
+        self.scenes = [CellScene(real, part, grasp, turn_camera(p, *turn)) for p in poses]
         self.sensor = Sensor(real.camera.width, real.camera.height)
         self.real, self.part, self.grasp, self.renderer = real, part, grasp, renderer
         self.tips = np.array([p.tip_mm for p in part.pins])
@@ -85,23 +93,28 @@ class Scorer:
         state = InHandState(float(rng.uniform(-r.dx_mm, r.dx_mm)), float(rng.uniform(-r.dy_mm, r.dy_mm)),
                             float(rng.uniform(-r.dtheta_deg, r.dtheta_deg)))
         g = state.g_T_obj(self.grasp)
-        res = self.renderer.render(self.scene.items(mesh, g), lighting=self.real.lighting)
-        image = self.sensor.expose(res.gray, STANDARD_DISTURBANCES.draw(rng), bit_depth=8,
-                                   rng=np.random.default_rng(int(rng.integers(2**31 - 1))), content=res.content)
-        return image, g
+        disturbance, seed = STANDARD_DISTURBANCES.draw(rng), int(rng.integers(2**31 - 1))
+        images = []
+        for k, scene in enumerate(self.scenes):
+            res = self.renderer.render(scene.items(mesh, g), lighting=self.real.lighting)
+            images.append(self.sensor.expose(res.gray, disturbance, bit_depth=8, rng=np.random.default_rng(seed if k == 0 else [seed, k]),
+                                             content=res.content))
+        return images, g
 
 
 def score(name: str, inspectors: dict, scorer: Scorer, pose, args, limits: dict) -> dict:
+    """Each bundle's inspection (``inspectors``: {label: images -> InspectionResult}) of the same straight and
+    bent parts."""
     rng = np.random.default_rng([args.seed, 2])  # not the commissioning frames' seed
-    out = {k: {"false_rejects": 0, "reject_codes": {}, "tip_err": [], "pins_seen": 0, "pins": 0, "missed": 0,
+    out = {k: {"false_rejects": 0, "reject_codes": {}, "tip_err": [], "tilt": [], "pins_seen": 0, "pins": 0, "missed": 0,
                "missed_examples": [], "hidden_caught": 0} for k in inspectors}
-    visible = 0  # bent parts whose bend across the line of sight alone is over the limit
+    visible = 0  # bent parts whose bend over the limit the bundle's views see (one view: across its line of sight)
     part = scorer.part
     for _ in range(args.straight):
-        image, g = scorer.frame(part, rng)
+        images, g = scorer.frame(part, rng)
         truth = T.apply(g, scorer.tips)
         for k, ins in inspectors.items():
-            r = ins.inspect(image)
+            r = ins(images)
             o = out[k]
             if not r.accept:
                 o["false_rejects"] += 1
@@ -109,20 +122,22 @@ def score(name: str, inspectors: dict, scorer: Scorer, pose, args, limits: dict)
             if r.g_T_obj is not None:
                 o["tip_err"].append(float(np.linalg.norm(T.apply(np.reshape(r.g_T_obj, (4, 4)), scorer.tips) - truth,
                                                          axis=1).max()))
+                o["tilt"].append(r.tilt_deg)
             o["pins"] += len(part.pins)
             o["pins_seen"] += sum(p.observable for p in r.pins)
+    low = 0.0 if args.views else 15.0  # one view: bends within 15 deg of the line of sight are its blind side
     for _ in range(args.bent):
         pin = part.pins[int(rng.integers(len(part.pins)))]
-        phi = float(rng.uniform(15, 90))
+        phi = float(rng.uniform(low, 90))
         across = across_sight_directions(part, scorer.real, pose, scorer.grasp, pin)[int(rng.integers(2))]
         direction = across + float(rng.choice((-1.0, 1.0))) * (90.0 - phi)
         dev = float(rng.uniform(1.05, 2.5)) * limits[pin.index]
         angle = float(np.degrees(np.arcsin(min(dev / pin.length_mm, 0.99))))
-        image, _ = scorer.frame(bend_pins(part, [PinBend(pin.index, angle, direction)]).mesh, rng)
-        seen = dev * np.sin(np.radians(phi)) > limits[pin.index]
+        images, _ = scorer.frame(bend_pins(part, [PinBend(pin.index, angle, direction)]).mesh, rng)
+        seen = (dev if args.views else dev * np.sin(np.radians(phi))) > limits[pin.index]
         visible += seen
         for k, ins in inspectors.items():
-            accepted = ins.inspect(image).accept
+            accepted = ins(images).accept
             if not seen:
                 out[k]["hidden_caught"] += not accepted
             elif accepted:
@@ -137,33 +152,55 @@ def score(name: str, inspectors: dict, scorer: Scorer, pose, args, limits: dict)
                     "caught_under_limit_across_sight": f"{o['hidden_caught']}/{args.bent - visible}",
                     "pose_mean_mm": round(float(np.nanmean(e)), 4), "pose_max_mm": round(float(np.nanmax(e)), 4),
                     "pins_inspected_pct": round(100 * o["pins_seen"] / max(o["pins"], 1), 1)}
-        print(f"{name} {k:6s}: false rejects {table[k]['false_rejects']} {o['reject_codes']}, missed bends "
-              f"{table[k]['missed_bends']}, pose mean {table[k]['pose_mean_mm']} max {table[k]['pose_max_mm']} mm, "
-              f"pins inspected {table[k]['pins_inspected_pct']} %", flush=True)
+        line = (f"{name} {k:6s}: false rejects {table[k]['false_rejects']} {o['reject_codes']}, missed bends "
+                f"{table[k]['missed_bends']}, pose mean {table[k]['pose_mean_mm']} max {table[k]['pose_max_mm']} mm, "
+                f"pins inspected {table[k]['pins_inspected_pct']} %")
+        if args.views and o["tilt"]:  # the straight parts' truth is 0
+            t = np.abs(o["tilt"])
+            table[k]["tilt_error_deg"] = {"median": round(float(np.median(t)), 3), "p95": round(float(np.percentile(t, 95)), 3),
+                                          "max": round(float(t.max()), 3)}
+            line += f", tilt error {table[k]['tilt_error_deg']} deg"
+        print(line, flush=True)
     return table
+
+
+def _build(name: str, cell, part, grasp, args):
+    """The set-up's bundle (built once, kept beside the results) and its views' pose names."""
+    path = OUT / (f"{name}.views2{'.' + args.pose.replace(',', '+') if args.pose else ''}.pinb" if args.views else f"{name}.pinb")
+    if not path.exists():
+        build_bundle(part, cell, grasp, path, hole_diameter_mm=HOLES.get(name), version=1, views=2 if args.views else 1,
+                     pose_name=args.pose)
+    bundle = read_bundle(path)
+    m = bundle.manifest
+    return path, bundle, [m["inspection_pose"]["name"]] + [v["name"] for v in m["views"] or ()]
+
+
+def _inspector(bundle):
+    """images -> InspectionResult: the device's inspection with every view of ``bundle``."""
+    if bundle.manifest["views"]:
+        return MultiViewInspector(bundle).inspect
+    one = Inspector(bundle)
+    return lambda images: one.inspect(images[0])
 
 
 def bench_part(name: str, args) -> dict:
     cell = default_cell()  # geometry, and a guess of the look the real cell does not share
     part = make_part(name)
     grasp = default_grasp(part, cell.gripper)
-    path = OUT / f"{name}.pinb"
-    if not path.exists():
-        build_bundle(part, cell, grasp, path, hole_diameter_mm=HOLES.get(name), version=1)
-    before = read_bundle(path)
-    pose = cell.pose(before.manifest["inspection_pose"]["name"])
+    path, before, names = _build(name, cell, part, grasp, args)
+    views = tuple(names) if args.views else ()
     turn = tuple(args.camera_turn)
-    real = real_cell(name, cell, part, grasp, turn, args.seed)
-    folder = OUT / f"{name}.commission"
+    real = real_cell(name, cell, part, grasp, turn, args.seed, views)
+    folder = OUT / f"{path.stem}.commission"
     spec = SimulationSpec(frames=args.commission, seed=args.seed, disturbances=STANDARD_DISTURBANCES, shading="heldout",
-                          camera_turn_deg=turn)
+                          camera_turn_deg=turn, views=views)
     simulate_set(part, real, grasp, spec, folder, overwrite=True, show_progress=False)
-    for f in folder.glob("frame_*.json"):  # the integrator's folder holds frames only
+    for f in [*folder.glob("frame_*.json"), folder / "set.json"]:  # the integrator's folder holds frames only
         f.unlink()
-    out = {"part": name, "look": real.lighting.to_dict(), "camera_turn_deg": list(turn)}
+    out = {"part": name, "views": names, "look": real.lighting.to_dict(), "camera_turn_deg": list(turn)}
     t = time.perf_counter()
     try:
-        report = commission_bundle(path, folder, OUT / f"{name}.commissioned.pinb")
+        report = commission_bundle(path, folder, OUT / f"{path.stem}.commissioned.pinb")
     except UserError as e:
         out["commission"] = {"refused": str(e), "seconds": round(time.perf_counter() - t, 2)}
         print(f"{name}: commissioning refused: {e}", flush=True)
@@ -172,12 +209,13 @@ def bench_part(name: str, args) -> dict:
         out["commission"] = {**report, "seconds": round(time.perf_counter() - t, 2)}
         print(f"{name}: commissioned in {out['commission']['seconds']} s on {report['frames_used']}/{report['frames']} frames; "
               + "; ".join(report["changes"]), flush=True)
-    inspectors = {"before": Inspector(before)}
+    inspectors = {"before": _inspector(before)}
     if report is not None:
-        inspectors["after"] = Inspector(read_bundle(report["bundle"]))
+        inspectors["after"] = _inspector(read_bundle(report["bundle"]))
     limits = {p["index"]: p["allowed_deviation_mm"] for p in before.manifest["pins"]}
     with Renderer(cell.camera) as renderer:
-        out["scores"] = score(name, inspectors, Scorer(real, part, grasp, pose, turn, renderer), pose, args, limits)
+        scorer = Scorer(real, part, grasp, [cell.pose(n) for n in names], turn, renderer)
+        out["scores"] = score(name, inspectors, scorer, cell.pose(names[0]), args, limits)
     return out
 
 
@@ -190,8 +228,11 @@ def main() -> None:
     ap.add_argument("--camera-turn", type=lambda s: [float(x) for x in s.split(",")], default=[2.0, -1.5],
                     metavar="AZ,EL", help="the real camera's turn off its calibrated pose, deg")
     ap.add_argument("--seed", type=int, default=27)
-    ap.add_argument("--out", type=Path, default=OUT / "results.json")
+    ap.add_argument("--views", action="store_true", help="two views: the pair the set-up ranks first (or --pose)")
+    ap.add_argument("--pose", metavar="A,B", help="with --views: force this pair of poses")
+    ap.add_argument("--out", type=Path)
     args = ap.parse_args()
+    args.out = args.out or OUT / ("results_views.json" if args.views else "results.json")
     OUT.mkdir(parents=True, exist_ok=True)
     results = {"args": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()},
                "parts": [bench_part(p, args) for p in args.parts]}

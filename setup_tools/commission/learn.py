@@ -144,9 +144,10 @@ def commission(bundle: Bundle, frames: list[Frame], *, bundle_sha256: str = "") 
     """The next version of ``bundle`` commissioned on ``frames`` (good parts in the cell); ``UserError`` when
     the frames cannot support it."""
     m0 = bundle.manifest
-    if m0.get("views"):
-        raise UserError(f"{bundle.path}: a bundle of {1 + len(m0['views'])} views; commissioning learns one-view "
-                        "bundles so far")
+    if m0.get("views"):  # each view learned as below, then the views' fixed bias
+        from setup_tools.commission.views import commission_views
+
+        return commission_views(bundle, frames, bundle_sha256=bundle_sha256)
     pins0 = m0["pins"]
     inspected = [p["index"] for p in pins0 if p.get("inspect", True)]
     allowed = {p["index"]: float(p["allowed_deviation_mm"]) for p in pins0 if p.get("inspect", True)}
