@@ -21,10 +21,11 @@ own; the set-up's are untouched.
 A,B``), every camera of the real cell turned alike, the commissioning folder ``NAME.png`` + ``NAME.view1.png``,
 each part inspected with both views (``MultiViewInspector``); the bends at 0..90 deg from the first view's
 line of sight (every direction: each one over the limit counts), rejects as TILTED counted apart, and the
-measured tilt of the straight parts (truth 0) as the tilt error.
+measured tilt of the straight parts (truth 0) as the tilt error.  ``--cell-look``: the real cell keeps the
+cell file's materials and lights, only the shading model held out (and the cameras turned).
 
 Usage: python benchmarks/bench_commission.py [--parts led5mm header_1x4 dsub9] [--commission 20]
-       [--straight 500] [--bent 200] [--camera-turn 2,-1.5] [--seed 27] [--views [--pose A,B]]
+       [--straight 500] [--bent 200] [--camera-turn 2,-1.5] [--seed 27] [--views [--pose A,B]] [--cell-look]
 Writes .cache/bench_commission/results.json (results_views.json with --views; bundles and commissioning
 folders beside it).
 """
@@ -190,7 +191,8 @@ def bench_part(name: str, args) -> dict:
     path, before, names = _build(name, cell, part, grasp, args)
     views = tuple(names) if args.views else ()
     turn = tuple(args.camera_turn)
-    real = real_cell(name, cell, part, grasp, turn, args.seed, views)
+    real = (replace(cell, lighting=replace(cell.lighting, model="heldout")) if args.cell_look
+            else real_cell(name, cell, part, grasp, turn, args.seed, views))
     folder = OUT / f"{path.stem}.commission"
     spec = SimulationSpec(frames=args.commission, seed=args.seed, disturbances=STANDARD_DISTURBANCES, shading="heldout",
                           camera_turn_deg=turn, views=views)
@@ -230,6 +232,8 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=27)
     ap.add_argument("--views", action="store_true", help="two views: the pair the set-up ranks first (or --pose)")
     ap.add_argument("--pose", metavar="A,B", help="with --views: force this pair of poses")
+    ap.add_argument("--cell-look", action="store_true",
+                    help="the real cell keeps the cell file's materials and lights (only the shading held out), no random look")
     ap.add_argument("--out", type=Path)
     args = ap.parse_args()
     args.out = args.out or OUT / ("results_views.json" if args.views else "results.json")

@@ -5,21 +5,16 @@ with its own camera, and learns what ``learn`` learns for one view: each pin's b
 offset, its guard band, the minimum score.  It learns them at the pose the device judges the pins
 at, the joint pose of all views (``service.vision.multi_view``), not at the view's own 3-DOF pose:
 a turned view's own pose under a look the set-up never rendered is off by 0.1-0.6 mm at the tips in
-a fifth of the LED's frames (right60), which would read as straight scatter and leave no accept
-margin; the joint pose is what the device measures the pins at.  A frame any view finds bent, or
-that the views do not find, is left out of every view.
+a fifth of the LED's frames (right60), which reads as straight scatter and leaves no accept margin.
+A frame any view reads bent at the joint pose, or that no view finds, is left out of every view.
 
-What no view can learn on its own: a camera's turn about its optical centre, or its roll, reads in
-that view alone as a slip or turn of the part in the fingers (``camera_turn``), so each view's pose
-of the same part is off by its camera's own bias, and the joint fit turns the views' disagreement
-into a tilt out of the grasp plane: straight parts rejected as TILTED.  The first view stays the
-reference (its pose is the one-view pose the robot's correction is taught with; its camera's turn
-fitted as for one view); each further view's fixed bias ``E`` is the median over the straight frames
-of ``Q @ inv(P0)``, ``P0`` the first view's own pose, ``Q`` that view's own pose with the tilt free
-(``joint_pose.refine_joint`` on that view alone, from ``P0``), and its ``cam_T_g`` becomes
-``cam_T_g @ E``.  The vector guard band (the circle rule's) comes from the straight scatter of the
-tips' deviation vectors (``GUARD_SIGMAS`` x the worst pin's RMS length, plus the set-up's
-limit-bend shortfall).
+In order: the first view's camera turn as one view fits it (``camera_turn``); the further views'
+fixed bias against the first (``view_bias``: what makes straight parts read tilted); each view's bar
+look; each view's bar offsets (the straight pins' median signed reading at the joint pose) and guard
+band (``GUARD_SIGMAS`` x its worst pin's RMS about that median, plus its set-up limit-bend shortfall);
+the vector guard band of the circle rule (``GUARD_SIGMAS`` x the worst pin's RMS deviation vector
+length, from every view's reading less its offset, plus the largest shortfall); the minimum score.
+Refused (``UserError``, one line) as for one view: too few frames, or no accept margin for a pin.
 """
 
 from __future__ import annotations
@@ -28,15 +23,13 @@ import copy
 import datetime as _dt
 from dataclasses import dataclass, replace
 
-import cv2
 import numpy as np
 
 from service import __version__
 from service.bundle.archive import Bundle
-from service.bundle.contract import SCHEMA_VERSION, view_arrays, view_count, view_manifest
+from service.bundle.contract import SCHEMA_VERSION, view_arrays, view_manifest
 from service.core import transforms as T
 from service.core.errors import UserError
-from service.vision.joint_pose import refine_joint
 from service.vision.multi_view import MultiViewInspector
 from service.vision.pins.circle import deviation_vector
 from service.vision.pins.stations import deviation_directions
@@ -45,8 +38,9 @@ from service.vision.result import ResultCode
 from setup_tools.build.pin_models import GUARD_SIGMAS
 from setup_tools.commission.camera_turn import TURN_FRAMES, fit_camera_turn, turned
 from setup_tools.commission.frames import Frame
-from setup_tools.commission.learn import MIN_FRAMES, SCORE_MARGIN, Commissioned, _enough, bent_frames, figures, learn_looks
+from setup_tools.commission.learn import SCORE_MARGIN, Commissioned, _enough, bent_frames, figures, learn_looks
 from setup_tools.commission.readings import FIND_MIN_SCORE, Reading, lenient, read_all, with_manifest
+from setup_tools.commission.view_bias import TILT_FRAMES, corrected, describe, untilt, untilted, view_offsets
 
 
 @dataclass(frozen=True)
@@ -75,105 +69,33 @@ def commission_views(bundle: Bundle, frames: list[Frame], *, bundle_sha256: str 
     """The next version of the several-view ``bundle`` commissioned on ``frames`` (good parts, every view
     of each); ``UserError`` when the frames cannot support it (see the module docstring)."""
     m0 = bundle.manifest
-    n = view_count(m0)
     names = [m0["inspection_pose"]["name"]] + [v["name"] for v in m0["views"]]
-    pins0 = m0["pins"]
-    inspected = [p["index"] for p in pins0 if p.get("inspect", True)]
-    allowed = {p["index"]: float(p["allowed_deviation_mm"]) for p in pins0 if p.get("inspect", True)}
-    readings = _read_joint(with_manifest(bundle, _untilted(lenient(m0))), frames)
-    before = _figures(readings, m0, inspected)
+    allowed = {p["index"]: float(p["allowed_deviation_mm"]) for p in m0["pins"] if p.get("inspect", True)}
+    readings = _read_joint(with_manifest(bundle, untilted(lenient(m0))), frames, per_view=True)
+    before = _figures(readings, m0, allowed)
     excluded = [{"frame": j.reading.name, "reason": f"part not found: {j.reading.message or j.reading.code.name.lower()}"}
                 for j in readings if not j.reading.found]
     found = [j for j in readings if j.reading.found]
     bent = _bent(found, allowed, names)
     excluded += [{"frame": name, "reason": why} for name, why in bent.items()]
-    good_names = {j.reading.name for j in found if j.reading.name not in bent}
-    _enough(len(good_names), len(frames), f"{len(readings) - len(found)} not found, {len(bent)} bent")
-    good = [f for f in frames if f.name in good_names]
-    changes = []
+    good = [f for f in frames if f.name in {j.reading.name for j in found} - set(bent)]
+    _enough(len(good), len(frames), f"{len(readings) - len(found)} not found, {len(bent)} bent")
 
-    # the first view's camera turn, as one view learns it; the further views' fixed bias against the first
-    first = view_bundle(bundle, 0)
-    one = read_all(Inspector(with_manifest(first, lenient(first.manifest))), view_frames(good[:TURN_FRAMES], 0))
-    turn, was, now = fit_camera_turn(first, view_frames(good[:TURN_FRAMES], 0), one)
-    m1 = copy.deepcopy(m0)
-    m1["inspection_pose"]["cam_T_g"] = turned(m0, turn)["inspection_pose"]["cam_T_g"]
-    if turn != (0.0, 0.0):
-        changes.append(f"view 0 ({names[0]}): camera turned {turn[0]:+.2f} deg azimuth, {turn[1]:+.2f} deg elevation about "
-                       f"the centre of its view (straight pins' mean |tip deviation| {was:.3f} -> {now:.3f} mm)")
-    corrections = _view_biases(with_manifest(bundle, m1), good)
-    for k, e in corrections.items():
-        v = m1["views"][k - 1]
-        v["cam_T_g"] = (np.asarray(v["cam_T_g"]) @ e).tolist()
-
-    # each view's bar look at the joint pose, where it differs from the render's
-    joint = _read_joint(with_manifest(bundle, _untilted(lenient(m1))), good, per_view=True)
-    for k in range(n):
-        looks = learn_looks(view_frames(good, k), [j.views[k] for j in joint], _view_inspector(bundle, m1, k),
-                            view_manifest(m1, k)["pins"])
-        for p in _pins(m1, k):
-            if p["index"] in looks:
-                new = looks[p["index"]]
-                if new["bar_polarity"] != p.get("bar_polarity", 1):
-                    changes.append(f"view {k} ({names[k]}): pin {p['index']}: bar polarity {p.get('bar_polarity', 1):+d} -> "
-                                   f"{new['bar_polarity']:+d}")
-                changes.append(f"view {k} ({names[k]}): pin {p['index']}: bar look from the cell (width "
-                               f"{p.get('bar_width_mm') or 0:.3f} -> {new['bar_width_mm']:.3f} mm, contrast "
-                               f"{p.get('bar_contrast') or 0:.0f} -> {new['bar_contrast']:.0f} grey levels)")
-                p.update(new)
-
-    # the bias of each view's look at the joint pose, its scatter about it; a bend the render's look hid reads out now
-    second = _read_joint(with_manifest(bundle, _untilted(lenient(m1))), good, per_view=True)
-    tilt_was, tilt_now = _median_tilt(readings), _median_tilt(second)
-    for k, e in corrections.items():
-        shift, rot = _describe(e)
-        changes.append(f"view {k} ({names[k]}): camera pose corrected by the views' fixed bias (shift {shift[0]:+.3f}, "
-                       f"{shift[1]:+.3f}, {shift[2]:+.3f} mm, turn {rot[0]:+.3f}, {rot[1]:+.3f}, {rot[2]:+.3f} deg about the "
-                       f"grasp axes; straight parts' median tilt {tilt_was:.2f} -> {tilt_now:.2f} deg)")
+    m1, turn, bias, changes = _camera_poses(bundle, good, names)
+    changes += _learn_looks(bundle, m1, good, names)
+    # each view's offset and scatter at the joint pose; a bend the render's look or the cameras hid reads out now
+    second = _read_joint(with_manifest(bundle, untilted(lenient(m1))), good, per_view=True)
+    if bias:
+        changes.append(f"straight parts' median tilt {_median_tilt(readings):.2f} -> {_median_tilt(second):.2f} deg")
     later = _bent([j for j in second if j.reading.found], allowed, names)
     if later:
         excluded += [{"frame": name, "reason": why} for name, why in later.items()]
         second = [j for j in second if j.reading.name not in later]
         good = [f for f in good if f.name not in later]
         _enough(len(good), len(frames), f"{len(excluded)} left out")
-    per_view = []
-    for k in range(n):
-        bias, rms = _bias_and_rms([j.views[k] for j in second if j.views], inspected)
-        for p in _pins(m1, k):
-            if p["index"] in bias:
-                p["bar_offset_mm"] = float(p.get("bar_offset_mm", 0.0) + bias[p["index"]])
-                if abs(bias[p["index"]]) >= 0.001:
-                    changes.append(f"view {k} ({names[k]}): pin {p['index']}: bar offset {bias[p['index']]:+.3f} mm "
-                                   "(straight pins' median reading at the joint pose)")
-        setup = (m0["inspection"] if k == 0 else m0["views"][k - 1]).get("setup") or {}
-        guard = GUARD_SIGMAS * max(rms.values()) + float(setup.get("limit_bend_shortfall_mm", 0.0))
-        old = float(m0["inspection"]["guard_band_mm"] if k == 0 else m0["views"][k - 1]["guard_band_mm"])
-        changes.append(f"view {k} ({names[k]}): guard band {old:.4f} -> {guard:.4f} mm ({GUARD_SIGMAS:g} x the worst pin's "
-                       f"straight RMS {max(rms.values()):.4f} mm at the joint pose + the set-up's limit-bend shortfall)")
-        if k == 0:
-            m1["inspection"]["guard_band_mm"] = guard
-            m1["inspection"]["guard_band_rule"] = (
-                f"commissioned: {GUARD_SIGMAS:g} x the largest per-pin RMS tip deviation of the straight pins at the joint "
-                f"pose on {len(second)} frames of the cell + the set-up's limit-bend shortfall")
-        else:
-            m1["views"][k - 1]["guard_band_mm"] = guard
-        per_view.append({"bias": bias, "rms": rms, "guard": guard})
-    shortfall = float((m0["inspection"].get("setup") or {}).get("limit_bend_shortfall_mm", 0.0))
-    lengths = _vector_lengths(second, [v["bias"] for v in per_view], {p["index"]: p for p in pins0 if p["index"] in allowed})
-    pin_rms = {i: float(np.sqrt(np.mean(np.square(v)))) for i, v in lengths.items()}
-    vector_guard = GUARD_SIGMAS * max(pin_rms.values()) + shortfall
-    worst = max(pin_rms, key=lambda i: pin_rms[i] - allowed[i] / GUARD_SIGMAS)
-    if vector_guard >= allowed[worst]:
-        raise UserError(f"pin {worst}: straight scatter of the tip's deviation vector {GUARD_SIGMAS * pin_rms[worst] + shortfall:.3f} "
-                        f"mm in this cell ({GUARD_SIGMAS:g} x its RMS {pin_rms[worst]:.4f} mm over {n} views + the set-up's "
-                        f"limit-bend shortfall), allowed {allowed[worst]:.3f} mm: no accept margin")
-    changes.append(f"vector guard band {m0['inspection']['vector_guard_band_mm'] or 0:.4f} -> {vector_guard:.4f} mm "
-                   f"({GUARD_SIGMAS:g} x the worst pin's straight RMS deviation vector {max(pin_rms.values()):.4f} mm in this "
-                   "cell + the set-up's limit-bend shortfall)")
-    m1["inspection"]["vector_guard_band_mm"] = vector_guard
-    cutoffs = m1["inspection"].get("cutoffs") or {}
-    if "metric" in cutoffs:
-        cutoffs["metric"] = {"accept_at_most_mm": {str(i): a - vector_guard for i, a in allowed.items()}}
+    per_view = [_learn_offsets(m0, m1, k, names[k], [j.views[k] for j in second if j.views], allowed, changes)
+                for k in range(len(names))]
+    vector_guard = _vector_guard(m0, m1, second, per_view, allowed, changes)
     scores = [j.reading.score for j in second]
     min_score = float(min(m0["search"]["min_score"], max(FIND_MIN_SCORE, min(scores) - SCORE_MARGIN)))
     if min_score < m0["search"]["min_score"]:
@@ -183,59 +105,145 @@ def commission_views(bundle: Bundle, frames: list[Frame], *, bundle_sha256: str 
 
     # the commissioned bundle on the same frames, as the device runs it
     final = _read_joint(with_manifest(bundle, m1), good)
-    after = _figures(final, m1, inspected)
-    for i in inspected:
+    after = _figures(final, m1, allowed)
+    for i, limit in allowed.items():
         top = after["pins"][str(i)]["max_mm"]
-        if top is not None and top + vector_guard >= allowed[i]:
+        if top is not None and top + vector_guard >= limit:
             raise UserError(f"pin {i}: straight scatter {top + vector_guard:.3f} mm in this cell (largest straight deviation "
-                            f"vector {top:.3f} mm + vector guard band {vector_guard:.3f} mm), allowed {allowed[i]:.3f} mm: "
+                            f"vector {top:.3f} mm + vector guard band {vector_guard:.3f} mm), allowed {limit:.3f} mm: "
                             "no accept margin")
-
     m1["schema_version"] = SCHEMA_VERSION
     m1["part"]["version"] = int(m0["part"]["version"]) + 1
     created = _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
     m1["created"], m1["tool_version"] = created, __version__
     views_record = [{"view": k, "name": names[k], "guard_band_mm": round(v["guard"], 5),
-                     "pins": [{"index": i, "bias_mm": round(v["bias"].get(i, 0.0), 5), "straight_rms_mm": round(v["rms"][i], 5)}
-                              for i in inspected]} for k, v in enumerate(per_view)]
-    for k, e in corrections.items():
-        shift, rot = _describe(e)
+                     "pins": [{"index": i, "bias_mm": round(v["bias"][i], 5), "straight_rms_mm": round(v["rms"][i], 5)}
+                              for i in allowed]} for k, v in enumerate(per_view)]
+    for k, e in bias.items():
+        shift, rot = describe(e)
         views_record[k]["fixed_bias"] = {"shift_mm": [round(float(x), 4) for x in shift],
-                                         "turn_deg": [round(float(x), 4) for x in rot],
-                                         "cam_T_g_times": np.round(e, 6).tolist()}
+                                         "turn_deg": [round(float(x), 4) for x in rot], "cam_T_g_times": np.round(e, 6).tolist()}
+    lengths = {i: [j.reading.deviation[i] for j in final if i in j.reading.deviation] for i in allowed}
     m1["commissioning"] = {
-        "from_version": int(m0["part"]["version"]),
-        "from_sha256": bundle_sha256,
-        "created": created,
-        "frames": len(frames),
-        "frames_used": len(good),
-        "frame_sha256": [s for f in frames for s in f.sha256],
-        "excluded": excluded,
-        "camera_turn_deg": [round(turn[0], 4), round(turn[1], 4)],
-        "pins": [{"index": i, "seen_share": after["pins"][str(i)]["observed"],
-                  "bias_mm": round(per_view[0]["bias"].get(i, 0.0), 5),
-                  "straight_rms_mm": round(float(np.sqrt(np.mean(np.square(d)))), 5) if (d := _lengths(final, i)) else 0.0,
-                  "straight_max_mm": round(max(d), 5) if d else 0.0} for i in inspected],
+        "from_version": int(m0["part"]["version"]), "from_sha256": bundle_sha256, "created": created,
+        "frames": len(frames), "frames_used": len(good), "frame_sha256": [s for f in frames for s in f.sha256],
+        "excluded": excluded, "camera_turn_deg": [round(turn[0], 4), round(turn[1], 4)],
+        "pins": [{"index": i, "seen_share": after["pins"][str(i)]["observed"], "bias_mm": views_record[0]["pins"][n]["bias_mm"],
+                  "straight_rms_mm": round(float(np.sqrt(np.mean(np.square(d)))), 5) if (d := lengths[i]) else 0.0,
+                  "straight_max_mm": round(max(d), 5) if d else 0.0} for n, i in enumerate(allowed)],
         "before": before,
         "after": {**after, "views": views_record},
     }
     return Commissioned(m1, bundle.arrays, bundle.preview_png, changes, excluded, {"before": before, "after": after})
 
 
+def _camera_poses(bundle: Bundle, good: list[Frame], names: list) -> tuple[dict, tuple, dict, list]:
+    """(the manifest with the learned camera poses, the first view's turn, {view k >= 1: its fixed bias}, changes):
+    the first view's camera turn as one view learns it, the further views' fixed bias against the first."""
+    m0 = bundle.manifest
+    first = view_bundle(bundle, 0)
+    sample = view_frames(good[:TURN_FRAMES], 0)
+    turn, was, now = fit_camera_turn(first, sample, read_all(Inspector(with_manifest(first, lenient(first.manifest))), sample))
+    m1 = copy.deepcopy(m0)
+    m1["inspection_pose"]["cam_T_g"] = turned(m0, turn)["inspection_pose"]["cam_T_g"]
+    changes = []
+    if turn != (0.0, 0.0):
+        changes.append(f"view 0 ({names[0]}): camera turned {turn[0]:+.2f} deg azimuth, {turn[1]:+.2f} deg elevation about "
+                       f"the centre of its view (straight pins' mean |tip deviation| {was:.3f} -> {now:.3f} mm)")
+    offsets = view_offsets(with_manifest(bundle, m1), good)
+    m1 = corrected(m1, offsets)
+    turns = untilt(with_manifest(bundle, m1), good[:TILT_FRAMES])
+    m1 = corrected(m1, turns)
+    bias = {k: offsets.get(k, np.eye(4)) @ turns.get(k, np.eye(4)) for k in {*offsets, *turns}}
+    for k, e in sorted(bias.items()):
+        shift, rot = describe(e)
+        changes.append(f"view {k} ({names[k]}): camera pose corrected by the views' fixed bias (shift {shift[0]:+.3f}, "
+                       f"{shift[1]:+.3f}, {shift[2]:+.3f} mm, turn {rot[0]:+.3f}, {rot[1]:+.3f}, {rot[2]:+.3f} deg about the "
+                       "grasp axes)")
+    return m1, turn, bias, changes
+
+
+def _learn_looks(bundle: Bundle, m1: dict, good: list[Frame], names: list) -> list:
+    """Each view's bar look at the joint pose (``learn.learn_looks``), written into ``m1``; the changes."""
+    joint = _read_joint(with_manifest(bundle, untilted(lenient(m1))), good, per_view=True)
+    mv = MultiViewInspector(with_manifest(bundle, m1))
+    changes = []
+    for k, name in enumerate(names):
+        looks = learn_looks(view_frames(good, k), [j.views[k] for j in joint], mv.views[k], view_manifest(m1, k)["pins"])
+        for p in _pins(m1, k):
+            new = looks.get(p["index"])
+            if new is None:
+                continue
+            if new["bar_polarity"] != p.get("bar_polarity", 1):
+                changes.append(f"view {k} ({name}): pin {p['index']}: bar polarity {p.get('bar_polarity', 1):+d} -> "
+                               f"{new['bar_polarity']:+d}")
+            changes.append(f"view {k} ({name}): pin {p['index']}: bar look from the cell (width "
+                           f"{p.get('bar_width_mm') or 0:.3f} -> {new['bar_width_mm']:.3f} mm, contrast "
+                           f"{p.get('bar_contrast') or 0:.0f} -> {new['bar_contrast']:.0f} grey levels)")
+            p.update(new)
+    return changes
+
+
+def _learn_offsets(m0: dict, m1: dict, k: int, name: str, readings: list[Reading], allowed: dict, changes: list) -> dict:
+    """View ``k``'s bar offsets and guard band from its straight readings at the joint pose, written into ``m1``:
+    {"bias": {pin: mm}, "rms": {pin: mm}, "guard": mm, "shortfall": mm}."""
+    bias, rms = {}, {}
+    for i in allowed:
+        d = np.array([r.signed[i] for r in readings if i in r.signed])
+        bias[i] = float(np.median(d)) if len(d) else 0.0
+        rms[i] = float(np.sqrt(np.mean((d - bias[i]) ** 2))) if len(d) else 0.0
+    for p in _pins(m1, k):
+        if p["index"] in allowed:
+            p["bar_offset_mm"] = float(p.get("bar_offset_mm", 0.0) + bias[p["index"]])
+            if abs(bias[p["index"]]) >= 0.001:
+                changes.append(f"view {k} ({name}): pin {p['index']}: bar offset {bias[p['index']]:+.3f} mm (straight pins' "
+                               "median reading at the joint pose)")
+    where0, where1 = (m0["inspection"], m1["inspection"]) if k == 0 else (m0["views"][k - 1], m1["views"][k - 1])
+    shortfall = float((where0.get("setup") or {}).get("limit_bend_shortfall_mm", 0.0))
+    guard = GUARD_SIGMAS * max(rms.values()) + shortfall
+    changes.append(f"view {k} ({name}): guard band {float(where0['guard_band_mm']):.4f} -> {guard:.4f} mm ({GUARD_SIGMAS:g} x "
+                   f"the worst pin's straight RMS {max(rms.values()):.4f} mm at the joint pose + the set-up's limit-bend "
+                   "shortfall)")
+    where1["guard_band_mm"] = guard
+    if k == 0:
+        where1["guard_band_rule"] = (f"commissioned: {GUARD_SIGMAS:g} x the largest per-pin RMS tip deviation of the straight "
+                                     f"pins at the joint pose on {len(readings)} frames of the cell + the set-up's limit-bend "
+                                     "shortfall")
+    return {"bias": bias, "rms": rms, "guard": guard, "shortfall": shortfall}
+
+
+def _vector_guard(m0: dict, m1: dict, readings: list[JointReading], per_view: list, allowed: dict, changes: list) -> float:
+    """The circle rule's guard band from the straight deviation vectors (every view's signed reading less its
+    offset), written into ``m1``; ``UserError`` when it leaves a pin no accept margin."""
+    pins = {p["index"]: p for p in m0["pins"] if p["index"] in allowed}
+    lengths: dict = {i: [] for i in pins}
+    for j in readings:
+        for i, p in pins.items():
+            s = np.array([v.signed.get(i, np.nan) - per_view[k]["bias"][i] for k, v in enumerate(j.views)])
+            if len(s) and np.isfinite(s).all():
+                dirs = np.stack([d[i] for d in j.directions])
+                lengths[i].append(float(np.linalg.norm(deviation_vector(dirs, s, np.asarray(p["tip_mm"]) - np.asarray(p["base_mm"])))))
+    rms = {i: float(np.sqrt(np.mean(np.square(v)))) if v else 0.0 for i, v in lengths.items()}
+    shortfall = max(v["shortfall"] for v in per_view)
+    guard = GUARD_SIGMAS * max(rms.values()) + shortfall
+    worst = max(rms, key=lambda i: rms[i] - allowed[i] / GUARD_SIGMAS)
+    if GUARD_SIGMAS * rms[worst] + shortfall >= allowed[worst]:
+        raise UserError(f"pin {worst}: straight scatter of the tip's deviation vector {GUARD_SIGMAS * rms[worst] + shortfall:.3f} "
+                        f"mm in this cell ({GUARD_SIGMAS:g} x its RMS {rms[worst]:.4f} mm over {len(per_view)} views + the "
+                        f"set-up's limit-bend shortfall), allowed {allowed[worst]:.3f} mm: no accept margin")
+    changes.append(f"vector guard band {m0['inspection']['vector_guard_band_mm'] or 0:.4f} -> {guard:.4f} mm ({GUARD_SIGMAS:g} x "
+                   f"the worst pin's straight RMS deviation vector {max(rms.values()):.4f} mm in this cell + the set-up's "
+                   "limit-bend shortfall)")
+    m1["inspection"]["vector_guard_band_mm"] = guard
+    cutoffs = m1["inspection"].get("cutoffs") or {}
+    if "metric" in cutoffs:
+        cutoffs["metric"] = {"accept_at_most_mm": {str(i): a - guard for i, a in allowed.items()}}
+    return guard
+
+
 def _pins(m: dict, view: int) -> list:
     """View ``view``'s pin entries of the several-view manifest ``m`` (view 0: the pins themselves)."""
     return m["pins"] if view == 0 else m["views"][view - 1]["pins"]
-
-
-def _view_inspector(bundle: Bundle, m: dict, view: int):
-    return MultiViewInspector(with_manifest(bundle, m)).views[view]
-
-
-def _untilted(manifest: dict) -> dict:
-    """The manifest without the tilt limit: the tilt is what is measured here."""
-    m = copy.deepcopy(manifest)
-    m["inspection"]["max_tilt_deg"] = None
-    return m
 
 
 def _bent(readings: list[JointReading], allowed: dict, names: list) -> dict:
@@ -266,7 +274,8 @@ def _read_joint(bundle: Bundle, frames: list[Frame], *, per_view: bool = False) 
 
 
 def _at_pose(mv: MultiViewInspector, measured, g_T_obj: np.ndarray, name: str) -> tuple[tuple, tuple]:
-    """Per view (its ``Reading`` of the pins, {pin: measuring direction}) with the part at ``g_T_obj``."""
+    """Per view (its ``Reading`` of the pins, {pin: measuring direction}) with the part at ``g_T_obj``, as
+    ``MultiViewInspector`` measures the pins at the joint pose."""
     dx, dy, dth = T.in_hand_params(g_T_obj @ T.invert(mv.views[0].model.g_T_nominal))
     views, directions = [], []
     for v in measured:
@@ -288,76 +297,13 @@ def _median_tilt(readings: list[JointReading]) -> float:
     return float(np.median(tilts)) if tilts else 0.0
 
 
-def _view_biases(bundle: Bundle, frames: list[Frame]) -> dict:
-    """{view k >= 1: E (4, 4)}: the median over ``frames`` of that view's own pose (tilt free) against the first
-    view's, ``Q @ inv(P0)``, in the grasp frame (see the module docstring)."""
-    mv = MultiViewInspector(bundle)
-    got: dict = {k: [] for k in range(1, mv.view_count)}
-    for f in frames:
-        measured = [mv.measure(k, im) for k, im in enumerate(f.images)]
-        m0 = measured[0].match
-        if not m0.found:
-            continue
-        p0 = refine_joint([(mv.views[0].model.refiner, measured[0].frame)],
-                          (m0.dx_mm, m0.dy_mm, np.radians(m0.dtheta_deg)), tilt=False, iterations=4)
-        if not p0.found:
-            continue
-        for k in got:
-            q = refine_joint([(mv.views[k].model.refiner, measured[k].frame)], p0.params[:3], tilt=True, iterations=6)
-            if q.found:
-                got[k].append(q.g_T_obj @ T.invert(p0.g_T_obj))
-    out = {}
-    for k, es in got.items():
-        if len(es) < MIN_FRAMES // 2:
-            continue
-        e = np.eye(4)
-        e[:3, :3] = cv2.Rodrigues(np.median([cv2.Rodrigues(x[:3, :3])[0].ravel() for x in es], axis=0))[0]
-        e[:3, 3] = np.median([x[:3, 3] for x in es], axis=0)
-        out[k] = e
-    return out
-
-
-def _describe(e: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(shift mm, rotation vector deg) of a small rigid motion."""
-    return e[:3, 3], np.degrees(cv2.Rodrigues(e[:3, :3])[0].ravel())
-
-
-def _bias_and_rms(readings: list[Reading], inspected: list) -> tuple[dict, dict]:
-    """({pin: median signed tip deviation}, {pin: RMS about it}) over one view's straight readings."""
-    bias, rms = {}, {}
-    for i in inspected:
-        d = np.array([r.signed[i] for r in readings if i in r.signed])
-        bias[i] = float(np.median(d)) if len(d) else 0.0
-        rms[i] = float(np.sqrt(np.mean((d - bias[i]) ** 2))) if len(d) else 0.0
-    return bias, rms
-
-
-def _vector_lengths(readings: list[JointReading], biases: list[dict], pins: dict) -> dict:
-    """{pin: [|deviation vector| per frame]} from every view's signed reading less its bias."""
-    out: dict = {i: [] for i in pins}
-    for j in readings:
-        if not j.views:
-            continue
-        for i, p in pins.items():
-            s = np.array([v.signed.get(i, np.nan) - biases[k].get(i, 0.0) for k, v in enumerate(j.views)])
-            if not np.isfinite(s).all():
-                continue
-            dirs = np.stack([d[i] for d in j.directions])
-            out[i].append(float(np.linalg.norm(deviation_vector(dirs, s, np.asarray(p["tip_mm"]) - np.asarray(p["base_mm"])))))
-    return {i: v or [0.0] for i, v in out.items()}
-
-
-def _lengths(readings: list[JointReading], index: int) -> list:
-    return [j.reading.deviation[index] for j in readings if index in j.reading.deviation]
-
-
-def _figures(readings: list[JointReading], manifest: dict, inspected: list) -> dict:
+def _figures(readings: list[JointReading], manifest: dict, allowed: dict) -> dict:
     """``learn.figures`` of the joint readings (per pin the deviation vector's length) as the device decides with
     ``manifest`` (a tilt over its limit rejects), with the reject codes and the tilt."""
     limit = manifest["inspection"]["max_tilt_deg"]
     rs = [replace(j.reading, code=ResultCode.TILTED) if limit is not None and j.tilt_deg > limit
           and j.reading.code in (ResultCode.ACCEPT, ResultCode.PIN_DEFECT) else j.reading for j in readings]
-    out = figures(rs, manifest["search"]["min_score"], inspected)
+    out = figures(rs, manifest["search"]["min_score"], list(allowed))
     tilts = [j.tilt_deg for j in readings if j.reading.found]
     codes: dict = {}
     for r in rs:

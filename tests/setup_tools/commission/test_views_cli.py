@@ -13,23 +13,23 @@ from service.bundle.contract import SCHEMA_VERSION
 from service.vision.multi_view import MultiViewInspector
 from service.vision.result import ResultCode
 from setup_tools.build.bundle_builder import build_bundle
-from setup_tools.build.pin_models import STANDARD_DISTURBANCES
+from setup_tools.build.pin_models import STANDARD_DISTURBANCES, across_sight_directions
 from setup_tools.cell.description import default_cell
 from setup_tools.cell.grasp import default_grasp
 from setup_tools.commission.frames import read_frames
 from setup_tools.parts import make_part
-from setup_tools.sim.simulate import SimulationSpec, simulate_set
+from setup_tools.sim.simulate import BendRange, SimulationSpec, simulate_set
 
 CELL = default_cell()
 TURN = (3.0, -2.0)  # deg: both real cameras off their calibrated poses
 GOOD = 14
 
 
-def held_out_frames(part, grasp, out, *, frames, seed, views):
+def held_out_frames(part, grasp, out, *, frames, seed, views, bends=BendRange()):
     """Every view of each frame as a real two-camera cell gives them (held-out shading, cameras turned, the
     standard disturbances), images only."""
     spec = SimulationSpec(frames=frames, seed=seed, disturbances=STANDARD_DISTURBANCES, shading="heldout",
-                          camera_turn_deg=TURN, jitter=1, views=views)
+                          camera_turn_deg=TURN, jitter=1, views=views, bends=bends)
     simulate_set(part, CELL, grasp, spec, out, show_progress=False)
     for f in out.glob("*.json"):
         f.unlink()
@@ -45,6 +45,10 @@ def cell(tmp_path_factory):
     views = (m["inspection_pose"]["name"], m["views"][0]["name"])
     held_out_frames(part, grasp, root / "good", frames=GOOD, seed=21, views=views)
     held_out_frames(part, grasp, root / "other", frames=6, seed=22, views=views)  # not learned from
+    # three parts with a pin bent well over its limit along the first camera's line of sight: only the second sees it
+    along = across_sight_directions(part, CELL, CELL.pose(views[0]), grasp, part.pins[1])[0] + 90.0
+    held_out_frames(part, grasp, root / "bent", frames=3, seed=23, views=views,
+                    bends=BendRange(fraction=1.0, angle_deg=(14.0, 16.0), direction_deg=along))
     return root
 
 
@@ -80,6 +84,20 @@ def test_two_view_commissioning_removes_the_tilted_rejects(cell, tmp_path):
     guard = b.manifest["inspection"]["vector_guard_band_mm"]
     assert guard > 0 and all(q["straight_max_mm"] < p["allowed_deviation_mm"] - guard
                              for q, p in zip(c["pins"], b.manifest["pins"]))
+
+
+def test_a_bend_only_the_second_view_sees_is_left_out_not_learned(cell, tmp_path):
+    root = cell
+    mixed = tmp_path / "mixed"
+    shutil.copytree(root / "good", mixed)
+    for f in sorted((root / "bent").glob("*.png")):
+        shutil.copy(f, mixed / f"bent_{f.name}")
+    p = run("commission", root / "header.pinb", mixed, "-o", tmp_path / "c.pinb", "--json")
+    assert p.returncode == 0, p.stderr
+    r = json.loads(p.stdout)
+    assert sorted(e["frame"] for e in r["excluded"]) == ["bent_frame_0000", "bent_frame_0001", "bent_frame_0002"]
+    assert all(e["reason"].startswith("view 1 (") and "reads bent" in e["reason"] for e in r["excluded"]), r["excluded"]
+    assert r["frames_used"] == GOOD and r["after"]["accepted"] == GOOD
 
 
 def test_a_frame_missing_a_view_is_refused_in_one_line(cell, tmp_path):
