@@ -49,6 +49,9 @@ def cell(tmp_path_factory):
     along = across_sight_directions(part, CELL, CELL.pose(views[0]), grasp, part.pins[1])[0] + 90.0
     held_out_frames(part, grasp, root / "bent", frames=3, seed=23, views=views,
                     bends=BendRange(fraction=1.0, angle_deg=(14.0, 16.0), direction_deg=along))
+    shutil.copytree(root / "good", root / "mixed")
+    for f in (root / "bent").glob("*.png"):
+        shutil.copy(f, root / "mixed" / f"bent_{f.name}")
     return root
 
 
@@ -87,12 +90,7 @@ def test_two_view_commissioning_removes_the_tilted_rejects(cell, tmp_path):
 
 
 def test_a_bend_only_the_second_view_sees_is_left_out_not_learned(cell, tmp_path):
-    root = cell
-    mixed = tmp_path / "mixed"
-    shutil.copytree(root / "good", mixed)
-    for f in sorted((root / "bent").glob("*.png")):
-        shutil.copy(f, mixed / f"bent_{f.name}")
-    p = run("commission", root / "header.pinb", mixed, "-o", tmp_path / "c.pinb", "--json")
+    p = run("commission", cell / "header.pinb", cell / "mixed", "-o", tmp_path / "c.pinb", "--json")
     assert p.returncode == 0, p.stderr
     r = json.loads(p.stdout)
     assert sorted(e["frame"] for e in r["excluded"]) == ["bent_frame_0000", "bent_frame_0001", "bent_frame_0002"]
