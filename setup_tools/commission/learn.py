@@ -144,8 +144,8 @@ def commission(bundle: Bundle, frames: list[Frame], *, bundle_sha256: str = "") 
     """The next version of ``bundle`` commissioned on ``frames`` (good parts in the cell); ``UserError`` when
     the frames cannot support it."""
     m0 = bundle.manifest
-    if m0.get("views"):  # each view learned as below, then the views' fixed bias
-        from setup_tools.commission.views import commission_views
+    if m0.get("views"):  # several views: each view's look and scatter at the joint pose, the views' fixed bias
+        from setup_tools.commission.views import commission_views  # here: views builds on this module
 
         return commission_views(bundle, frames, bundle_sha256=bundle_sha256)
     pins0 = m0["pins"]

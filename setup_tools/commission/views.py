@@ -96,7 +96,7 @@ def commission_views(bundle: Bundle, frames: list[Frame], *, bundle_sha256: str 
     per_view = [_learn_offsets(m0, m1, k, names[k], [j.views[k] for j in second if j.views], allowed, changes)
                 for k in range(len(names))]
     vector_guard = _vector_guard(m0, m1, second, per_view, allowed, changes)
-    scores = [j.reading.score for j in second]
+    scores = [j.reading.score for j in second if j.reading.found]
     min_score = float(min(m0["search"]["min_score"], max(FIND_MIN_SCORE, min(scores) - SCORE_MARGIN)))
     if min_score < m0["search"]["min_score"]:
         changes.append(f"minimum score {m0['search']['min_score']:.2f} -> {min_score:.2f} (good parts' lowest "
