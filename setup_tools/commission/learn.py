@@ -52,7 +52,10 @@ MIN_FRAMES = 12  # frames found and straight that commissioning learns from, at 
 SCORE_MARGIN = 0.1  # the learned minimum score sits this far below the good parts' lowest
 BENT_SIGMAS = 6.0  # a pin this many robust sigmas from the frames' median reads bent ...
 BENT_SHARE = 0.3  # ... if also this share of its allowed deviation away
-PINS_REFERENCE_GAIN = 0.8  # pins are read against the others' common shift when that cuts the worst straight RMS to this share
+# pins are read against the others when that cuts the worst straight RMS to this share: only where the pose clearly
+# dominates the scatter, for the reference gives up the tilt check and, of two leads, which one is bent (an LED at
+# 0.70 of its RMS read so: 4 of 148 bends at the limit missed against 1 read against the pose)
+PINS_REFERENCE_GAIN = 0.5
 _MIN_SIGMA_MM = 0.002  # a floor for the robust sigma (quantised readings on very clean frames)
 
 
@@ -154,20 +157,16 @@ def figures(readings: list[Reading], min_score: float, inspected: list[int]) -> 
             "score_median": round(float(np.median(scores)), 3) if scores else None, "pins": pins}
 
 
-def _enough(used: int, frames: int, why: str) -> None:
+def enough(used: int, frames: int, why: str) -> None:
     if used < MIN_FRAMES:
         raise UserError(f"{used} of {frames} frames show a straight part the bundle finds ({why}); commissioning "
                         f"needs at least {MIN_FRAMES}")
 
 
 def commission(bundle: Bundle, frames: list[Frame], *, bundle_sha256: str = "") -> Commissioned:
-    """The next version of ``bundle`` commissioned on ``frames`` (good parts in the cell); ``UserError`` when
-    the frames cannot support it."""
+    """The next version of a one-view ``bundle`` commissioned on ``frames`` (good parts in the cell; several
+    views: ``setup_tools.commission.views``); ``UserError`` when the frames cannot support it."""
     m0 = bundle.manifest
-    if m0.get("views"):  # several views: each view's look and scatter at the joint pose, the views' fixed bias
-        from setup_tools.commission.views import commission_views  # here: views builds on this module
-
-        return commission_views(bundle, frames, bundle_sha256=bundle_sha256)
     pins0 = m0["pins"]
     inspected = [p["index"] for p in pins0 if p.get("inspect", True)]
     allowed = {p["index"]: float(p["allowed_deviation_mm"]) for p in pins0 if p.get("inspect", True)}
@@ -179,7 +178,7 @@ def commission(bundle: Bundle, frames: list[Frame], *, bundle_sha256: str = "") 
     bent = bent_frames(found, allowed)
     excluded += [{"frame": name, "reason": why} for name, why in bent.items()]
     good = [r for r in found if r.name not in bent]
-    _enough(len(good), len(frames), f"{len(readings) - len(found)} not found, {len(bent)} bent")
+    enough(len(good), len(frames), f"{len(readings) - len(found)} not found, {len(bent)} bent")
     before = figures(good, m0["search"]["min_score"], inspected)
     changes = []
     good_frames = [f for f in frames if f.name in {r.name for r in good}]
@@ -214,7 +213,7 @@ def commission(bundle: Bundle, frames: list[Frame], *, bundle_sha256: str = "") 
         excluded += [{"frame": name, "reason": why} for name, why in later.items()]
         second = [r for r in second if r.name not in later]
         good_frames = [f for f in good_frames if f.name not in later]
-        _enough(len(second), len(frames), f"{len(excluded)} left out")
+        enough(len(second), len(frames), f"{len(excluded)} left out")
     bias = {}
     for p in pins:
         d = [r.signed[p["index"]] for r in second if p["index"] in r.signed]
@@ -228,7 +227,7 @@ def commission(bundle: Bundle, frames: list[Frame], *, bundle_sha256: str = "") 
                for i in inspected}
     against_pins = pins_referenced_rms(second, bias, inspected)
     if against_pins and max(against_pins.values()) < PINS_REFERENCE_GAIN * max(pin_rms.values()):
-        changes.append(f"pins read against the other pins' common shift, not the pose (worst straight RMS "
+        changes.append(f"pins read against the other pins, not the pose (worst straight RMS "
                        f"{max(pin_rms.values()):.4f} -> {max(against_pins.values()):.4f} mm: the pose scatters more than the pins)")
         pin_rms = against_pins
         m1["inspection"]["pin_reference"] = "pins"

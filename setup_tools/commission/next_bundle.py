@@ -11,6 +11,7 @@ from service.bundle.contract import view_count
 from service.core.errors import UserError
 from setup_tools.commission.frames import read_frames
 from setup_tools.commission.learn import commission
+from setup_tools.commission.views import commission_views
 
 
 def commission_bundle(bundle_path: str | Path, images: str | Path, out: str | Path, *,
@@ -23,7 +24,8 @@ def commission_bundle(bundle_path: str | Path, images: str | Path, out: str | Pa
     bundle = read_bundle(bundle_path)
     cam = bundle.manifest["camera"]
     frames = read_frames(images, views=view_count(bundle.manifest), size=(cam["width"], cam["height"]))
-    done = commission(bundle, frames, bundle_sha256=hashlib.sha256(bundle_path.read_bytes()).hexdigest())
+    learn = commission_views if bundle.manifest.get("views") else commission  # several views: the views' fixed bias too
+    done = learn(bundle, frames, bundle_sha256=hashlib.sha256(bundle_path.read_bytes()).hexdigest())
     write_bundle(out, done.manifest, done.arrays, preview_png=done.preview_png, signing_key=signing_key)
     m = done.manifest
     return {

@@ -38,7 +38,7 @@ from service.vision.result import ResultCode
 from setup_tools.build.pin_models import GUARD_SIGMAS
 from setup_tools.commission.camera_turn import TURN_FRAMES, fit_camera_turn, turned
 from setup_tools.commission.frames import Frame
-from setup_tools.commission.learn import SCORE_MARGIN, Commissioned, _enough, bent_frames, figures, learn_looks
+from setup_tools.commission.learn import SCORE_MARGIN, Commissioned, bent_frames, enough, figures, learn_looks
 from setup_tools.commission.readings import FIND_MIN_SCORE, Reading, lenient, read_all, with_manifest
 from setup_tools.commission.view_bias import TILT_FRAMES, corrected, describe, untilt, untilted, view_offsets
 
@@ -79,7 +79,7 @@ def commission_views(bundle: Bundle, frames: list[Frame], *, bundle_sha256: str 
     bent = _bent(found, allowed, names)
     excluded += [{"frame": name, "reason": why} for name, why in bent.items()]
     good = [f for f in frames if f.name in {j.reading.name for j in found} - set(bent)]
-    _enough(len(good), len(frames), f"{len(readings) - len(found)} not found, {len(bent)} bent")
+    enough(len(good), len(frames), f"{len(readings) - len(found)} not found, {len(bent)} bent")
 
     m1, turn, bias, changes = _camera_poses(bundle, good, names)
     changes += _learn_looks(bundle, m1, good, names)
@@ -92,7 +92,7 @@ def commission_views(bundle: Bundle, frames: list[Frame], *, bundle_sha256: str 
         excluded += [{"frame": name, "reason": why} for name, why in later.items()]
         second = [j for j in second if j.reading.name not in later]
         good = [f for f in good if f.name not in later]
-        _enough(len(good), len(frames), f"{len(excluded)} left out")
+        enough(len(good), len(frames), f"{len(excluded)} left out")
     per_view = [_learn_offsets(m0, m1, k, names[k], [j.views[k] for j in second if j.views], allowed, changes)
                 for k in range(len(names))]
     vector_guard = _vector_guard(m0, m1, second, per_view, allowed, changes)
