@@ -46,6 +46,14 @@ class Pin:
     def length_mm(self) -> float:
         return float(np.linalg.norm(np.asarray(self.tip_mm) - self.base_mm))
 
+    def holds(self, points_mm: np.ndarray, *, margin_mm: float = 0.05) -> np.ndarray:
+        """(N,) bool: which of ``points_mm`` (N, 3) lie inside the lead's cylinder, base to tip, within
+        0.75 of its width of the axis (a square lead's corners are at 0.71), ``margin_mm`` more each way."""
+        rel = np.asarray(points_mm, dtype=np.float64) - self.base_mm
+        t = rel @ self.axis
+        radial = np.linalg.norm(rel - t[:, None] * self.axis, axis=1)
+        return (t >= -margin_mm) & (t <= self.length_mm + margin_mm) & (radial <= 0.75 * self.diameter_mm + margin_mm)
+
     def to_dict(self) -> dict:
         return {
             "index": int(self.index),

@@ -80,10 +80,7 @@ def pin_face_labels(part: PartMesh, pins) -> np.ndarray:
     centre = part.vertices_mm[part.faces].mean(axis=1)
     labels = np.full(len(part.faces), BODY, dtype=np.int32)
     for pin in pins:
-        t = (centre - pin.base_mm) @ pin.axis
-        radial = np.linalg.norm(centre - pin.base_mm - t[:, None] * pin.axis, axis=1)
-        inside = (t >= -0.05) & (t <= pin.length_mm + 0.05) & (radial <= 0.75 * pin.diameter_mm + 0.05)
-        labels[inside & (labels == BODY)] = pin.index  # 0.75 d: a square lead's corners are at 0.71 d
+        labels[pin.holds(centre) & (labels == BODY)] = pin.index
     return labels
 
 

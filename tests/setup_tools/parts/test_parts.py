@@ -14,7 +14,7 @@ from setup_tools.cad.mesh import BODY, METAL, PLASTIC
 from setup_tools.parts import PART_NAMES, describe_parts, make_part
 from setup_tools.parts import outlines as O
 from setup_tools.parts import primitives as P
-from setup_tools.parts.bending import PinBend, bend_direction, bend_pins
+from setup_tools.parts.bending import PinBend, bend_direction, bend_pins, free_leads
 
 EXPECTED_PINS = {
     "led5mm": 2,
@@ -307,3 +307,67 @@ def test_describe_parts_lists_every_part():
     for r in rows:
         assert r["pins"] == EXPECTED_PINS[r["name"]]
         assert r["triangles"] > 0 and r["family"] and r["description"]
+
+
+# --- bending on a vendor's merged mesh ---------------------------------------
+
+VENDOR_MODELS = ("Diode_THT.3dshapes/D_DO-15_P15.24mm_Horizontal.step",  # leads share vertices with the body
+                 "Capacitor_THT.3dshapes/CP_Axial_L37.0mm_D16.0mm_P43.00mm_Horizontal.step")  # long side triangles
+
+
+@pytest.fixture(scope="module", params=VENDOR_MODELS)
+def vendor_part(request):
+    """A KiCad model re-meshed as a vendor would (one merged skin), labelled as ``simulate --bundle`` labels a
+    CAD file: the segmented pins, and the faces whose centre lies in a pin's cylinder."""
+    from setup_tools.segmentation.dataset import KICAD_ROOT
+    from setup_tools.segmentation.instances import segment_part
+    from setup_tools.segmentation.pins_file import pin_face_labels
+    from setup_tools.segmentation.vendor import vendor_model
+
+    if not KICAD_ROOT.is_dir():
+        pytest.skip("kicad-packages3d not installed (make kicad-models)")
+    part = vendor_model(KICAD_ROOT / request.param).part
+    pins = segment_part(part).pins
+    assert len(pins) == 2
+    labels = pin_face_labels(part, pins)
+    return dataclasses.replace(part, face_labels=labels, face_materials=np.where(labels > 0, METAL, PLASTIC), pins=pins)
+
+
+def surface_mm2(mesh) -> float:
+    tri = mesh.vertices_mm[mesh.faces]
+    return float(np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1).sum() / 2)
+
+
+def test_a_lead_of_a_merged_mesh_is_cut_free_at_its_base(vendor_part):
+    part = vendor_part
+    pin = part.pin(2)
+    tied = np.intersect1d(np.unique(part.faces[part.face_labels == 2]), np.unique(part.faces[part.face_labels != 2]))
+    free = free_leads(part, [2])
+    mine = free.face_labels == 2
+    assert not np.intersect1d(np.unique(free.faces[mine]), np.unique(free.faces[~mine])).size
+    assert tied.size or mine.sum() > (part.face_labels == 2).sum()  # it was tied: shared corners or sides labelled body
+    assert surface_mm2(free) == pytest.approx(surface_mm2(part), rel=1e-9)  # the same surface, only cut
+    corners = free.vertices_mm[free.faces[mine]].reshape(-1, 3)
+    assert ((corners - pin.base_mm) @ pin.axis).min() > -1e-6  # nothing of the body above the base turns with it
+    assert ((corners - pin.base_mm) @ pin.axis).max() == pytest.approx(pin.length_mm, abs=0.05)  # the lead's whole length, base to tip
+    body = free.vertices_mm[np.unique(free.faces[free.face_labels == BODY])]
+    near = pin.holds(body, margin_mm=0.0) & ((body - pin.base_mm) @ pin.axis > 0.05)
+    assert not near.any()  # no body face left on the lead below its base
+
+
+def test_a_lead_of_a_merged_mesh_bends_rigidly(vendor_part):
+    part = vendor_part
+    pin0 = part.pin(2)
+    bend = PinBend(2, 12.0, 30.0)
+    bent = bend_pins(part, [bend])  # before: "pin 2 shares vertices with other faces; it cannot bend rigidly"
+    free = free_leads(part, [2])
+    assert bent.nominal is part and np.array_equal(bent.mesh.faces, free.faces)
+    theta, phi = np.radians(bend.angle_deg), np.radians(bend.direction_deg)
+    d = bend_direction(pin0.axis, phi)
+    assert np.allclose(bent.mesh.pin(2).tip_mm, pin0.base_mm + pin0.length_mm * (np.cos(theta) * pin0.axis + np.sin(theta) * d))
+    mine = np.unique(free.faces[free.face_labels == 2])
+    still = np.setdiff1d(np.arange(len(free.vertices_mm)), mine)
+    assert np.array_equal(bent.mesh.vertices_mm[still], free.vertices_mm[still])
+    rel0, rel1 = free.vertices_mm[mine] - pin0.base_mm, bent.mesh.vertices_mm[mine] - pin0.base_mm
+    assert np.allclose(np.linalg.norm(rel1, axis=1), np.linalg.norm(rel0, axis=1), atol=1e-9)
+    assert np.allclose(rel1 @ bent.mesh.pin(2).axis, rel0 @ pin0.axis, atol=1e-9)  # turned with its axis
