@@ -12,7 +12,10 @@ Prints the metrics as a Markdown table for the README and the model card.
 and under N random rigid placements (a turn about any axis, an offset up to the part's size, seeded):
 exact pin counts (goal >= 99 %, the same as unmoved), and on the KiCad models every pin's axis and width
 against the lead solid's own (goal 0.5 deg, 0.05 mm).  Needs only the test models' cached meshes and
-vendor-like meshes (``--libraries`` / ``--per-library`` to run a subset).
+vendor-like meshes (``--libraries`` / ``--per-library`` to run a subset).  SMD models (no lead below the
+board: 0 pins by the label rule) count as exact when no pins are found; a run is refused where a build
+would refuse its pins (``Segmentation.refusal``: "no through-hole leads", a phantom pin, no pins in the file's frame);
+"exact THT" is the rate over the through-hole models alone, "THT refused" the runs refused on them (goal 0).
 """
 
 from __future__ import annotations
@@ -73,7 +76,7 @@ def placements(count: int, *, libraries=None, per_library: int | None = None, se
                 a_T_obj = np.eye(4) if k == 0 else random_placement(rng, size)
                 try:
                     seg = segment_part(part.transformed(a_T_obj))
-                    found, seconds, refused = len(seg.pins), seg.seconds, ""
+                    found, seconds, refused = len(seg.pins), seg.seconds, seg.refusal() or ""
                 except UserError as exc:
                     found, seconds, refused, seg = 0, 0.0, str(exc), None
                 row = {"group": group, "library": lib, "name": part.name, "placement": k, "found": found,
@@ -94,8 +97,12 @@ def placements(count: int, *, libraries=None, per_library: int | None = None, se
             r = [x for x in rows if x["group"] == group and (x["placement"] > 0) == moved]
             if not r:
                 continue
+            tht = [x for x in r if x["labelled"] > 0]
             summary[f"{group}_{title}"] = {
                 "runs": len(r), "exact": round(float(np.mean([x["found"] == x["labelled"] for x in r])), 4),
+                "exact_tht": round(float(np.mean([x["found"] == x["labelled"] for x in tht])), 4) if tht else None,
+                "smd_runs": len(r) - len(tht), "smd_refused": sum(bool(x["refused"]) for x in r if x["labelled"] == 0),
+                "tht_refused": sum(bool(x["refused"]) for x in tht),
                 "axis_err_deg_max": max((x.get("axis_err_deg_max", 0.0) for x in r), default=None),
                 "axis_within_0.5deg": round(float(np.mean([x.get("axis_err_deg_max", 0.0) <= 0.5 for x in r])), 4),
                 "width_err_mm_max": max((x.get("width_err_mm_max", 0.0) for x in r), default=None),
@@ -117,10 +124,12 @@ def main() -> None:
     if args.placements is not None:
         result = placements(args.placements, libraries=args.libraries, per_library=args.per_library)
         Path(args.output).write_text(json.dumps(result, indent=1) + "\n")
-        print("| set | runs | exact count | axes within 0.5 deg (max) | widths within 0.05 mm (max) | s median |")
-        print("|---|---|---|---|---|---|")
+        print("| set | runs | exact count | exact THT | SMD runs refused | THT runs refused | axes within 0.5 deg (max) "
+              "| widths within 0.05 mm (max) | s median |")
+        print("|---|---|---|---|---|---|---|---|---|")
         for key, m in result["summary"].items():
-            print(f"| {key} | {m['runs']} | {100 * m['exact']:.1f} % | {100 * m['axis_within_0.5deg']:.1f} % "
+            print(f"| {key} | {m['runs']} | {100 * m['exact']:.1f} % | {100 * m['exact_tht']:.1f} % | "
+                  f"{m['smd_refused']}/{m['smd_runs']} | {m['tht_refused']} | {100 * m['axis_within_0.5deg']:.1f} % "
                   f"({m['axis_err_deg_max']}) | {100 * m['width_within_0.05mm']:.1f} % ({m['width_err_mm_max']}) | "
                   f"{m['seconds_median']} |")
         return

@@ -36,6 +36,14 @@
 Input: object frame, mm, any placement: the steps above run in the part's
 canonical frame (``part_frame``: leads along -z, seating plane z = 0, the frame
 the net was trained in) and the labelled mesh and pins are moved back.
+
+An SMD part whose posts or pads look like a lead end
+(``part_frame.not_through_hole``) gets no pins and a one-line refusal
+(``Segmentation.refusal``).  Where no end of the geometry shows a lead, the
+network runs in the file's own frame and its pins are kept: right for a part in
+KiCad's frame whose leads the cross-sections miss (a few KiCad radial parts),
+wrong for an SMD part turned out of it (an SMD DIP socket: some contacts taken
+for pins).
 """
 
 from __future__ import annotations
@@ -88,9 +96,13 @@ class Segmentation:
     model: str = ""
     net_T_obj: np.ndarray | None = None  # 4x4: the canonical frame it was segmented in (``part_frame``)
     problems: tuple = ()  # pins that cannot be leads (also in ``warnings``): a build refuses them
+    not_through_hole: str = ""  # why the part has no through-hole leads (also in ``warnings``): no pins
 
     def refusal(self) -> str | None:
-        """One line for a build to refuse these pins with, or None: the segmentation is wrong, not the pose."""
+        """One line for a build to refuse these pins with, or None: the segmentation is wrong, not the pose,
+        or the part has no through-hole leads to inspect."""
+        if self.not_through_hole:
+            return self.not_through_hole
         if not self.problems:
             return None
         return (f"{self.problems[0]}{f' (and {len(self.problems) - 1} more)' if len(self.problems) > 1 else ''}: "
@@ -175,6 +187,10 @@ def segment_part(
     net = load_net(str(model))  # opened once per process (~0.3 s), not counted in ``seconds``
     started = time.perf_counter()
     frame = part_frame(part, insertion_axis=insertion_axis, seating_mm=seating_mm)  # (identity where no leads)
+    if frame.not_through_hole:  # an SMD part: nothing for the network to find
+        return _not_through_hole(part, f"{frame.not_through_hole}; pinspect inspects through-hole leads only (if the "
+                                 "part has some, give their direction, --insertion-axis, or the pins by hand, --pins)",
+                                 frame, started, model)
     obj_T_net = np.linalg.inv(frame.net_T_obj)
     moved = part.transformed(frame.net_T_obj)
     count = points or net.points
@@ -228,6 +244,17 @@ def segment_part(
                     for p in dropped)
     return Segmentation(labelled, source_face, apply(obj_T_net, points_mm), probability, dropped, tuple(warnings),
                         time.perf_counter() - started, str(model), frame.net_T_obj, tuple(problems))
+
+
+def _not_through_hole(part: PartMesh, reason: str, frame, started: float, model) -> Segmentation:
+    """No pins, and the one line a build refuses ``part`` with: it has no through-hole leads (``reason``)."""
+    message = f"{part.name}: no through-hole leads - {reason}"
+    log.warning("%s", message)
+    n = len(part.faces)
+    body = replace(part, face_labels=np.full(n, BODY, dtype=np.int32), face_materials=np.full(n, PLASTIC), pins=())
+    return Segmentation(body, np.arange(n), np.zeros((0, 3)), np.zeros(0), warnings=(message,),
+                        seconds=time.perf_counter() - started, model=str(model), net_T_obj=frame.net_T_obj,
+                        not_through_hole=message)
 
 
 def grasp_insertion_direction(g_T_obj: np.ndarray) -> np.ndarray:

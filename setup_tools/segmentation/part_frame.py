@@ -25,6 +25,16 @@ result moved back:
 Where the geometry shows no lead end the file's own frame is kept, and
 ``segment_part`` says what to give if no pins are found there
 (``--insertion-axis``, ``--seating-z``).
+
+An SMD part has no through-hole leads, but an SMD pin header's mating posts
+look like a lead end, its only one; ``not_through_hole`` tells them apart by
+what stands at the far side (the SMD part's board side): flat contacts
+sticking out sideways there, ``PAD_MAX_MM`` at most, in a layer
+``PAD_LAYER_MM`` thin at the far side (a lead end along a direction square to
+the leads).  Leads shorter than ``THT_MIN_LEAD_MM`` (an SMD socket's pads seen
+from the side) pass through no board either.  Over the KiCad split the two
+tests pick out every SMD model whose posts or pads were taken for leads and
+no through-hole model (``benchmarks/bench_segmentation.py --placements``).
 """
 
 from __future__ import annotations
@@ -49,9 +59,15 @@ JOIN_MM = 1.0  # under the finest lead pitch (1.27 mm)
 SCAN_MM = 60.0  # leads are looked for this far from the far end at most
 POINTS_PER_MM2 = 15.0
 MAX_POINTS = 80_000
+# An SMD part's contacts (``not_through_hole``): pads stick out of the body 1.0-1.2 mm in the KiCad models, their
+# cross-sections 0.2-0.4 mm below the far side (a through-hole part's sideways posts: 4-6 mm long, 2.5-3 mm below it);
+# a through-hole lead sticks out 1.5 mm at least (KiCad trims them 1.5-4 mm below the board), an SMD socket's pad 1.0 mm.
+PAD_MAX_MM = 2.0
+PAD_LAYER_MM = 0.6
+THT_MIN_LEAD_MM = 1.2
 _MODE_DEG = 5.0
 _AXES = {"+x": (1, 0, 0), "-x": (-1, 0, 0), "+y": (0, 1, 0), "-y": (0, -1, 0), "+z": (0, 0, 1), "-z": (0, 0, -1)}
-HINT = ("give the direction the leads point in the file's frame (--insertion-axis, e.g. -z or 0,0,-1) "
+HINT = ("give the direction the leads point in the file's frame (e.g. --insertion-axis=-z or --insertion-axis=0,0,-1) "
         "and, if needed, the seating plane's height along the opposite direction (--seating-z, mm)")
 
 
@@ -87,6 +103,7 @@ class PartFrame:
     net_T_obj: np.ndarray
     source: str
     leads: LeadEnd | None = None
+    not_through_hole: str = ""  # why the leads found are an SMD part's contacts, not through-hole leads
 
     @property
     def axis(self) -> np.ndarray:
@@ -152,7 +169,27 @@ def part_frame(part, *, insertion_axis: np.ndarray | None = None, seating_mm: fl
     across = part.vertices_mm @ net_T_obj[:2, :3].T
     net_T_obj[:2, 3] = -(across.min(axis=0) + across.max(axis=0)) / 2  # x-y centred on the part, as the net sees it
     net_T_obj[2, 3] = -seating_mm
-    return PartFrame(net_T_obj, source, end)
+    return PartFrame(net_T_obj, source, end, not_through_hole(points, normals, end) if source == "geometry" else "")
+
+
+def not_through_hole(points: np.ndarray, normals: np.ndarray, end: LeadEnd) -> str:
+    """Why the lead end ``end`` of the part sampled as ``points`` / ``normals`` (object frame) is an SMD part's
+    contacts rather than through-hole leads (see the module docstring), or ''."""
+    if end.length_mm < THT_MIN_LEAD_MM:
+        return (f"the leads found stick out {end.length_mm:.2f} mm, less than a through-hole lead needs to pass a board "
+                f"({THT_MIN_LEAD_MM} mm): an SMD part's contacts, or not the leads' end")
+    up = -end.axis
+    far = float((points @ up).max())
+    for d in candidate_axes(normals):
+        if abs(d @ up) > np.sin(np.radians(10.0)):
+            continue
+        pads = lead_end(points, d)
+        if (pads is not None and pads.length_mm <= PAD_MAX_MM
+                and np.median(far - pads.sections_mm @ up) <= PAD_LAYER_MM):
+            return (f"the {end.lead_count} leads found ({end.length_mm:.1f} mm long) stand on {pads.lead_count} flat "
+                    f"contacts that stick out {pads.length_mm:.1f} mm sideways at the part's far side: an SMD part's "
+                    "mating posts and pads")
+    return ""
 
 
 def _best_end(points: np.ndarray, normals: np.ndarray) -> LeadEnd | None:

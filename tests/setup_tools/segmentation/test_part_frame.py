@@ -96,3 +96,52 @@ def test_a_given_axis_and_seating_plane_are_used():
     frame = part_frame(part, insertion_axis=np.array([0.0, 0.0, -1.0]), seating_mm=1.5)
     assert frame.source == "given"
     np.testing.assert_allclose(frame.net_T_obj[2], [0.0, 0.0, 1.0, -1.5], atol=1e-12)  # z up, seating at z = 0
+
+
+SMD = "Connector_PinHeader_2.00mm.3dshapes/PinHeader_1x04_P2.00mm_Vertical_SMD_Pin1Left.step"
+SMD_CASES = [SMD, "Connector_PinHeader_2.54mm.3dshapes/PinHeader_2x03_P2.54mm_Vertical_SMD.step",
+             "Connector_PinSocket_2.54mm.3dshapes/PinSocket_1x10_P2.54mm_Vertical_SMD_Pin1Left.step"]
+
+
+@needs_kicad
+@pytest.mark.parametrize("model", SMD_CASES)
+def test_smd_parts_are_refused_in_any_placement(model):
+    """An SMD header's mating posts are its only lead end (and an SMD socket's pads seen from the side): in
+    every placement, and as a vendor's merged mesh, no pins and the refusal says why."""
+    from setup_tools.segmentation.vendor import vendor_model
+
+    part = read_cad(KICAD_ROOT / model).part
+    size = float(np.max(np.ptp(part.vertices_mm, axis=0)))
+    rng = np.random.default_rng(11)
+    for moved in [part, vendor_model(KICAD_ROOT / model).part] + [part.transformed(random_placement(rng, size))
+                                                                 for _ in range(3)]:
+        seg = segment_part(moved)
+        assert not seg.pins and np.all(seg.part.face_labels == BODY)
+        assert "no through-hole leads" in seg.refusal() and "--pins" in seg.refusal()
+
+
+@needs_kicad
+def test_the_through_hole_twin_of_an_smd_header_is_not_refused():
+    part = read_cad(KICAD_ROOT / SMD.replace("_SMD_Pin1Left", "")).part
+    for moved in (part, part.transformed(random_placement(np.random.default_rng(5), 10.0))):
+        seg = segment_part(moved)
+        assert len(seg.pins) == 4 and seg.refusal() is None
+
+
+@needs_kicad
+def test_building_an_smd_part_is_a_one_line_refusal(tmp_path, capsys):
+    from setup_tools.cli import main
+
+    assert main(["build", str(KICAD_ROOT / SMD), "-o", str(tmp_path / "smd.pinb")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "no through-hole leads" in err and "posts and pads" in err
+    assert not list(tmp_path.iterdir())
+
+
+
+@needs_kicad
+def test_a_kicad_part_whose_leads_the_geometry_misses_keeps_its_pins():
+    """No end of this crystal shows a lead to the cross-sections, so the network runs in the file's own frame
+    (KiCad's): its 2 pins stand, not refused as an SMD part's."""
+    seg = segment_part(read_cad(KICAD_ROOT / "Crystal.3dshapes/Crystal_DS10_D1.0mm_L4.3mm_Vertical.step").part)
+    assert len(seg.pins) == 2 and seg.refusal() is None
