@@ -40,7 +40,7 @@ from service.bundle.store import store_for
 from service.cameras import Camera, make_camera
 from service.cameras.runner import CameraRunner
 from service.core.errors import UserError
-from service.daemon import capture, status
+from service.daemon import capture, memory, status
 from service.daemon.cycle import Cycle
 from service.daemon.health import Health
 from service.daemon.recipes import ActiveRecipe, RecipeBook
@@ -61,18 +61,21 @@ _IDLE_QUIET_S = 0.5  # the page's live view takes a frame only this long after t
 
 def default_inspector_factory(bundle: Bundle):
     """``service.vision.pipeline.Inspector(bundle)`` (a bundle of several views: ``multi_view.MultiViewInspector``),
-    imported only when a recipe loads; the matcher's compiled kernels warm up in the background meanwhile
-    (triggers before are served by their numpy form)."""
+    imported only when a recipe loads; the matcher's compiled kernels warm up in the background once it is built
+    (triggers before are served by their numpy form): numba's import and the bundle's build do not add up to
+    one peak of the daemon's memory."""
     from service.vision import kernels
 
-    kernels.start_warm_up()
     if view_count(bundle.manifest) > 1:
         from service.vision.multi_view import MultiViewInspector
 
-        return MultiViewInspector(bundle)
-    from service.vision.pipeline import Inspector
+        inspector = MultiViewInspector(bundle)
+    else:
+        from service.vision.pipeline import Inspector
 
-    return Inspector(bundle)
+        inspector = Inspector(bundle)
+    kernels.start_warm_up()
+    return inspector
 
 
 class Daemon:
@@ -391,7 +394,9 @@ class Daemon:
 
 
 async def serve(config: dict, **kwargs) -> None:
-    """Run a ``Daemon`` until SIGTERM or SIGINT (the entry point of ``pinspect run``)."""
+    """Run a ``Daemon`` until SIGTERM or SIGINT (the entry point of ``pinspect run``); its process at two malloc
+    arenas (``service.daemon.memory``)."""
+    memory.limit_malloc_arenas()
     stop = asyncio.Event()
     loop = asyncio.get_running_loop()
     for sig in (signal.SIGTERM, signal.SIGINT):

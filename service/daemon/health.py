@@ -1,5 +1,6 @@
 """The daemon's health loops: the HEARTBEAT register, READY withheld while an inspection overruns, the
-systemd watchdog fed only while the daemon can answer, and a log line when the kernels' form changes."""
+systemd watchdog fed only while the daemon can answer, and a log line when the kernels' form changes (once
+compiled, the LLVM library's pages are handed back: ``service.daemon.memory``)."""
 
 from __future__ import annotations
 
@@ -8,6 +9,7 @@ import logging
 import time
 from typing import Callable
 
+from service.daemon import memory
 from service.daemon.status import kernels_line
 from service.daemon.systemd_notify import Notifier
 from service.daemon.worker import Worker
@@ -70,6 +72,8 @@ class Health:
         self._kernels = now
         (log.warning if now["state"] == "failed" else log.info)("%s", kernels_line(now))
         self._changed()
+        if now["state"] == "ready":
+            asyncio.get_running_loop().run_in_executor(None, _release_llvm)
 
     def healthy(self, tasks: list[asyncio.Task]) -> bool:
         """``tasks`` (the command loop, heartbeat ...) run, no inspection has overrun its timeout, and no
@@ -90,3 +94,15 @@ class Health:
             if healthy():
                 self.notifier.watchdog()
             await asyncio.sleep(self.notifier.watchdog_interval_s)
+
+
+def _release_llvm() -> None:
+    """LLVM's pages go once the kernels are loaded (``service.daemon.memory``): ~95 MB of the daemon's RSS."""
+    try:
+        released = memory.release_library_pages()
+    except OSError as e:  # /proc not readable (a sandbox): the pages stay, as without this
+        log.info("memory: LLVM's library pages kept: %s", e)
+        return
+    if released is not None:
+        log.info("memory: %d MiB of LLVM's library pages handed back after the kernels loaded (RSS %d MiB)",
+                 released // 1024, memory.rss_kib()["VmRSS"] // 1024)

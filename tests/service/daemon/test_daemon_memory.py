@@ -1,0 +1,106 @@
+"""The daemon's memory with the compiled kernels and the largest bundle the caps allow (issue 29: <= 300 MB).
+
+The real `pinspect run` in its own process, with the unit's environment, numba's cache compiled beforehand
+as the installer does (`pinspect kernels --compile`), the session's LED bundle scaled to the caps (each
+template's rows three times over: 62,148 model points of the 65,536, 31,275 search rows of the 32,768) and
+its replayed set; RSS and its peak read from /proc/PID/status after the kernels are loaded and cycles ran.
+"""
+
+import asyncio
+import importlib.util
+import os
+import re
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+from daemon_support import free_port
+
+from service.bundle.archive import read_bundle, write_bundle
+from service.bundle.contract import MAX_TEMPLATE_POINTS, SYMBOL_LIMITS
+from service.daemon.memory import rss_kib
+from service.modbus.plc_sim import run_plc_sim
+
+BUDGET_BYTES = 300_000_000  # the issue's "<= 300 MB RSS for the daemon", its peak included
+UNIT = Path(__file__).resolve().parents[3] / "deploy" / "pinspect.service"
+COPIES = 3  # the LED's rows this many times: the most that stays within every cap
+
+
+def _scaled(src: Path, dst: Path, copies: int) -> Path:
+    """``src`` with each template's rows repeated ``copies`` times (0.01 mm jitter on the points), every search
+    selection naming all the copies of its rows."""
+    b = read_bundle(src, require_signature=False)
+    a, off = dict(b.arrays), b.arrays["tmpl_offsets"]
+    sizes = np.diff(off)
+    new_off = np.concatenate([[0], np.cumsum(copies * sizes)])
+    order = np.concatenate([np.tile(np.arange(off[t], off[t + 1]), copies) for t in range(len(sizes))])
+    out = {**a, "tmpl_offsets": new_off}
+    for name in ("tmpl_points_obj", "tmpl_tangents_obj", "tmpl_far_points_obj", "tmpl_flip_normals_obj", "tmpl_labels",
+                 "tmpl_refine"):
+        out[name] = a[name][order]
+    out["tmpl_points_obj"] += np.random.default_rng(0).normal(0, 0.01, out["tmpl_points_obj"].shape).astype(np.float32)
+    for name in [n for n in a if n.endswith("_index")]:
+        index, starts = a[name], a[name.replace("_index", "_offsets")]
+        rows = [np.concatenate([new_off[t] + c * sizes[t] + index[starts[t]:starts[t + 1]] - off[t] for c in range(copies)])
+                for t in range(len(sizes))]
+        out[name] = np.concatenate(rows).astype(np.int64)
+        out[name.replace("_index", "_offsets")] = np.concatenate([[0], np.cumsum([len(r) for r in rows])])
+    return write_bundle(dst, b.manifest, out)
+
+
+def _unit_environment() -> dict:
+    """The unit's ``Environment=`` (its cache folders left to the test's environment)."""
+    (line,) = re.findall(r"^Environment=(.*)$", UNIT.read_text(), re.M)
+    pairs = dict(item.split("=", 1) for item in line.split())
+    return {k: v for k, v in pairs.items() if k not in ("XDG_CACHE_HOME", "NUMBA_CACHE_DIR")}
+
+
+def test_the_daemon_with_compiled_kernels_and_the_largest_bundle_stays_within_300_mb(led, tmp_path):
+    if importlib.util.find_spec("numba") is None:  # not imported here: LLVM's pages mapped in this process too stay in both
+        pytest.skip("needs numba (the device extra)")
+    bundle = _scaled(led / "led5mm.pinb", tmp_path / "at-caps.pinb", COPIES)
+    a = read_bundle(bundle, require_signature=False).arrays
+    n, widest = len(a["tmpl_points_obj"]), int(np.diff(a["tmpl_offsets"]).max())
+    rows = max(len(v) for k, v in a.items() if k.endswith("_index"))
+    assert SYMBOL_LIMITS["N"] * 0.9 < n <= SYMBOL_LIMITS["N"] and rows <= SYMBOL_LIMITS["M"] and widest <= MAX_TEMPLATE_POINTS
+    env = {**{k: v for k, v in os.environ.items() if k not in ("JOURNAL_STREAM", "INVOCATION_ID")}, **_unit_environment(),
+           "PYTHONPATH": os.pathsep.join(sys.path)}
+    compiled = subprocess.run([sys.executable, "-m", "service.cli", "kernels", "--compile"], env=env, capture_output=True,
+                              text=True, timeout=300)
+    assert compiled.returncode == 0, compiled.stderr
+    port = free_port()
+    config = tmp_path / "pinspect.yaml"
+    config.write_text(yaml.safe_dump({
+        "modbus": {"host": "127.0.0.1", "port": port}, "web": {"port": free_port()},
+        "camera": {"source": "replay", "path": str(led / "set")}, "recipes": [{"number": 1, "bundle": str(bundle)}],
+        "startup_recipe": 1, "state": {"dir": str(tmp_path / "state")}, "bundles": {"allow_unsigned": True},
+        "timeouts": {"inspect_s": 10, "recipe_load_s": 60}}))
+    proc = subprocess.Popen([sys.executable, "-m", "service.cli", "run", "--config", str(config)], env=env,
+                            stderr=subprocess.PIPE, text=True)
+    log: list[str] = []
+    reader = threading.Thread(target=lambda: log.extend(proc.stderr), daemon=True)
+    reader.start()
+    try:
+        deadline = time.monotonic() + 120
+        while not any(" memory: " in line for line in log):
+            assert proc.poll() is None and time.monotonic() < deadline, "".join(log[-10:])
+            time.sleep(0.1)
+        out = asyncio.run(run_plc_sim("127.0.0.1", port, cycles=20, timeout_s=10))
+        mem = rss_kib(proc.pid)
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        proc.wait(timeout=15)
+        reader.join(5)
+        proc.stderr.close()
+    assert out["ok"] and set(out["summary"]["codes"]) <= {"accept", "pin_defect"}, out["summary"]
+    assert any("kernels compiled" in line for line in log), "".join(log)
+    print(f"\ndaemon with {n} model points, compiled kernels, after 20 cycles: RSS {mem['VmRSS'] / 1024:.0f} MiB "
+          f"(anon {mem['RssAnon'] / 1024:.0f}, file {mem['RssFile'] / 1024:.0f}), peak {mem['VmHWM'] / 1024:.0f} MiB; "
+          f"{[line.split(': ', 1)[1].strip() for line in log if ' memory: ' in line]}")
+    assert mem["VmHWM"] * 1024 <= BUDGET_BYTES and mem["VmRSS"] * 1024 <= BUDGET_BYTES, mem
