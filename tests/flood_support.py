@@ -1,13 +1,35 @@
-"""Shared by the flood tests (Modbus and the page): idle connections from a child process, the log's size,
-the file descriptor limit."""
+"""Shared by the flood tests (Modbus and the page) and ``benchmarks/bench_floods.py``: idle connections from a
+child process, the reconnecting attacker (several processes), the real daemon under ``prlimit``, plc-sim
+reconnecting as a PLC does, the log's size, the file descriptor limit."""
 
 import asyncio
 import contextlib
+import json
 import logging
+import os
 import resource
+import signal
+import statistics
+import subprocess
 import sys
+import threading
+import time
+from pathlib import Path
 
 import pytest
+import yaml
+from daemon_support import free_port
+
+import service
+from service.core.errors import UserError
+from service.modbus.client import LinkError
+from service.modbus.plc_sim import run_plc_sim
+
+CODE = Path(service.__file__).resolve().parents[1]  # the tree whose daemon runs: a baseline's under its PYTHONPATH
+LOG_BYTES_PER_MIN = 1_000_000  # the issue's goal: log growth per flood minute
+# the descriptors the start-up check counts with the defaults: Modbus 16 + the page 32 + two backlogs of 64 + 256
+# for the camera, state files and logging (a number, not imported: the flood tests also run against old code)
+FD_BUDGET = 432
 
 
 class LogBytes(logging.Handler):
@@ -33,17 +55,6 @@ def raise_fd_limit(need: int) -> None:
         if hard != resource.RLIM_INFINITY and hard < need:
             pytest.skip(f"needs {need} file descriptors, the hard limit is {hard}")
         resource.setrlimit(resource.RLIMIT_NOFILE, (need, hard))
-
-
-@contextlib.contextmanager
-def fd_limit(soft: int):
-    """This process (the daemon under test) at ``soft`` file descriptors, as ``prlimit --nofile=SOFT`` would start it."""
-    old = resource.getrlimit(resource.RLIMIT_NOFILE)
-    resource.setrlimit(resource.RLIMIT_NOFILE, (soft, old[1]))
-    try:
-        yield
-    finally:
-        resource.setrlimit(resource.RLIMIT_NOFILE, old)
 
 
 # another process, as an attacker is: a flood thread in the daemon's process would fight it for the GIL
@@ -87,3 +98,201 @@ class Flood:
         return closed
 
 
+
+
+# keeps n sockets open to the port from source, reopening each one the server closes, for the given seconds
+_RECONNECTING = r"""
+import json, resource, selectors, socket, sys, time
+n, port, source, seconds = int(sys.argv[1]), int(sys.argv[2]), sys.argv[3], float(sys.argv[4])
+hard = resource.getrlimit(resource.RLIMIT_NOFILE)[1]
+resource.setrlimit(resource.RLIMIT_NOFILE, (hard, hard))  # the daemon's limit is not the attacker's
+no_port = getattr(socket, "IP_BIND_ADDRESS_NO_PORT", 24)  # the port chosen at connect: 4-tuples, not ports, run out
+sel, held, peak, opened, closed, failed = selectors.DefaultSelector(), 0, 0, 0, 0, 0
+end = time.monotonic() + seconds
+while time.monotonic() < end:
+    while held < n and time.monotonic() < end:
+        s = socket.socket()
+        s.setsockopt(socket.SOL_IP, no_port, 1)
+        s.settimeout(0.5)
+        try:
+            s.bind((source, 0))
+            s.connect(("127.0.0.1", port))
+        except OSError:
+            s.close()
+            failed += 1
+            break
+        s.setblocking(False)
+        sel.register(s, selectors.EVENT_READ)
+        held, opened = held + 1, opened + 1
+    peak = max(peak, held)
+    for key, _ in sel.select(timeout=0.01 if held < n else 0.2):
+        try:
+            if key.fileobj.recv(4096):
+                continue
+        except BlockingIOError:
+            continue
+        except OSError:
+            pass
+        sel.unregister(key.fileobj)
+        key.fileobj.close()
+        held, closed = held - 1, closed + 1
+print(json.dumps({"opened": opened, "closed_by_server": closed, "connect_failures": failed, "held_at_most": peak}))
+"""
+
+
+async def reconnecting_flood(ports: list[int], n: int, source: str, seconds: float, *, nice: int = 19,
+                             processes: int = 1) -> list:
+    """``processes`` attackers per port, each keeping ``n`` idle sockets open from ``source`` for ``seconds`` and
+    reopening each one the server closes (the issue's flood: one process that opens once is closed faster than it
+    fills a table).  ``await flood_report(procs)`` collects what each one did."""
+    return [await asyncio.create_subprocess_exec("nice", "-n", str(nice), sys.executable, "-c", _RECONNECTING, str(n), str(p),
+                                                 source, str(seconds), stdout=asyncio.subprocess.PIPE)
+            for p in ports for _ in range(processes)]
+
+
+async def flood_report(procs: list) -> list[dict]:
+    return [json.loads((await p.communicate())[0] or b"{}") for p in procs]
+
+
+class DaemonProcess:
+    """``pinspect run`` under ``prlimit --nofile=FDS``; its stderr (the log) and its descriptors recorded with times."""
+
+    def __init__(self, config: Path, fds: int):
+        env = {k: v for k, v in os.environ.items() if k not in ("JOURNAL_STREAM", "INVOCATION_ID")}  # the text log
+        env["PYTHONPATH"] = str(CODE)
+        self.proc = subprocess.Popen(["prlimit", f"--nofile={fds}", sys.executable, "-m", "service.cli", "run",
+                                      "--config", str(config)], stderr=subprocess.PIPE, env=env, cwd=CODE)
+        self.lines: list[tuple[float, int, bool, bytes]] = []  # (monotonic s, bytes, a cycle line, the text)
+        self.fds: list[tuple[float, int]] = []
+        self._stop = threading.Event()
+        self._threads = [threading.Thread(target=f, daemon=True) for f in (self._read_log, self._sample_fds)]
+        for t in self._threads:
+            t.start()
+
+    def _read_log(self) -> None:
+        for line in self.proc.stderr:
+            self.lines.append((time.monotonic(), len(line), b" pinspect.cycle: " in line, line))
+
+    def _sample_fds(self) -> None:
+        while not self._stop.wait(0.1):
+            with contextlib.suppress(OSError):
+                self.fds.append((time.monotonic(), len(os.listdir(f"/proc/{self.proc.pid}/fd"))))
+
+    def wait_for_line(self, words: tuple[bytes, ...], timeout_s: float) -> bytes:
+        deadline = time.monotonic() + timeout_s
+        seen = 0
+        while time.monotonic() < deadline:
+            if self.proc.poll() is not None:
+                tail = b"".join(line for *_, line in self.lines[-5:]).decode(errors="replace")
+                raise RuntimeError(f"the daemon exited with code {self.proc.returncode}:\n{tail}")
+            for *_, line in self.lines[seen:]:
+                if any(w in line for w in words):
+                    return line
+            seen = len(self.lines)
+            time.sleep(0.2)
+        raise RuntimeError(f"the daemon did not log any of {words} within {timeout_s:.0f} s")
+
+    def log_between(self, t0: float, t1: float) -> dict:
+        inside = [(n, cycle, text) for t, n, cycle, text in self.lines if t0 <= t < t1]
+        other = [text.decode(errors="replace").rstrip() for n, cycle, text in inside if not cycle]
+        return {"bytes": sum(n for n, _, _ in inside), "other_bytes": sum(n for n, cycle, _ in inside if not cycle),
+                "tracebacks": sum("Traceback" in line for line in other), "other_lines": other[:8]}
+
+    def fds_between(self, t0: float, t1: float) -> int:
+        return max((n for t, n in self.fds if t0 <= t <= t1), default=-1)
+
+    def stop(self) -> None:
+        self._stop.set()
+        self.proc.send_signal(signal.SIGTERM)
+        try:
+            self.proc.wait(15)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            self.proc.wait()
+        self._threads[0].join(5)
+        self.proc.stderr.close()
+
+
+async def plc_cycles(port: int, seconds: float, per_connection: int) -> tuple[list[dict], list[str]]:
+    """plc-sim from 127.0.0.1 for ``seconds``, a new connection every ``per_connection`` cycles (a PLC that drops
+    its connection between parts): the cycles done and the failures (a connection refused or closed, a timeout)."""
+    cycles, failures = [], []
+    end = time.monotonic() + seconds
+    while time.monotonic() < end:
+        try:
+            out = await run_plc_sim("127.0.0.1", port, cycles=per_connection, timeout_s=5.0)
+        except (UserError, LinkError, OSError) as e:  # the connection itself refused or dropped
+            out = {"ok": False, "error": str(e), "cycles": []}
+        cycles += out["cycles"]
+        if not out["ok"]:
+            failures.append(out.get("error") or "failed")
+            await asyncio.sleep(0.1)
+    return cycles, failures
+
+
+def fingerprint(c: dict) -> tuple:
+    """What must not change under a flood: the result code and the correction (the replay set is deterministic)."""
+    return c["code_name"], round(c["dx_mm"], 3), round(c["dy_mm"], 3), round(c["dtheta_deg"], 3)
+
+
+def percentile(values, q):
+    s = sorted(values)
+    return s[min(len(s) - 1, round(q * (len(s) - 1)))]
+
+
+def window(daemon: DaemonProcess, t0: float, t1: float, cycles: list[dict], failures: list[str], quiet: set | None) -> dict:
+    """One window's figures: cycles done and correct (their fingerprint among the quiet ones), plc-sim failures,
+    trigger -> RESULT_VALID p50 / p99, the daemon's log bytes per minute and its descriptors at peak."""
+    t = [c["trigger_to_valid_ms"] for c in cycles]
+    correct = sum(fingerprint(c) in quiet for c in cycles) if quiet is not None else len(cycles)
+    log = daemon.log_between(t0, t1)
+    minutes = (t1 - t0) / 60
+    return {"cycles": len(cycles), "correct": correct, "failures": len(failures), "failure_examples": failures[:3],
+            "p50_ms": statistics.median(t) if t else None, "p99_ms": percentile(t, 0.99) if t else None,
+            "log_bytes_per_min": log["bytes"] / minutes, "other_log_bytes_per_min": log["other_bytes"] / minutes,
+            "tracebacks": log["tracebacks"], "log_lines": log["other_lines"], "fds_peak": daemon.fds_between(t0, t1),
+            "seconds": t1 - t0}
+
+
+def flood_at_fd_limit(led: Path, tmp_path: Path, *, target: str, source: str, fds: int = 1024, processes: int = 3,
+                      n: int = 400, seconds: float = 8.0, per_connection: int = 5) -> tuple[dict, dict, list[dict]]:
+    """The real daemon (the LED bundle and its replay set, fixture ``led``) under ``prlimit --nofile=FDS``: a quiet
+    window of plc-sim cycles, then ``processes`` reconnecting attackers of ``n`` sockets each on the ``target``
+    port ("page" or "modbus") from ``source`` while plc-sim cycles on, reconnecting every ``per_connection``
+    cycles.  (quiet window, flood window, the attackers' reports); see ``window``."""
+    ports = {"modbus": free_port(), "page": free_port()}
+    config = tmp_path / "pinspect.yaml"
+    config.write_text(yaml.safe_dump({
+        "modbus": {"host": "127.0.0.1", "port": ports["modbus"]}, "web": {"port": ports["page"]},
+        "camera": {"source": "replay", "path": str(led / "set")}, "recipes": [{"number": 1, "bundle": str(led / "led5mm.pinb")}],
+        "startup_recipe": 1, "state": {"dir": str(tmp_path / "state")}, "bundles": {"allow_unsigned": True}}))
+    daemon = DaemonProcess(config, fds)
+
+    async def main():
+        daemon.wait_for_line((b"kernels compiled", b"kernels numpy (failed", b"kernels numpy (unavailable"), 300)
+        await plc_cycles(ports["modbus"], 1.0, per_connection)  # warm-up: caches, the first connection
+        t0 = time.monotonic()
+        cycles, failures = await plc_cycles(ports["modbus"], 3.0, per_connection)
+        quiet = window(daemon, t0, time.monotonic(), cycles, failures, None)
+        expected = {fingerprint(c) for c in cycles}
+        procs = await reconnecting_flood([ports[target]], n, source, seconds + 1.0, processes=processes)
+        t0 = time.monotonic()
+        cycles, failures = await plc_cycles(ports["modbus"], seconds, per_connection)
+        flood = window(daemon, t0, time.monotonic(), cycles, failures, expected)
+        return quiet, flood, await flood_report(procs)
+
+    try:
+        return asyncio.run(main())
+    finally:
+        daemon.stop()
+
+
+def assert_plc_unharmed(name: str, quiet: dict, flood: dict, attackers: list[dict]) -> None:
+    """The issue's goals for one flood window (``flood_at_fd_limit``): every cycle done and correct, no plc-sim
+    failure, the daemon's descriptors within its budget, no traceback, the log within its growth; and the flood
+    was one (the attackers reopened what was closed)."""
+    print(f"\n{name}: quiet {quiet['cycles']} cycles p99 {quiet['p99_ms']:.1f} ms; flood {flood}; {attackers}")
+    assert quiet["cycles"] >= 6 and flood["cycles"] >= 10 and flood["correct"] == flood["cycles"] and not flood["failures"], flood
+    assert 0 < flood["fds_peak"] <= FD_BUDGET and flood["tracebacks"] == 0, flood
+    assert flood["other_log_bytes_per_min"] <= LOG_BYTES_PER_MIN, flood["log_lines"]
+    assert sum(a["opened"] for a in attackers) >= 1200

@@ -10,7 +10,6 @@ Other hosts are other loopback addresses (127.0.0.2, ...): Linux routes all of
 import asyncio
 import json
 import logging
-import os
 import resource
 import socket
 import struct
@@ -22,7 +21,7 @@ import numpy as np
 import pytest
 from bundle_support import arrays, make_bundle, manifest, write_bundle
 from daemon_support import factory, port_of, running, wait_until, write_config
-from flood_support import Flood, fd_limit, raise_fd_limit
+from flood_support import Flood, assert_plc_unharmed, flood_at_fd_limit, raise_fd_limit
 from modbus_support import RawModbusTcp, frame, read_pdu, write_pdu
 
 from service.core.errors import UserError
@@ -31,7 +30,6 @@ from service.modbus.client import PlcClient
 from service.modbus.events import ProtocolEvents
 from service.modbus.plc_sim import run_plc_sim
 from service.modbus.registers import Control, ErrorCode, Status
-from service.modbus.tcp import BACKLOG
 
 INTRUDER = "127.0.0.2"
 NETWORK = {"write_allow": ["127.0.0.1"], "read_allow": ["127.0.0.0/8"]}  # the PLC writes, the rest of 127/8 reads
@@ -404,28 +402,11 @@ def test_sixteen_pollers_from_an_allowed_address_cannot_lock_out_a_plc_that_reco
     assert [c["cycles"][0]["code_name"] for c in cycles] == ["accept"] * 10
 
 
-def test_a_connection_flood_at_1024_fds_from_a_host_in_no_list_leaves_the_plcs_cycle_intact(tmp_path, log_bytes):
-    """Issue 29 case 2: at prlimit --nofile=1024 a backlog of 1,024 let ~1,024 sockets in at once."""
-    cfg = _cfg(tmp_path)
-
-    async def main():
-        async with running(cfg, inspector_factory=factory()) as d:
-            port, base, most, cycles = port_of(d), len(os.listdir("/proc/self/fd")), 0, []
-            flood = Flood(port, 1100, "127.0.0.9")
-            await flood.start()
-            while not flood.connected.done() or len(cycles) < 5:
-                out = await run_plc_sim("127.0.0.1", port, cycles=1)
-                cycles += out["cycles"] if out["ok"] else [{"code_name": out.get("error")}]
-                most = max(most, len(os.listdir("/proc/self/fd")) - base)
-            return cycles, most, await flood.closed()
-
-    with fd_limit(1024):
-        cycles, most, closed = asyncio.run(main())
-    assert [c["code_name"] for c in cycles] == ["accept"] * len(cycles)
-    # this process's fds: the daemon's 16 connections and one backlog being accepted and closed, plus a few
-    # of its own (plc-sim's client socket, the replay camera's file, a state file being written); ~1,024 before
-    assert most <= 16 + BACKLOG + 4 and closed == 1100
-    assert sum(len(line) for line in log_bytes.lines if " pinspect.cycle: " not in line) < 5000
+def test_a_reconnecting_flood_at_1024_fds_from_a_host_in_no_list_leaves_the_plcs_cycle_intact(led, tmp_path):
+    """Issue 29 case 2: at prlimit --nofile=1024 a backlog of 1,024 let ~1,024 sockets in at once, even from a host
+    in no list: three processes keep 400 sockets each connecting from 127.0.0.9, reopening each one closed."""
+    quiet, flood, attackers = flood_at_fd_limit(led, tmp_path, target="modbus", source="127.0.0.9")
+    assert_plc_unharmed("Modbus flood at 1024 fds", quiet, flood, attackers)
 
 
 def test_at_the_limit_read_only_and_unused_connections_go_first(tmp_path):

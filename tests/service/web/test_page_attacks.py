@@ -1,20 +1,16 @@
 """Issue 29 against the page's port, as an attacker on the cell network: the real daemon and its aiohttp server.
 
 Other hosts are other loopback addresses (127.0.0.2, ...): Linux routes all of 127/8 to lo.
-Floods come from a child process (``flood_support.Flood``) while plc-sim cycles on Modbus.
+Floods come from other processes (``flood_support``) while plc-sim cycles on Modbus.
 """
 
 import asyncio
-import os
 import socket
 
 import aiohttp
 from bundle_support import make_bundle
-from daemon_support import factory, port_of, running, wait_until, write_config
-from flood_support import Flood, fd_limit
-
-from service.modbus.plc_sim import run_plc_sim
-from service.modbus.tcp import BACKLOG
+from daemon_support import factory, running, wait_until, write_config
+from flood_support import assert_plc_unharmed, flood_at_fd_limit
 
 TOKEN = "s3cret-token-for-the-cell"
 INTRUDER = "127.0.0.2"
@@ -119,39 +115,8 @@ def test_idle_page_connections_are_closed(tmp_path):
     assert asyncio.run(main())
 
 
-def _fds() -> int:
-    """File descriptors this process (the daemon under test) holds now."""
-    return len(os.listdir("/proc/self/fd"))
-
-
-def _flood_during_cycles(tmp_path, *, soft: int, n: int, source: str, log_bytes, modbus=None):
-    cfg = _config(tmp_path, modbus)
-
-    async def main():
-        async with running(cfg, inspector_factory=factory()) as d:
-            port, page = port_of(d), d.web.address[1]
-            flood = Flood(page, n, source)
-            await flood.start()
-            cycles, base, most = [], _fds(), 0
-            while not flood.connected.done() or len(cycles) < 5:
-                out = await run_plc_sim("127.0.0.1", port, cycles=1)
-                cycles += out["cycles"] if out["ok"] else [{"code_name": f"plc-sim failed: {out}"}]
-                most = max(most, _fds() - base)
-            closed = await flood.closed()
-            async with aiohttp.ClientSession() as s:
-                async with s.get(f"http://127.0.0.1:{page}/api/device") as r:
-                    after = r.status
-            return cycles, most, closed, after
-
-    with fd_limit(soft):
-        return asyncio.run(main())
-
-
-def test_a_flood_of_idle_page_connections_at_1024_fds_leaves_the_plcs_cycle_intact(tmp_path, log_bytes):
-    """Issue 29 case 1: 1,100 idle connections to the page at 1024 file descriptors (prlimit --nofile=1024)."""
-    cycles, most, closed, after = _flood_during_cycles(tmp_path, soft=1024, n=1100, source="127.0.0.1", log_bytes=log_bytes)
-    assert [c["code_name"] for c in cycles] == ["accept"] * len(cycles)
-    assert most <= 32 + BACKLOG and closed >= 1100 - 32 and after == 200  # at most the open ones and one accept batch
-    web_lines = [line for line in log_bytes.lines if " pinspect.web: " in line]
-    assert len(web_lines) <= 4, web_lines
-    assert sum(len(line) for line in log_bytes.lines if " pinspect.cycle: " not in line) < 5000  # a line per cycle is INFO
+def test_a_reconnecting_page_flood_at_1024_fds_leaves_the_plcs_cycle_intact(led, tmp_path):
+    """Issue 29 case 1: idle connections to the page at prlimit --nofile=1024, from the PLC's own address, by three
+    processes that reopen every connection the daemon closes (1,200 held when they can); the real daemon."""
+    quiet, flood, attackers = flood_at_fd_limit(led, tmp_path, target="page", source="127.0.0.1")
+    assert_plc_unharmed("page flood at 1024 fds", quiet, flood, attackers)
