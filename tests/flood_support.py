@@ -254,9 +254,9 @@ def window(daemon: DaemonProcess, t0: float, t1: float, cycles: list[dict], fail
             "seconds": t1 - t0}
 
 
-def flood_at_fd_limit(led: Path, tmp_path: Path, *, target: str, source: str, fds: int = 1024, processes: int = 3,
-                      n: int = 400, seconds: float = 8.0, per_connection: int = 5) -> tuple[dict, dict, list[dict]]:
-    """The real daemon (the LED bundle and its replay set, fixture ``led``) under ``prlimit --nofile=FDS``: a quiet
+def flood_at_fd_limit(bundle: Path, frames: Path, tmp_path: Path, *, target: str, source: str, fds: int = 1024,
+                      processes: int = 3, n: int = 400, seconds: float = 8.0, per_connection: int = 5) -> tuple[dict, dict, list[dict]]:
+    """The real daemon (``bundle`` and the replay set ``frames``) under ``prlimit --nofile=FDS``: a quiet
     window of plc-sim cycles, then ``processes`` reconnecting attackers of ``n`` sockets each on the ``target``
     port ("page" or "modbus") from ``source`` while plc-sim cycles on, reconnecting every ``per_connection``
     cycles.  (quiet window, flood window, the attackers' reports); see ``window``."""
@@ -264,7 +264,7 @@ def flood_at_fd_limit(led: Path, tmp_path: Path, *, target: str, source: str, fd
     config = tmp_path / "pinspect.yaml"
     config.write_text(yaml.safe_dump({
         "modbus": {"host": "127.0.0.1", "port": ports["modbus"]}, "web": {"port": ports["page"]},
-        "camera": {"source": "replay", "path": str(led / "set")}, "recipes": [{"number": 1, "bundle": str(led / "led5mm.pinb")}],
+        "camera": {"source": "replay", "path": str(frames)}, "recipes": [{"number": 1, "bundle": str(bundle)}],
         "startup_recipe": 1, "state": {"dir": str(tmp_path / "state")}, "bundles": {"allow_unsigned": True}}))
     daemon = DaemonProcess(config, fds)
 

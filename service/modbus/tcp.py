@@ -36,6 +36,11 @@ What a connection gets (Modbus Messaging on TCP/IP Implementation Guide V1.0b):
   address's lowest-ranked connection: no one host (allowed or not) holds every
   slot, and its own flood only churns its own.  A connection that has written
   (the PLC's handshake) ranks above one that only reads (a poller beside it).
+  A connection whose first request is already in its socket, not yet read,
+  ranks as one in use: asyncio admits a backlog's worth of connections in one
+  go before it reads any of them, so a PLC reconnecting beside a flood from its
+  own address was closed with its first request unanswered (1 in ~25
+  reconnects), though it had spoken and the flood's sockets never do.
 - Connections without a request for ``idle_timeout_s`` are closed.
 - The listen backlog is ``BACKLOG``: asyncio accepts that many connections in
   one go, each a file descriptor until it is closed, so a backlog of 1,024 let
@@ -45,12 +50,15 @@ What a connection gets (Modbus Messaging on TCP/IP Implementation Guide V1.0b):
 
 from __future__ import annotations
 
+import array
 import asyncio
+import fcntl
 import ipaddress
 import logging
 import os
 import resource
 import struct
+import termios
 from dataclasses import dataclass
 
 from service.core.errors import UserError
@@ -142,6 +150,19 @@ class _Connection(asyncio.Protocol):
     def close(self) -> None:
         self._buf.clear()
         self.transport.abort()
+
+    def waiting(self) -> bool:
+        """Bytes wait in the socket that the loop has not read yet (FIONREAD): a newcomer that has already sent
+        its first request, accepted in the same batch as a flood's sockets, before its turn to be read."""
+        sock = self.transport.get_extra_info("socket")
+        if sock is None or self.transport.is_closing():
+            return False
+        count = array.array("i", [0])
+        try:
+            fcntl.ioctl(sock.fileno(), termios.FIONREAD, count)
+        except OSError:
+            return False
+        return count[0] > 0
 
     def data_received(self, data: bytes) -> None:
         self._buf += data
@@ -303,7 +324,11 @@ class ModbusTcpServer:
 
 def _rank(c: _Connection) -> tuple:
     """Lowest goes first at the connection limit: read-only, never written (a poller, not the PLC's handshake),
-    never used, longest unused."""
+    never used, longest unused.  A connection whose first request is waiting in its socket, not yet read
+    (``_Connection.waiting``), ranks as one in use now: a PLC that reconnects beside a flood from its own
+    address has spoken, the flood's idle sockets have not."""
+    if c.served == 0 and c.waiting():
+        return (c.writer, c.wrote, True, c.server.loop.time())
     return (c.writer, c.wrote, c.served > 0, c.last_s)
 
 

@@ -20,7 +20,7 @@ import types
 import numpy as np
 import pytest
 from bundle_support import arrays, make_bundle, manifest, write_bundle
-from daemon_support import factory, port_of, running, wait_until, write_config
+from daemon_support import factory, port_of, running, wait_until, write_config, write_frames
 from flood_support import Flood, assert_plc_unharmed, flood_at_fd_limit, raise_fd_limit
 from modbus_support import RawModbusTcp, frame, read_pdu, write_pdu
 
@@ -358,6 +358,17 @@ def test_a_flood_from_the_plcs_own_address_never_pushes_out_its_working_connecti
           f"(quiet: median {np.median([c['trigger_to_valid_ms'] for c in quiet]):.1f} ms)")
 
 
+def test_a_plc_reconnecting_every_cycle_beside_a_flood_from_its_own_address_loses_no_request(tmp_path):
+    """asyncio admits a backlog's worth of connections before it reads any: a PLC connection accepted in the
+    same batch as a flood's sockets from its own address was closed as that address's longest-unused one with
+    its first request waiting unread (~3 % of reconnects before; its waiting request now counts).  The tests'
+    small bundle (every cycle "part not found" in ~1 ms): hundreds of reconnects in the window."""
+    bundle, frames = make_bundle(tmp_path / "p.pinb"), write_frames(tmp_path / "frames", (10, 20, 30))
+    quiet, flood, attackers = flood_at_fd_limit(bundle, frames, tmp_path, target="modbus", source="127.0.0.1",
+                                                per_connection=1, seconds=15.0)
+    assert_plc_unharmed("Modbus flood from the PLC's own address, a new PLC connection every cycle", quiet, flood, attackers)
+
+
 # 16 masters that poll as fast as they can and reconnect at once when closed (another process, as in Flood)
 _POLLERS = """
 import socket, struct, sys, time
@@ -405,7 +416,7 @@ def test_sixteen_pollers_from_an_allowed_address_cannot_lock_out_a_plc_that_reco
 def test_a_reconnecting_flood_at_1024_fds_from_a_host_in_no_list_leaves_the_plcs_cycle_intact(led, tmp_path):
     """Issue 29 case 2: at prlimit --nofile=1024 a backlog of 1,024 let ~1,024 sockets in at once, even from a host
     in no list: three processes keep 400 sockets each connecting from 127.0.0.9, reopening each one closed."""
-    quiet, flood, attackers = flood_at_fd_limit(led, tmp_path, target="modbus", source="127.0.0.9")
+    quiet, flood, attackers = flood_at_fd_limit(led / "led5mm.pinb", led / "set", tmp_path, target="modbus", source="127.0.0.9")
     assert_plc_unharmed("Modbus flood at 1024 fds", quiet, flood, attackers)
 
 

@@ -118,5 +118,5 @@ def test_idle_page_connections_are_closed(tmp_path):
 def test_a_reconnecting_page_flood_at_1024_fds_leaves_the_plcs_cycle_intact(led, tmp_path):
     """Issue 29 case 1: idle connections to the page at prlimit --nofile=1024, from the PLC's own address, by three
     processes that reopen every connection the daemon closes (1,200 held when they can); the real daemon."""
-    quiet, flood, attackers = flood_at_fd_limit(led, tmp_path, target="page", source="127.0.0.1")
+    quiet, flood, attackers = flood_at_fd_limit(led / "led5mm.pinb", led / "set", tmp_path, target="page", source="127.0.0.1")
     assert_plc_unharmed("page flood at 1024 fds", quiet, flood, attackers)
