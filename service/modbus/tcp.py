@@ -39,7 +39,7 @@ What a connection gets (Modbus Messaging on TCP/IP Implementation Guide V1.0b):
   A connection whose first request is already in its socket, not yet read,
   ranks as one in use: asyncio admits a backlog's worth of connections in one
   go before it reads any of them, so a PLC reconnecting beside a flood from its
-  own address was closed with its first request unanswered (1 in ~25
+  own address was closed with its first request unanswered (~3 % of its
   reconnects), though it had spoken and the flood's sockets never do.
 - Connections without a request for ``idle_timeout_s`` are closed.
 - The listen backlog is ``BACKLOG``: asyncio accepts that many connections in
