@@ -21,7 +21,7 @@ import numpy as np
 
 from service import __version__
 from service.bundle.archive import BundleError, generate_key_pair, read_bundle, write_bundle
-from service.bundle.contract import COARSE_LEVEL, SCHEMA_VERSION, VIEW, view_array_name
+from service.bundle.contract import COARSE_LEVEL, MAX_TEMPLATE_POINTS, SCHEMA_VERSION, SYMBOL_LIMITS, VIEW, view_array_name
 from service.core import transforms as T
 from service.core.atomic_file import atomic_write
 from service.core.errors import UserError
@@ -311,6 +311,8 @@ def build_bundle(
             "body_outline": [piece.tolist() for piece in body_outline(part)] or None,
             "inspection": inspection,
         }
+        for v in built:
+            _within_the_device_caps(part_id, v)
         arrays = {view_array_name(k, name): a for k, v in enumerate(built) for name, a in v.arrays.items()}
         path = write_bundle(out, _plain(manifest), arrays, preview_png=png_bytes(selection.chosen_candidate.tile),
                             signing_key=signing_key)
@@ -318,6 +320,17 @@ def build_bundle(
                        selection=selection, stages_s=clock.close(), templates=first.templates,
                        model_points=first.model_points, angle_step_deg=first.step, sheet=sheet_png, signed=signing_key is not None,
                        uninspected_pins=sorted(occluded), poor_pins=poor, warnings=warnings)
+
+
+def _within_the_device_caps(part_id: str, view: "_View") -> None:
+    """``UserError`` (one line, before anything is written) when a view's templates hold more model points than
+    the device runs within its cycle and memory (``contract.SYMBOL_LIMITS``, ``MAX_TEMPLATE_POINTS``)."""
+    total = len(view.arrays["tmpl_points_obj"])
+    widest = int(np.diff(view.arrays["tmpl_offsets"]).max(initial=0))
+    for what, n, limit in (("model points", total, SYMBOL_LIMITS["N"]), ("model points in one template", widest, MAX_TEMPLATE_POINTS)):
+        if n > limit:
+            raise UserError(f"{part_id}: view {view.pose.name}: {n:,} {what}, more than the {limit:,} the device runs within its "
+                            f"cycle: the mesh's outline is too detailed (simplify the mesh: fewer, larger faces)")
 
 
 @dataclass(frozen=True)

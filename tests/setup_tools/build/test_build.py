@@ -8,6 +8,7 @@ import hashlib
 import io
 import shutil
 import zipfile
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -15,10 +16,18 @@ import yaml
 from bundle_support import make_bundle
 
 from service.bundle.archive import BundleError, generate_key_pair, read_bundle, write_bundle
+from service.bundle.contract import MAX_TEMPLATE_POINTS, SYMBOL_LIMITS
 from service.core import transforms as T
 from service.core.config_schema import validate
 from service.core.errors import UserError
-from setup_tools.build.bundle_builder import _next_version, build_bundle, load_signing_key, separate_pins, write_key_pair
+from setup_tools.build.bundle_builder import (
+    _next_version,
+    _within_the_device_caps,
+    build_bundle,
+    load_signing_key,
+    separate_pins,
+    write_key_pair,
+)
 from setup_tools.build.pose_selection import FULLY_VISIBLE, MEASURED_FROM, MOSTLY_SEEN, SLIP_VISIBLE, select_pose, slip_corners
 from setup_tools.cad.mesh import BODY, METAL, PartMesh, Pin
 from setup_tools.cell.description import CELL_SCHEMA, cell_from_dict, default_cell
@@ -334,3 +343,18 @@ def test_separate_pins_gives_each_pin_its_own_vertices():
     assert not np.intersect1d(body, mine).size
     np.testing.assert_array_equal(out.vertices_mm[out.faces], part.vertices_mm[part.faces])
     assert separate_pins(out) is out
+
+
+def test_a_view_over_the_device_caps_is_one_line_before_anything_is_written():
+    """A vendor's finely tessellated terminal block gave 182,168 model points: a traceback from the archive writer
+    after the whole build; the build now names the figure and the cap."""
+    def view(points, per_template):
+        offsets = np.arange(0, points + 1, per_template)
+        return SimpleNamespace(pose=SimpleNamespace(name="front"),
+                               arrays={"tmpl_points_obj": np.zeros((points, 3)), "tmpl_offsets": offsets})
+
+    _within_the_device_caps("block", view(SYMBOL_LIMITS["N"], MAX_TEMPLATE_POINTS))  # at the caps: fine
+    with pytest.raises(UserError, match=r"block: view front: 65,537 model points, more than the 65,536"):
+        _within_the_device_caps("block", view(SYMBOL_LIMITS["N"] + 1, 1))
+    with pytest.raises(UserError, match=r"model points in one template, more than the 8,192"):
+        _within_the_device_caps("block", view(2 * (MAX_TEMPLATE_POINTS + 1), MAX_TEMPLATE_POINTS + 1))
