@@ -11,8 +11,8 @@ with their natural slips, show that look.  Commissioning measures them with the 
   (a highlight that sits beside the axis in this light), removed from ``bar_offset_mm``;
 - the guard band from the straight scatter the cell really shows (``GUARD_SIGMAS`` x the worst pin's
   RMS, plus the set-up's limit-bend shortfall), hence each pin's accept limit;
-- what the pins are read against: the pose, or the other pins' common shift where the cell's pose
-  scatters more than its pins (``inspection.pin_reference``, ``PINS_REFERENCE_GAIN``);
+- what the pins are read against: the pose, or the other pins where the cell's pose scatter leaves no
+  accept margin and the pins' own does (``inspection.pin_reference``);
 - the minimum score from the good parts' scores (lowered only, never above the build's), and the score
   under which the second search runs (``setup_tools.commission.search_gate``);
 - the camera's turn off its calibrated pose, where the straight pins show one
@@ -52,10 +52,6 @@ MIN_FRAMES = 12  # frames found and straight that commissioning learns from, at 
 SCORE_MARGIN = 0.1  # the learned minimum score sits this far below the good parts' lowest
 BENT_SIGMAS = 6.0  # a pin this many robust sigmas from the frames' median reads bent ...
 BENT_SHARE = 0.3  # ... if also this share of its allowed deviation away
-# pins are read against the others when that cuts the worst straight RMS to this share: only where the pose clearly
-# dominates the scatter, for the reference gives up the tilt check and, of two leads, which one is bent (an LED at
-# 0.70 of its RMS read so: 4 of 148 bends at the limit missed against 1 read against the pose)
-PINS_REFERENCE_GAIN = 0.5
 _MIN_SIGMA_MM = 0.002  # a floor for the robust sigma (quantised readings on very clean frames)
 
 
@@ -225,14 +221,21 @@ def commission(bundle: Bundle, frames: list[Frame], *, bundle_sha256: str = "") 
     # a bar offset moves every station's centre alike: the tip reading by just as much
     pin_rms = {i: float(np.sqrt(np.mean([(r.signed[i] - bias[i]) ** 2 for r in second if i in r.signed] or [0.0])))
                for i in inspected}
+    shortfall = float((m0["inspection"].get("setup") or {}).get("limit_bend_shortfall_mm", 0.0))
+
+    def margin(rms: dict) -> bool:  # the guard band this scatter needs leaves every pin an accept limit
+        return GUARD_SIGMAS * max(rms.values()) + shortfall < min(allowed[i] for i in rms)
+
+    # against the other pins only where the pose leaves no margin: that reference gives up the tilt check
+    # and, of two leads, which one is bent (an LED read so, though its pose left a margin, missed 4 of 148
+    # bends at the limit against 1 read against the pose)
     against_pins = pins_referenced_rms(second, bias, inspected)
-    if against_pins and max(against_pins.values()) < PINS_REFERENCE_GAIN * max(pin_rms.values()):
+    if against_pins and not margin(pin_rms) and margin(against_pins):
         changes.append(f"pins read against the other pins, not the pose (worst straight RMS "
                        f"{max(pin_rms.values()):.4f} -> {max(against_pins.values()):.4f} mm: the pose scatters more than the pins)")
         pin_rms = against_pins
         m1["inspection"]["pin_reference"] = "pins"
     rms = max(pin_rms.values())
-    shortfall = float((m0["inspection"].get("setup") or {}).get("limit_bend_shortfall_mm", 0.0))
     guard = GUARD_SIGMAS * rms + shortfall
     worst = max(inspected, key=lambda i: GUARD_SIGMAS * pin_rms[i] + shortfall - allowed[i])
     if guard >= allowed[worst]:
