@@ -88,17 +88,21 @@ def bent_frames(readings: list[Reading], allowed_mm: dict) -> dict:
     return {name: why for name, (_, why) in worst.items()}
 
 
-def pins_referenced_rms(readings: list[Reading], bias: dict, inspected: list[int]) -> dict | None:
-    """{pin: RMS of its straight signed deviation taken against the other pins} (as the device's
-    ``pin_reference: pins`` reads it, ``metric.against_the_others``, each pin's ``bias`` removed first), or
-    None for a part of fewer pins than that reference needs."""
-    if len(inspected) < MIN_PINS_FOR_REFERENCE:
+def straight_scatter(readings: list[Reading], bias: dict, inspected: list[int], *, against_pins: bool = False):
+    """({pin: RMS}, {pin: largest reading}) of the straight pins' signed tip deviations, each pin's ``bias``
+    removed, read against the pose or (``against_pins``) against the other pins as the device's ``pin_reference:
+    pins`` reads them (``metric.against_the_others``); None against the pins for a part of too few pins."""
+    if against_pins and len(inspected) < MIN_PINS_FOR_REFERENCE:
         return None
-    sq: dict = {i: [] for i in inspected}
+    values: dict = {i: [] for i in inspected}
+    widest: dict = {i: 0.0 for i in inspected}
     for r in readings:
-        for i, v in against_the_others({i: r.signed[i] - bias.get(i, 0.0) for i in inspected if i in r.signed}).items():
-            sq[i].append(v**2)
-    return {i: float(np.sqrt(np.mean(v or [0.0]))) for i, v in sq.items()}
+        d = {i: r.signed[i] - bias.get(i, 0.0) for i in inspected if i in r.signed}
+        for i, v in (against_the_others(d) if against_pins else d).items():
+            values[i].append(v)
+            # against the pose the verdict also takes the tilt against the other pins
+            widest[i] = max(widest[i], abs(v), 0.0 if against_pins else r.relative.get(i, 0.0))
+    return {i: float(np.sqrt(np.mean(np.square(v)))) if v else 0.0 for i, v in values.items()}, widest
 
 
 def learn_looks(frames: list[Frame], readings: list[Reading], inspector: Inspector, pins: list[dict]) -> dict:
@@ -219,21 +223,22 @@ def commission(bundle: Bundle, frames: list[Frame], *, bundle_sha256: str = "") 
             if abs(bias[p["index"]]) >= 0.001:
                 changes.append(f"pin {p['index']}: bar offset {bias[p['index']]:+.3f} mm (straight pins' median reading)")
     # a bar offset moves every station's centre alike: the tip reading by just as much
-    pin_rms = {i: float(np.sqrt(np.mean([(r.signed[i] - bias[i]) ** 2 for r in second if i in r.signed] or [0.0])))
-               for i in inspected}
+    pin_rms, largest = straight_scatter(second, bias, inspected)
     shortfall = float((m0["inspection"].get("setup") or {}).get("limit_bend_shortfall_mm", 0.0))
 
-    def margin(rms: dict) -> bool:  # the guard band this scatter needs leaves every pin an accept limit
-        return GUARD_SIGMAS * max(rms.values()) + shortfall < min(allowed[i] for i in rms)
+    def margin(scatter) -> bool:  # the guard band this scatter needs leaves every straight pin inside its accept limit
+        rms, big = scatter
+        guard = GUARD_SIGMAS * max(rms.values()) + shortfall
+        return all(big[i] + guard < allowed[i] for i in rms)
 
     # against the other pins only where the pose leaves no margin: that reference gives up the tilt check
     # and, of two leads, which one is bent (an LED read so, though its pose left a margin, missed 4 of 148
     # bends at the limit against 1 read against the pose)
-    against_pins = pins_referenced_rms(second, bias, inspected)
-    if against_pins and not margin(pin_rms) and margin(against_pins):
+    against_pins = straight_scatter(second, bias, inspected, against_pins=True)
+    if against_pins and not margin((pin_rms, largest)) and margin(against_pins):
         changes.append(f"pins read against the other pins, not the pose (worst straight RMS "
-                       f"{max(pin_rms.values()):.4f} -> {max(against_pins.values()):.4f} mm: the pose scatters more than the pins)")
-        pin_rms = against_pins
+                       f"{max(pin_rms.values()):.4f} -> {max(against_pins[0].values()):.4f} mm: the pose scatters more than the pins)")
+        pin_rms = against_pins[0]
         m1["inspection"]["pin_reference"] = "pins"
     rms = max(pin_rms.values())
     guard = GUARD_SIGMAS * rms + shortfall
