@@ -420,6 +420,17 @@ def test_a_reconnecting_flood_at_1024_fds_from_a_host_in_no_list_leaves_the_plcs
     assert_plc_unharmed("Modbus flood at 1024 fds", quiet, flood, attackers)
 
 
+@pytest.mark.parametrize("target, source", [("page", "127.0.0.1"), ("modbus", "127.0.0.9")])
+def test_a_reconnecting_flood_of_9000_sockets_at_8192_fds_leaves_the_plcs_cycle_intact(led, tmp_path, target, source):
+    """Issue 29 case 1 at the unit's own limit: 8,268 idle page connections at 8192 fds made the PLC's next cycle a
+    camera fault.  Three processes keep 3,000 sockets each connecting to one port (the page from the PLC's own
+    address, Modbus from a host in no list), reopening each one closed, while plc-sim cycles."""
+    raise_fd_limit(4096)
+    quiet, flood, attackers = flood_at_fd_limit(led / "led5mm.pinb", led / "set", tmp_path, target=target, source=source,
+                                                fds=8192, n=3000)
+    assert_plc_unharmed(f"{target} flood at 8192 fds from {source}", quiet, flood, attackers)
+
+
 def test_at_the_limit_read_only_and_unused_connections_go_first(tmp_path):
     def body(d, port):
         plc = RawModbusTcp(port)
