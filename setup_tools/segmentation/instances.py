@@ -421,7 +421,8 @@ def pin_geometry(tri: np.ndarray, area: np.ndarray, body_centre: np.ndarray):
 def _side_width(offsets: np.ndarray, normals: np.ndarray, area: np.ndarray, axis: np.ndarray,
                 corners: np.ndarray) -> float:
     """The width across the closest pair of opposite side faces (see :func:`pin_geometry`); the smallest
-    caliper width of the corners where no pair of opposite sides is found."""
+    caliper width of the corners where no pair of opposite sides is found (a pair whose sides lie on the
+    wrong side of the axis, a jogged lead fitted with a slanted one, measured -0.72 mm)."""
     e1 = np.cross(axis, [1.0, 0.0, 0.0] if abs(axis[0]) < 0.9 else [0.0, 1.0, 0.0])
     e1 /= np.linalg.norm(e1)
     e2 = np.cross(axis, e1)
@@ -434,7 +435,9 @@ def _side_width(offsets: np.ndarray, normals: np.ndarray, area: np.ndarray, axis
     for k in range(len(angles)):
         plus, minus = facing[:, k] > np.cos(np.radians(25.0)), facing[:, k] < -np.cos(np.radians(25.0))
         if plus.any() and minus.any() and area[plus].sum() >= least and area[minus].sum() >= least:
-            best = min(best, _weighted_median(distance[plus], area[plus]) + _weighted_median(distance[minus], area[minus]))
+            width = _weighted_median(distance[plus], area[plus]) + _weighted_median(distance[minus], area[minus])
+            if width > 0:  # sides on the wrong side of the axis (a jogged lead's bend) are no pair
+                best = min(best, width)
     if np.isfinite(best):
         return float(best)
     uv = np.stack([corners @ e1, corners @ e2], axis=1)

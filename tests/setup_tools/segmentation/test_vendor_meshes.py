@@ -141,3 +141,12 @@ def test_a_pin_labelled_underside_ends_the_leads_instead_of_joining_them(monkeyp
     underside = seg.part.vertices_mm[seg.part.faces].mean(axis=1)
     wide = (np.abs(underside[:, 2]) < 1e-6) & (np.abs(underside[:, 0] - 5.5) > 7.0)  # far from every lead
     assert np.all(seg.part.face_labels[wide] == 0)  # the underside went back to the body
+
+
+def test_a_jogged_lead_gets_a_positive_width(tmp_path):
+    """A TO-220-11's staggered leads jog out of line: fitted with a slanted axis, one lead's opposite sides sat on
+    the wrong side of it and its width came out -0.72 mm, which crashed the build in OpenCV's remap."""
+    path = KICAD_ROOT / "Package_TO_SOT_THT.3dshapes" / "TO-220-11_P3.4x5.08mm_StaggerOdd_Lead4.85mm_Vertical.step"
+    model = vendor_model(path, cache_dir=tmp_path, library="Package_TO_SOT_THT")
+    pins = segment_part(model.part).pins
+    assert len(pins) == 11 and all(p.diameter_mm > 0.3 for p in pins), [round(p.diameter_mm, 3) for p in pins]
