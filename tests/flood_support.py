@@ -294,7 +294,7 @@ def assert_plc_unharmed(name: str, quiet: dict, flood: dict, attackers: list[dic
     attackers reopened what was closed)."""
     print(f"\n{name}: quiet {quiet['cycles']} cycles p99 {quiet['p99_ms']:.1f} ms; flood {flood}; {attackers}")
     assert quiet["cycles"] >= 6 and flood["cycles"] >= 10 and flood["correct"] == flood["cycles"], flood
-    assert len(flood["failures"]) <= failures_allowed * flood["cycles"], flood
+    assert flood["failures"] <= failures_allowed * flood["cycles"], flood
     assert 0 < flood["fds_peak"] <= FD_BUDGET and flood["tracebacks"] == 0, flood
     assert flood["other_log_bytes_per_min"] <= LOG_BYTES_PER_MIN, flood["log_lines"]
     assert sum(a["opened"] for a in attackers) >= 1200
