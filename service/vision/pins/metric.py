@@ -29,7 +29,7 @@ the median of the others' signed deviations; of two pins, the one nearer the pos
 set-up never rendered the pose can scatter by more than a tight pin's whole allowance (a DE-9's 0.05 mm)
 while moving every lead alike; a lead bent alone still reads its bend, and leads bent all alike, like a
 shifted part, are what the correction brings to the holes.  Commissioning chooses ``pins`` only where
-the cell's frames show it reads straight parts tighter.  Against the pins the tilt against the others
+the cell's pose scatter leaves no accept margin and the pins' own does.  Against the pins the tilt against the others
 (above) does not count: a turned pose tilts every lead alike and so shifts their tips alike, which that
 reading already takes out, and a short lead's tilt is the noisier measurement.
 
