@@ -4,10 +4,12 @@ One run starts ``pinspect run`` (replay camera, a real LED bundle) under ``prlim
 descriptor limit, waits for the compiled kernels, measures a quiet window, then one window per flood: idle
 connections to the page, a reconnecting Modbus flood (idle connections, reopened as soon as the server closes
 them), both at once; each from an allowed source (127.0.0.1, the PLC's own address) and from a host in no list
-(127.0.0.9; Linux routes all of 127/8 to lo).  The attacker is another process that keeps ``--connections``
-sockets open per port (1,100 at 1024 descriptors, 9,000 at 8192: more than the daemon could hold) and
-reopens each one the server closes; it runs at ``--flood-nice`` (19 by default: an attacker is another
-host, and its user-space CPU on this box is the test's artefact, not the device's load).
+(127.0.0.9; Linux routes all of 127/8 to lo), all of it in a network namespace of its own where ``unshare -rn``
+works (``flood_support``: no flood touches the host's loopback), else on the host's loopback.  The attacker
+is another process that keeps ``--connections`` sockets open per port (1,100 at 1024 descriptors, 9,000 at
+8192: more than the daemon could hold) and reopens each one the server closes; it runs at ``--flood-nice``
+(19 by default: an attacker is another host, and its user-space CPU on this box is the test's artefact, not
+the device's load).
 
 Per window: plc-sim cycles completed and correct (the same result code and correction as some quiet cycle:
 the replay set's frames are deterministic), plc-sim failures (a connection refused or closed, a timeout),
@@ -41,7 +43,19 @@ import yaml
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path[:0] = [str(REPO), str(REPO / "tests")]  # this tree's daemon (flood_support runs the one it imports)
-from flood_support import LOG_BYTES_PER_MIN, DaemonProcess, fingerprint, flood_report, free_port, plc_cycles, reconnecting_flood, window  # noqa: E402
+from flood_support import (  # noqa: E402
+    IN_NAMESPACE,
+    LOG_BYTES_PER_MIN,
+    DaemonProcess,
+    fingerprint,
+    flood_report,
+    free_port,
+    in_private_network,
+    plc_cycles,
+    private_network,
+    reconnecting_flood,
+    window,
+)
 
 CACHE = REPO / ".cache" / "bench_floods"
 SOURCES = {"allowed": "127.0.0.1", "disallowed": "127.0.0.9"}
@@ -146,7 +160,12 @@ def main() -> None:
     ap.add_argument("--bundle", type=Path, help="a part bundle (default: the LED, built into .cache/bench_floods)")
     ap.add_argument("--set", type=Path, help="its replay set (frame_NNNN.png)")
     ap.add_argument("--json", type=Path, default=CACHE / "floods.json", help="every figure (default %(default)s)")
+    ap.add_argument("--in-namespace", action="store_true", help=argparse.SUPPRESS)  # the run inside unshare -rn
     args = ap.parse_args()
+    if not args.in_namespace and private_network():  # the whole run in a network namespace of its own
+        argv = [str(Path(__file__).resolve()), *sys.argv[1:], "--in-namespace"]
+        code = f"import runpy, sys; sys.argv = {argv!r}; runpy.run_path(sys.argv[0], run_name='__main__')"
+        sys.exit(in_private_network([sys.executable, "-c", code]).returncode)
     args.window = args.window or (5.0 if args.quick else 20.0)
     logging.getLogger("pymodbus").setLevel(logging.CRITICAL)  # plc-sim's failures are counted; its frame dumps are noise
     if bool(args.bundle) != bool(args.set):
@@ -170,7 +189,8 @@ def main() -> None:
             rows += asyncio.run(_one_limit(args, config, fds, ports))
     args.json.parent.mkdir(parents=True, exist_ok=True)
     args.json.write_text(json.dumps(rows, indent=1))
-    print(f"{args.window:.0f} s windows; plc-sim from 127.0.0.1, a new connection every {args.plc_cycles} cycles; attacker at "
+    network = IN_NAMESPACE if args.in_namespace else "the host's loopback"
+    print(f"{args.window:.0f} s windows in {network}; plc-sim from 127.0.0.1, a new connection every {args.plc_cycles} cycles; attacker at "
           f"nice {args.flood_nice}; quiet results distinct: {[r['distinct_results'] for r in rows if r['flood'] == 'quiet']}\n")
     print(table(rows))
     sys.exit(1 if any(_missed(r) for r in rows) else 0)

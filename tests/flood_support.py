@@ -1,15 +1,24 @@
 """Shared by the flood tests (Modbus and the page) and ``benchmarks/bench_floods.py``: idle connections from a
 child process, the reconnecting attacker (several processes), the real daemon under ``prlimit``, plc-sim
-reconnecting as a PLC does, the log's size, the file descriptor limit."""
+reconnecting as a PLC does, the log's size, the file descriptor limit, and a private network namespace for them.
+
+The floods of the real daemon (``flood_at_fd_limit``, the benchmark) run in a network namespace of their own
+(``unshare -rn``: a user and a network namespace, no privilege needed, its own loopback) where the machine
+allows one: the daemon still binds 127.0.0.1, the sources in no list are other 127.0.0.x there, and no flood
+touches the host's loopback or its ports.  Where it does not (a CI box without user namespaces) they run on the
+host's loopback, as before, never skipped; the figures say which (``network``)."""
 
 import asyncio
 import contextlib
+import functools
 import json
 import logging
 import os
 import resource
 import signal
+import socket
 import statistics
+import struct
 import subprocess
 import sys
 import threading
@@ -27,9 +36,10 @@ from service.modbus.plc_sim import run_plc_sim
 
 CODE = Path(service.__file__).resolve().parents[1]  # the tree whose daemon runs: a baseline's under its PYTHONPATH
 LOG_BYTES_PER_MIN = 1_000_000  # the issue's goal: log growth per flood minute
-# the descriptors the start-up check counts with the defaults: Modbus 16 + the page 32 + two backlogs of 64 + 256
-# for the camera, state files and logging (a number, not imported: the flood tests also run against old code)
-FD_BUDGET = 432
+# the descriptors the start-up check counts with the defaults: Modbus 16 + 256 new ones in their grace + the page 32
+# + two backlogs of 64 + 256 for the camera, state files and logging (a number, not imported: the flood tests also
+# run against old code)
+FD_BUDGET = 688
 
 
 class LogBytes(logging.Handler):
@@ -230,6 +240,32 @@ async def plc_cycles(port: int, seconds: float, per_connection: int) -> tuple[li
     return cycles, failures
 
 
+async def slow_first_requests(port: int, seconds: float, scan_s: float) -> tuple[int, list[str]]:
+    """A PLC whose program sends its first request one scan (``scan_s``) after its connection opens, reconnecting
+    for every request from 127.0.0.1 for ``seconds``: the reconnects and the requests lost (closed or unanswered)."""
+    request = struct.pack(">HHHBBHH", 1, 0, 6, 1, 3, 100, 1)  # read STATUS, unit 1
+    done, lost = 0, []
+    end = time.monotonic() + seconds
+    while time.monotonic() < end:
+        done += 1
+        try:
+            reader, writer = await asyncio.wait_for(asyncio.open_connection("127.0.0.1", port), 5.0)
+        except (OSError, asyncio.TimeoutError) as e:
+            lost.append(f"connect: {e!r}")
+            continue
+        try:
+            await asyncio.sleep(scan_s)
+            writer.write(request)
+            reply = await asyncio.wait_for(reader.readexactly(11), 2.0)
+            if reply[7] != 3:
+                lost.append(f"answer {reply.hex()}")
+        except (OSError, asyncio.IncompleteReadError, asyncio.TimeoutError) as e:
+            lost.append(f"{type(e).__name__}")
+        finally:
+            writer.close()
+    return done, lost
+
+
 def fingerprint(c: dict) -> tuple:
     """What must not change under a flood: the result code and the correction (the replay set is deterministic)."""
     return c["code_name"], round(c["dx_mm"], 3), round(c["dy_mm"], 3), round(c["dtheta_deg"], 3)
@@ -254,12 +290,66 @@ def window(daemon: DaemonProcess, t0: float, t1: float, cycles: list[dict], fail
             "seconds": t1 - t0}
 
 
-def flood_at_fd_limit(bundle: Path, frames: Path, tmp_path: Path, *, target: str, source: str, fds: int = 1024,
-                      processes: int = 3, n: int = 400, seconds: float = 8.0, per_connection: int = 5) -> tuple[dict, dict, list[dict]]:
+SIOCSIFFLAGS, IFF_UP_LOOPBACK_RUNNING = 0x8914, 0x1 | 0x8 | 0x40  # <linux/sockios.h>, <net/if.h>
+IN_NAMESPACE = "private network namespace"
+
+
+@functools.cache
+def private_network() -> bool:
+    """``unshare -rn`` works here (user namespaces allowed, util-linux present)."""
+    try:
+        return subprocess.run(["unshare", "-rn", "true"], capture_output=True, timeout=10).returncode == 0
+    except (OSError, subprocess.TimeoutExpired):
+        return False
+
+
+def loopback_up() -> None:
+    """``lo`` up in the namespace this process has just entered (a new one starts with it down)."""
+    import fcntl
+
+    with socket.socket() as s:
+        fcntl.ioctl(s, SIOCSIFFLAGS, struct.pack("16sH22x", b"lo", IFF_UP_LOOPBACK_RUNNING))
+
+
+def in_private_network(argv: list[str], **kwargs) -> subprocess.CompletedProcess:
+    """Run ``argv`` (a Python command line) in a network namespace of its own with its loopback up; the
+    import path of this process goes with it."""
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(p for p in sys.path if p)}
+    up = f"import sys; sys.path.insert(0, {str(Path(__file__).parent)!r}); import flood_support; flood_support.loopback_up()"
+    assert argv[0] == sys.executable and argv[1] == "-c", argv
+    return subprocess.run(["unshare", "-rn", sys.executable, "-c", f"{up}\n{argv[2]}", *argv[3:]], env=env, **kwargs)
+
+
+_SCENARIO = """
+import json, sys
+from flood_support import _flood_at_fd_limit
+print("RESULT " + json.dumps(_flood_at_fd_limit(**json.loads(sys.argv[1]))), flush=True)
+"""
+
+
+def flood_at_fd_limit(bundle: Path, frames: Path, tmp_path: Path, **kwargs) -> tuple[dict, dict, list[dict]]:
+    """``_flood_at_fd_limit`` in a private network namespace (``private_network``), else on the host's loopback;
+    the flood window's ``network`` says which."""
+    if not private_network():
+        quiet, flood, attackers = _flood_at_fd_limit(bundle, frames, tmp_path, **kwargs)
+        return quiet, {**flood, "network": "host loopback"}, attackers
+    args = json.dumps({"bundle": str(bundle), "frames": str(frames), "tmp_path": str(tmp_path), **kwargs})
+    out = in_private_network([sys.executable, "-c", _SCENARIO, args], capture_output=True, text=True, timeout=900)
+    results = [line for line in out.stdout.splitlines() if line.startswith("RESULT ")]
+    assert out.returncode == 0 and results, out.stderr[-3000:]
+    quiet, flood, attackers = json.loads(results[-1][7:])
+    return quiet, {**flood, "network": IN_NAMESPACE}, attackers
+
+
+def _flood_at_fd_limit(bundle: Path, frames: Path, tmp_path: Path, *, target: str, source: str, fds: int = 1024,
+                      processes: int = 3, n: int = 400, seconds: float = 8.0, per_connection: int = 5,
+                      scan_s: float | None = None) -> tuple[dict, dict, list[dict]]:
     """The real daemon (``bundle`` and the replay set ``frames``) under ``prlimit --nofile=FDS``: a quiet
     window of plc-sim cycles, then ``processes`` reconnecting attackers of ``n`` sockets each on the ``target``
     port ("page" or "modbus") from ``source`` while plc-sim cycles on, reconnecting every ``per_connection``
-    cycles.  (quiet window, flood window, the attackers' reports); see ``window``."""
+    cycles (and, with ``scan_s``, ``slow_first_requests`` beside it: the flood window's ``slow_reconnects`` and
+    ``slow_lost``).  (quiet window, flood window, the attackers' reports); see ``window``."""
+    bundle, frames, tmp_path = Path(bundle), Path(frames), Path(tmp_path)
     ports = {"modbus": free_port(), "page": free_port()}
     config = tmp_path / "pinspect.yaml"
     config.write_text(yaml.safe_dump({
@@ -277,8 +367,12 @@ def flood_at_fd_limit(bundle: Path, frames: Path, tmp_path: Path, *, target: str
         expected = {fingerprint(c) for c in cycles}
         procs = await reconnecting_flood([ports[target]], n, source, seconds + 1.0, processes=processes)
         t0 = time.monotonic()
+        slow = asyncio.create_task(slow_first_requests(ports["modbus"], seconds, scan_s)) if scan_s else None
         cycles, failures = await plc_cycles(ports["modbus"], seconds, per_connection)
         flood = window(daemon, t0, time.monotonic(), cycles, failures, expected)
+        if slow is not None:
+            flood["slow_reconnects"], lost = await slow
+            flood["slow_lost"], flood["slow_lost_examples"] = len(lost), lost[:3]
         return quiet, flood, await flood_report(procs)
 
     try:
@@ -294,7 +388,7 @@ def assert_plc_unharmed(name: str, quiet: dict, flood: dict, attackers: list[dic
     attackers reopened what was closed)."""
     print(f"\n{name}: quiet {quiet['cycles']} cycles p99 {quiet['p99_ms']:.1f} ms; flood {flood}; {attackers}")
     assert quiet["cycles"] >= 6 and flood["cycles"] >= 10 and flood["correct"] == flood["cycles"], flood
-    assert flood["failures"] <= failures_allowed * flood["cycles"], flood
+    assert flood["failures"] <= failures_allowed * flood["cycles"] and not flood.get("slow_lost"), flood
     assert 0 < flood["fds_peak"] <= FD_BUDGET and flood["tracebacks"] == 0, flood
     assert flood["other_log_bytes_per_min"] <= LOG_BYTES_PER_MIN, flood["log_lines"]
     assert sum(a["opened"] for a in attackers) >= 1200

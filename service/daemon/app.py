@@ -63,17 +63,23 @@ def default_inspector_factory(bundle: Bundle):
     """``service.vision.pipeline.Inspector(bundle)`` (a bundle of several views: ``multi_view.MultiViewInspector``),
     imported only when a recipe loads; the matcher's compiled kernels warm up in the background once it is built
     (triggers before are served by their numpy form): numba's import and the bundle's build do not add up to
-    one peak of the daemon's memory."""
+    one peak of the daemon's memory, nor LLVM's pages touched by numba's import and by the kernels' load
+    (``memory.import_numba_lean``, at the first recipe: ~1 s of the start)."""
     from service.vision import kernels
 
-    if view_count(bundle.manifest) > 1:
-        from service.vision.multi_view import MultiViewInspector
+    with memory.freed_at_once():  # the build's temporaries leave nothing behind in the heap
+        if view_count(bundle.manifest) > 1:
+            from service.vision.multi_view import MultiViewInspector
 
-        inspector = MultiViewInspector(bundle)
-    else:
-        from service.vision.pipeline import Inspector
+            inspector = MultiViewInspector(bundle)
+        else:
+            from service.vision.pipeline import Inspector
 
-        inspector = Inspector(bundle)
+            inspector = Inspector(bundle)
+    if kernels.status()["state"] == "unavailable" and "numba" not in sys.modules:  # the first recipe's load
+        released = memory.import_numba_lean()
+        if released is not None:
+            log.info("memory: %d MiB of LLVM's library pages handed back after numba's import", released // 1024)
     kernels.start_warm_up()
     return inspector
 

@@ -8,7 +8,8 @@ warm-up, the camera) held ~40 MB more than with two (``limit_malloc_arenas``, as
 
 Importing numba maps llvmlite's ``libllvmlite.so`` (~180 MB on x86_64) and touches ~95 MB of it: LLVM's
 static set-up and, while the kernels compile or load from numba's cache, its code generator and linker.
-Once they are loaded the daemon runs their machine code (anonymous memory) and never calls LLVM again
+The daemon imports numba first and hands back what the import touched (``import_numba_lean``), then lets
+the kernels load.  Once they are loaded the daemon runs their machine code (anonymous memory) and never calls LLVM again
 unless a new type signature has to be compiled.  Those pages are clean file pages, counted in the
 daemon's RSS until the kernel needs the memory; ``release_library_pages`` asks for that now with
 ``madvise(MADV_PAGEOUT)`` (Linux 5.4), which only drops what can be read back from the file: if LLVM
@@ -22,6 +23,7 @@ out: dropping it would undo the relocations.
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import errno
 import logging
@@ -30,7 +32,8 @@ import os
 log = logging.getLogger("pinspect")
 
 MADV_DONTNEED, MADV_PAGEOUT = 4, 21  # <linux/mman.h>; Python's mmap module does not export PAGEOUT on every build
-M_ARENA_MAX = -8  # <malloc.h>
+M_ARENA_MAX, M_MMAP_THRESHOLD, M_TRIM_THRESHOLD = -8, -3, -1  # <malloc.h>
+BUILD_MMAP_THRESHOLD, HEAP_MMAP_THRESHOLD = 128 * 1024, 32 * 1024 * 1024  # bytes
 MALLOC_ARENAS = 2
 LLVM_LIBRARY = "libllvmlite"
 
@@ -40,6 +43,34 @@ def limit_malloc_arenas(arenas: int = MALLOC_ARENAS) -> bool:
     (musl): its allocator has no per-thread arenas to limit."""
     mallopt = getattr(ctypes.CDLL(None), "mallopt", None)
     return bool(mallopt and mallopt(M_ARENA_MAX, arenas))
+
+
+@contextlib.contextmanager
+def freed_at_once():
+    """Inside, every allocation over 128 KiB gets its own mapping, handed back to the kernel when freed (glibc's
+    ``M_MMAP_THRESHOLD``); after, those up to 32 MiB come from the heap again (glibc's own ceiling, where its
+    sliding threshold ends up in a daemon that ran cycles).  For an inspector's build: its temporaries, up to
+    ~90 MiB with the largest bundle the caps allow, would otherwise stay in the heap, fragmented, in every
+    later peak (a recipe change's: 269-290 MiB with, 233-249 MiB without, measured).  Not for cycles: a
+    mapping per large array doubled their time here."""
+    mallopt = getattr(ctypes.CDLL(None), "mallopt", None)
+    if mallopt is None:  # musl: no such threshold
+        yield
+        return
+    mallopt(M_MMAP_THRESHOLD, BUILD_MMAP_THRESHOLD)
+    try:
+        yield
+    finally:
+        mallopt(M_MMAP_THRESHOLD, HEAP_MMAP_THRESHOLD)
+        mallopt(M_TRIM_THRESHOLD, 2 * HEAP_MMAP_THRESHOLD)  # as glibc's sliding rule keeps it
+
+
+def trim_heap() -> bool:
+    """Hand the heap's free pages back (glibc's ``malloc_trim``): an inspector's build frees most of what it
+    allocates, and what glibc keeps counts in the RSS of every later peak (a recipe change's build on top of
+    it: ~20 MiB measured).  False where the C library has none (musl returns freed memory by itself)."""
+    trim = getattr(ctypes.CDLL(None), "malloc_trim", None)
+    return bool(trim and trim(0))
 
 
 def rss_kib(pid: int | str = "self") -> dict[str, int]:
@@ -69,6 +100,22 @@ def _library_mappings(name: str) -> list[tuple[int, int, bool]]:
             elif current is not None and fields[0] == "Anonymous:":
                 current[2] = int(fields[1]) > 0
     return [tuple(m) for m in mappings]
+
+
+def import_numba_lean() -> int | None:
+    """Import numba (where installed) and hand back the LLVM pages its import touched, before the kernels load:
+    LLVM's set-up and its code generator no longer count in one peak (~34 + ~48 MiB measured here; the peak
+    of a start with the largest bundle the caps allow is the inspector, numba's own memory and these pages).
+    The kB that went; None where numba is missing, its import failed (the kernels' warm-up retries it and
+    says why) or the pages stay (``release_library_pages``)."""
+    try:
+        import numba  # noqa: F401
+    except Exception:
+        return None
+    try:
+        return release_library_pages()
+    except OSError:  # /proc not readable (a sandbox): the pages stay, as without this
+        return None
 
 
 def release_library_pages(name: str = LLVM_LIBRARY) -> int | None:

@@ -12,6 +12,7 @@ from __future__ import annotations
 import asyncio
 import dataclasses
 import functools
+import gc
 import logging
 from dataclasses import dataclass, field
 from typing import Any, Callable
@@ -21,6 +22,7 @@ import numpy as np
 from service.bundle.archive import Bundle, BundleError
 from service.bundle.contract import view_count, view_manifest
 from service.core.errors import UserError
+from service.daemon import memory
 from service.daemon.state import StateDir
 from service.daemon.worker import Worker
 from service.modbus.registers import ErrorCode
@@ -54,6 +56,17 @@ class ActiveRecipe:
         for view, camera in enumerate(ids):
             sizes.setdefault(camera, set()).add(self.view_size(view))
         return {camera: next(iter(s)) if len(s) == 1 else None for camera, s in sizes.items()}
+
+
+def _drop(serving: ActiveRecipe | None) -> None:
+    """The serving inspector's arrays freed before a new one is built (on the inspection thread: no cycle runs
+    meanwhile): two of the largest bundle the caps allow side by side peaked at 289 MiB = 303 MB, over the
+    daemon's 300 MB.  A bundle that does not verify never gets here; one whose inspector cannot be built costs
+    the serving one a rebuild (``RecipeBook._restore``)."""
+    if serving is not None and serving.inspector is not None:
+        serving.inspector = None
+        gc.collect()
+        memory.trim_heap()
 
 
 def with_min_score(bundle: Bundle, min_score: float | None) -> Bundle:
@@ -102,13 +115,17 @@ class RecipeBook:
         mtime = self.pointer_mtime_ns(part) if part else None  # before resolving: a later activation is seen
         path = recipe["bundle"] or part
         fallback: list[str] = []  # why the active version did not load, when the last good one serves instead
+        serving = current  # its inspector goes before a new one is built (``_drop``), and comes back on a failure
         current = current if current is not None and current.number == number else None
 
         def open_bundle(file):
             bundle = self.store.read(file)
             if part and bundle.part_id != part:
                 raise BundleError(f"{bundle.path}: holds part '{bundle.part_id}', not '{part}'")
-            return bundle, self.inspector_factory(with_min_score(bundle, recipe["min_score"]))
+            _drop(serving)
+            inspector = self.inspector_factory(with_min_score(bundle, recipe["min_score"]))
+            memory.trim_heap()  # the build's temporaries: freed, and not kept in the RSS either
+            return bundle, inspector
 
         def load():
             if not part:
@@ -121,7 +138,9 @@ class RecipeBook:
                 if last is None or last == active:
                     raise
                 fallback.append(f"{active}: {e}")
-                return (current.bundle, current.inspector) if current and current.bundle.path == last else open_bundle(last)
+                if current and current.bundle.path == last:
+                    return current.bundle, current.inspector if current.inspector is not None else self._inspector(current)
+                return open_bundle(last)
             try:
                 self.store.mark_loaded(part, loaded[0].version)
             except OSError as e:
@@ -133,12 +152,15 @@ class RecipeBook:
             reference = await self._io.run(functools.partial(self.state.teach_reference, number, part_id=bundle.part_id))
         except UserError as e:  # a bundle that does not verify, or a part with nothing active
             log.warning("recipe %d: %s", number, e)
+            await self._restore(serving)
             return ErrorCode.BUNDLE_INVALID
         except asyncio.TimeoutError:
             log.warning("recipe %d: loading %s took longer than %s s", number, path, self.load_timeout_s)
+            await self._restore(serving)  # queued behind the load still running: no inspection runs before it
             return ErrorCode.BUNDLE_INVALID
         except Exception as e:
             log.exception("recipe %d: the inspector could not be set up from %s", number, path)
+            await self._restore(serving)
             return ErrorCode.INSPECTION_ERROR if not isinstance(e, OSError) else ErrorCode.BUNDLE_INVALID
         views, cameras = view_count(bundle.manifest), None
         ids = [bundle.manifest["inspection_pose"]["camera_id"]] + [v["camera_id"] for v in bundle.manifest["views"] or ()]
@@ -152,3 +174,14 @@ class RecipeBook:
             cameras = tuple(ids)
         return ActiveRecipe(number, bundle, inspector, reference, part, mtime, views=views, cameras=cameras,
                             fallback=fallback[0] if fallback else "")
+
+    def _inspector(self, r: ActiveRecipe):
+        return self.inspector_factory(with_min_score(r.bundle, self.recipes[r.number]["min_score"]))
+
+    async def _restore(self, serving: ActiveRecipe | None) -> None:
+        """The serving recipe's inspector built again where ``_drop`` let it go and the new one did not load: it keeps
+        serving, as before (the same bundle, already verified)."""
+        if serving is not None and serving.inspector is None:
+            serving.inspector = await self._inspect.run(self._inspector, serving)
+            log.info("recipe %d: its inspector set up again from %s", serving.number, serving.bundle.path)
+

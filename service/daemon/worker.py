@@ -33,22 +33,25 @@ class Worker:
             job = self._jobs.get()
             if job is None:
                 return
-            loop, future, fn, args, timeout_s = job
-            if future is not None and future.cancelled():  # the caller timed out while this waited in the queue
-                continue
-            self._running = (time.monotonic(), timeout_s)
-            try:
-                outcome = (True, fn(*args))
-            except BaseException as e:  # handed to the awaiting coroutine, which decides
-                outcome = (False, e)
-            finally:
-                self._running = None
-            if future is None:  # submitted: nobody waits for the outcome
-                continue
-            try:
-                loop.call_soon_threadsafe(_settle, future, outcome)
-            except RuntimeError:  # the loop has closed: nobody is waiting any more
-                pass
+            self._one(*job)
+            del job  # nothing of a finished call stays referenced here (an old inspector held until the next call)
+
+    def _one(self, loop, future, fn, args, timeout_s) -> None:
+        if future is not None and future.cancelled():  # the caller timed out while this waited in the queue
+            return
+        self._running = (time.monotonic(), timeout_s)
+        try:
+            outcome = (True, fn(*args))
+        except BaseException as e:  # handed to the awaiting coroutine, which decides
+            outcome = (False, e)
+        finally:
+            self._running = None
+        if future is None:  # submitted: nobody waits for the outcome
+            return
+        try:
+            loop.call_soon_threadsafe(_settle, future, outcome)
+        except RuntimeError:  # the loop has closed: nobody is waiting any more
+            pass
 
     async def run(self, fn: Callable, *args, timeout_s: float | None = None) -> Any:
         """``fn(*args)``'s result; ``asyncio.TimeoutError`` when it has not returned within ``timeout_s``."""

@@ -37,10 +37,18 @@ What a connection gets (Modbus Messaging on TCP/IP Implementation Guide V1.0b):
   slot, and its own flood only churns its own.  A connection that has written
   (the PLC's handshake) ranks above one that only reads (a poller beside it).
   A connection whose first request is already in its socket, not yet read,
-  ranks as one in use: asyncio admits a backlog's worth of connections in one
-  go before it reads any of them, so a PLC reconnecting beside a flood from its
-  own address was closed with its first request unanswered (~3 % of its
-  reconnects), though it had spoken and the flood's sockets never do.
+  ranks as one in use.
+- A new connection from ``write_allow`` has ``GRACE_S`` to send its first
+  request before it counts against either limit: asyncio admits a backlog's
+  worth of connections before it reads any, and a PLC whose request had not
+  arrived yet was closed as its address's least-used socket beside a flood from
+  that address (2 of 1,050 reconnects; ~3 % before its waiting request
+  counted).  At most ``GRACE_CONNECTIONS`` are in their grace at once (file
+  descriptors, counted in the start-up check): beyond, the oldest of the address
+  holding the most goes, so a flood of fresh sockets churns its own and never
+  locks a PLC out (a newcomer from ``write_allow`` is always admitted: 16
+  pollers from an allowed address once held every slot), and one from another
+  address never takes the PLC's.
 - Connections without a request for ``idle_timeout_s`` are closed.
 - The listen backlog is ``BACKLOG``: asyncio accepts that many connections in
   one go, each a file descriptor until it is closed, so a backlog of 1,024 let
@@ -71,6 +79,8 @@ FD_RESERVE = 256  # file descriptors kept for the daemon's own files, camera, st
 # the kernel's queue of connections not yet accepted, and how many asyncio accepts at once (file descriptors
 # until admitted or closed): every listening socket of the daemon (Modbus, the page) uses it
 BACKLOG = 64
+GRACE_S = 0.5  # a write_allow connection's time to send its first request before it may rank as idle
+GRACE_CONNECTIONS = 4 * BACKLOG  # in their grace at most (each a descriptor beyond the limits): 4 accept batches
 _MAX_LENGTH = 254  # MBAP length = unit id + PDU (at most 253 bytes)
 _READ_MAX, _WRITE_MAX = 125, 123  # registers per FC3/FC4 read and per FC16 write
 ILLEGAL_FUNCTION, ILLEGAL_ADDRESS, ILLEGAL_VALUE = 1, 2, 3
@@ -122,7 +132,7 @@ class _Connection(asyncio.Protocol):
         self.writer = False
         self.wrote = False  # has written (the PLC's handshake does each cycle; a poller only reads)
         self.served = 0
-        self.last_s = 0.0
+        self.last_s = self.accepted_s = 0.0
         self._buf = bytearray()
         self._paused = False  # our answers wait in the transport: answer nothing more until they are sent
 
@@ -130,7 +140,7 @@ class _Connection(asyncio.Protocol):
         self.transport = transport
         peer = transport.get_extra_info("peername")
         self.peer = f"{peer[0]}:{peer[1]}"
-        self.last_s = self.server.loop.time()
+        self.last_s = self.accepted_s = self.server.loop.time()
         self.server.admit(self, _address(peer))
 
     def connection_lost(self, exc) -> None:
@@ -202,9 +212,10 @@ class ModbusTcpServer:
         """Listen; raises ``UserError`` (one line with the reason) when the port cannot be opened."""
         s = self.settings
         soft, _ = resource.getrlimit(resource.RLIMIT_NOFILE)
-        need = s.max_connections + BACKLOG + s.other_fds + FD_RESERVE
+        need = s.max_connections + GRACE_CONNECTIONS + BACKLOG + s.other_fds + FD_RESERVE
         if soft != resource.RLIM_INFINITY and need > soft:
-            raise UserError(f"modbus.max_connections: {s.max_connections} connections and {BACKLOG} being accepted, "
+            raise UserError(f"modbus.max_connections: {s.max_connections} connections with {GRACE_CONNECTIONS} new ones "
+                            f"in their grace, {BACKLOG} being accepted, "
                             f"{s.other_fds} for the page and {FD_RESERVE} for the daemon's own files need {need} file "
                             f"descriptors, the limit is {soft} (LimitNOFILE= in the unit)")
         self.loop = asyncio.get_running_loop()
@@ -228,40 +239,71 @@ class ModbusTcpServer:
 
     # --- connections -----------------------------------------------------------------------------
     def admit(self, conn: _Connection, ip) -> None:
-        """Allow-lists, then the per-source and total limits (the lowest-ranked connection goes, see the module doc)."""
+        """Allow-lists, then the grace and the limits (the lowest-ranked connection goes, see the module doc)."""
         s = self.settings
         conn.ip, conn.writer = ip, any(ip in n for n in s.write_allow)
         if not conn.writer and not any(ip in n for n in s.read_allow):
             self.events.note("refused connection", f"{conn.peer}: not in modbus.write_allow or read_allow: closed")
             conn.close()
             return
-        same = [c for c in self.connections if c.ip == ip]
-        if len(same) >= s.max_per_source:
-            victim, kind, key = min(same, key=_rank), "source limit", f"{s.max_per_source} connections from {ip} " \
-                "(modbus.max_connections_per_source)"
-        elif len(self.connections) >= s.max_connections:
-            victim, kind, key = min(self.connections, key=_rank), "connection limit", \
-                f"{s.max_connections} connections open (modbus.max_connections)"
-            if not conn.writer and _rank(victim)[:2] > (False, False):
-                self.events.note(kind, f"{conn.peer}: {key}, every one ranks above it: closed")
-                conn.close()
-                return
+        now = self.loop.time()
+        grace = {c: _in_grace(c, now) for c in self.connections}
+        fresh = [c for c, g in grace.items() if g]  # in accept order: the oldest first
+        counted = [c for c, g in grace.items() if not g]
+        if conn.writer:
+            fresh.append(conn)
+            if len(fresh) > GRACE_CONNECTIONS:
+                by_source: dict[object, list[_Connection]] = {}
+                for c in fresh:
+                    by_source.setdefault(c.ip, []).append(c)
+                victim = max(by_source.values(), key=len)[0]
+                self._close_for(victim, conn, "grace limit", f"{GRACE_CONNECTIONS} new connections without a request yet")
+        elif len(counted) >= s.max_connections and _rank(min(counted, key=_rank))[:2] > (False, False):
+            self.events.note("connection limit", f"{conn.peer}: {s.max_connections} connections open "
+                             "(modbus.max_connections), every one ranks above it: closed")
+            conn.close()
+            return
         else:
-            victim = None
-        if victim is not None:
-            self.events.note(kind, f"{victim.peer} closed for {conn.peer}: {key}")
-            self.forget(victim)
-            victim.close()
+            counted.append(conn)
         self.connections[conn] = None
+        self._within_limits(counted, conn)
+
+    def _within_limits(self, counted: list[_Connection], newcomer: _Connection | None = None) -> None:
+        """Close the lowest-ranked of ``counted`` (the connections past their grace, ``newcomer`` never) until each
+        address holds at most ``max_connections_per_source`` and all at most ``max_connections``."""
+        s = self.settings
+        by_source: dict[object, list[_Connection]] = {}
+        for c in counted:
+            by_source.setdefault(c.ip, []).append(c)
+        for ip, same in by_source.items():
+            while len(same) > s.max_per_source:
+                victim = min((c for c in same if c is not newcomer), key=_rank)
+                same.remove(victim)
+                counted.remove(victim)
+                self._close_for(victim, newcomer, "source limit", f"{s.max_per_source} connections from {ip} "
+                                "(modbus.max_connections_per_source)")
+        while len(counted) > s.max_connections:
+            victim = min((c for c in counted if c is not newcomer), key=_rank)
+            counted.remove(victim)
+            self._close_for(victim, newcomer, "connection limit", f"{s.max_connections} connections open "
+                            "(modbus.max_connections)")
+
+    def _close_for(self, victim: _Connection, newcomer: _Connection | None, kind: str, key: str) -> None:
+        why = f"closed for {newcomer.peer}" if newcomer is not None else f"closed after {GRACE_S:g} s without a request"
+        self.events.note(kind, f"{victim.peer} {why}: {key}")
+        self.forget(victim)
+        victim.close()
 
     def forget(self, conn: _Connection) -> None:
         self.connections.pop(conn, None)
 
     async def _sweep(self) -> None:
+        """Idle connections closed; and those whose grace ended counted against the limits, as a newcomer would."""
         idle = self.settings.idle_timeout_s
         while True:
-            await asyncio.sleep(min(1.0, idle / 4))
+            await asyncio.sleep(min(GRACE_S, idle / 4))
             now = self.loop.time()
+            self._within_limits([c for c in self.connections if not _in_grace(c, now)])
             for c in [c for c in self.connections if now - c.last_s > idle]:
                 self.events.note("idle connection", f"{c.peer}: no request for {idle:g} s (modbus.idle_timeout_s): "
                                  "closed", level=logging.INFO)
@@ -322,11 +364,16 @@ class ModbusTcpServer:
         return pdu if fc == 6 else pdu[:5]
 
 
+def _in_grace(c: _Connection, now: float) -> bool:
+    """A ``write_allow`` connection younger than ``GRACE_S`` that has sent nothing yet: not counted against the
+    limits (a PLC that has just reconnected, or a flood's fresh socket)."""
+    return c.writer and c.served == 0 and now - c.accepted_s < GRACE_S and not c.waiting()
+
+
 def _rank(c: _Connection) -> tuple:
     """Lowest goes first at the connection limit: read-only, never written (a poller, not the PLC's handshake),
     never used, longest unused.  A connection whose first request is waiting in its socket, not yet read
-    (``_Connection.waiting``), ranks as one in use now: a PLC that reconnects beside a flood from its own
-    address has spoken, the flood's idle sockets have not."""
+    (``_Connection.waiting``), ranks as one in use now."""
     if c.served == 0 and c.waiting():
         return (c.writer, c.wrote, True, c.server.loop.time())
     return (c.writer, c.wrote, c.served > 0, c.last_s)

@@ -30,6 +30,7 @@ from service.modbus.client import PlcClient
 from service.modbus.events import ProtocolEvents
 from service.modbus.plc_sim import run_plc_sim
 from service.modbus.registers import Control, ErrorCode, Status
+from service.modbus.tcp import GRACE_S
 
 INTRUDER = "127.0.0.2"
 NETWORK = {"write_allow": ["127.0.0.1"], "read_allow": ["127.0.0.0/8"]}  # the PLC writes, the rest of 127/8 reads
@@ -347,7 +348,9 @@ def test_a_flood_from_the_plcs_own_address_never_pushes_out_its_working_connecti
             await flood.start()
             await flood.connected
             last = d.cycles - base
-            return quiet, await plc, first, last, await flood.closed()
+            out = await plc
+            await asyncio.sleep(2 * GRACE_S)  # the newest sockets' grace over: they count against the limits too
+            return quiet, out, first, last, await flood.closed()
 
     quiet, out, first, last, closed = asyncio.run(main())
     assert out["ok"], out.get("error")  # the PLC's connection was never closed
@@ -358,17 +361,17 @@ def test_a_flood_from_the_plcs_own_address_never_pushes_out_its_working_connecti
           f"(quiet: median {np.median([c['trigger_to_valid_ms'] for c in quiet]):.1f} ms)")
 
 
-def test_a_plc_reconnecting_every_cycle_beside_a_flood_from_its_own_address_loses_under_1_in_100_requests(tmp_path):
-    """asyncio admits a backlog's worth of connections before it reads any: a PLC connection accepted in the
-    same batch as a flood's sockets from its own address was closed as that address's longest-unused one with
-    its first request waiting unread (3 of 65 reconnects before; its waiting request now counts).  Not yet none:
-    a connection whose request has not arrived yet still looks idle (2 of 1,050 lost in a clean clone's run, 0 of
-    236 in another).  The tests' small bundle (every cycle "part not found" in ~1 ms): hundreds of reconnects."""
+def test_a_plc_reconnecting_every_cycle_beside_a_flood_from_its_own_address_loses_no_request(tmp_path):
+    """asyncio admits a backlog's worth of connections before it reads any: a PLC connection accepted beside a
+    flood's sockets from its own address was closed as that address's least-used one before its first request
+    arrived (2 of 1,050 plc-sim reconnects in a clean clone's run; a PLC that sends one 10 ms scan after its
+    connection opens lost most of them).  A new write_allow connection's grace (``GRACE_S``) keeps it.  The
+    tests' small bundle (every cycle "part not found" in ~1 ms): hundreds of reconnects of each kind."""
     bundle, frames = make_bundle(tmp_path / "p.pinb"), write_frames(tmp_path / "frames", (10, 20, 30))
     quiet, flood, attackers = flood_at_fd_limit(bundle, frames, tmp_path, target="modbus", source="127.0.0.1",
-                                                per_connection=1, seconds=15.0)
-    assert_plc_unharmed("Modbus flood from the PLC's own address, a new PLC connection every cycle", quiet, flood, attackers,
-                        failures_allowed=0.01)
+                                                per_connection=1, seconds=15.0, scan_s=0.01)
+    assert flood["cycles"] >= 50 and flood["slow_reconnects"] >= 100, flood  # the rule before lost 55 of 625 slow ones
+    assert_plc_unharmed("Modbus flood from the PLC's own address, a new PLC connection every cycle", quiet, flood, attackers)
 
 
 # 16 masters that poll as fast as they can and reconnect at once when closed (another process, as in Flood)
@@ -441,6 +444,7 @@ def test_at_the_limit_read_only_and_unused_connections_go_first(tmp_path):
         hmi.read(100, 1)
         idle_plc = RawModbusTcp(port)  # a second PLC connection that has not asked anything yet
         burst = [RawModbusTcp(port, source="127.0.0.3") for _ in range(20)]
+        time.sleep(2 * GRACE_S)  # idle_plc's grace over: it counts against the limit now, and still ranks above a reader
         try:
             survived = {"plc": plc.read(100, 1) is not None, "idle_plc": not _closed_by_server(idle_plc.sock, 0.1)}
             survived["hmi"] = not _closed_by_server(hmi.sock, 0.1)
