@@ -289,7 +289,7 @@ class ModbusTcpServer:
                             "(modbus.max_connections)")
 
     def _close_for(self, victim: _Connection, newcomer: _Connection | None, kind: str, key: str) -> None:
-        why = f"closed for {newcomer.peer}" if newcomer is not None else f"closed after {GRACE_S:g} s without a request"
+        why = f"closed for {newcomer.peer}" if newcomer is not None else "closed as newer ones' grace ended"
         self.events.note(kind, f"{victim.peer} {why}: {key}")
         self.forget(victim)
         victim.close()
