@@ -26,11 +26,12 @@ from modbus_support import RawModbusTcp, frame, read_pdu, write_pdu
 
 from service.core.errors import UserError
 from service.daemon.teach import offset_from_nominal
+from service.modbus import tcp
 from service.modbus.client import PlcClient
 from service.modbus.events import ProtocolEvents
 from service.modbus.plc_sim import run_plc_sim
 from service.modbus.registers import Control, ErrorCode, Status
-from service.modbus.tcp import GRACE_S
+from service.modbus.tcp import GRACE_CONNECTIONS, GRACE_S
 
 INTRUDER = "127.0.0.2"
 NETWORK = {"write_allow": ["127.0.0.1"], "read_allow": ["127.0.0.0/8"]}  # the PLC writes, the rest of 127/8 reads
@@ -372,6 +373,33 @@ def test_a_plc_reconnecting_every_cycle_beside_a_flood_from_its_own_address_lose
                                                 per_connection=1, seconds=15.0, scan_s=0.01)
     assert flood["cycles"] >= 50 and flood["slow_reconnects"] >= 100, flood  # the rule before lost 55 of 625 slow ones
     assert_plc_unharmed("Modbus flood from the PLC's own address, a new PLC connection every cycle", quiet, flood, attackers)
+
+
+def test_new_connections_in_their_grace_are_bounded_in_number_and_in_time(tmp_path, monkeypatch):
+    """A flood of fresh sockets from an address in write_allow (loopback, by default) is held at most
+    GRACE_CONNECTIONS beyond the per-source cap, and only for the grace: then it counts against the cap.  The
+    grace lengthened to 5 s so that two flood processes at this machine's pace (~70 sockets/s each) reach the
+    count."""
+    raise_fd_limit(4096)
+    cfg = _cfg(tmp_path)
+    grace_s = 5.0
+    monkeypatch.setattr(tcp, "GRACE_S", grace_s)
+
+    async def main():
+        async with running(cfg, inspector_factory=factory()) as d:
+            floods = [Flood(port_of(d), 300, "127.0.0.1") for _ in range(2)]
+            for flood in floods:
+                await flood.start()
+            most = 0
+            while not all(flood.connected.done() for flood in floods):
+                most = max(most, len(d.endpoint.tcp.connections))
+                await asyncio.sleep(0.002)
+            await asyncio.sleep(2 * grace_s)
+            return most, len(d.endpoint.tcp.connections), sum([await flood.closed() for flood in floods])
+
+    most, after, closed = asyncio.run(main())
+    print(f"\n600 idle sockets from 127.0.0.1: at most {most} held, {after} after their grace, {closed} closed")
+    assert GRACE_CONNECTIONS <= most <= GRACE_CONNECTIONS + 4 and after <= 4 and closed >= 600 - 4, (most, after, closed)
 
 
 # 16 masters that poll as fast as they can and reconnect at once when closed (another process, as in Flood)
