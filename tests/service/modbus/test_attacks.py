@@ -26,10 +26,12 @@ from modbus_support import RawModbusTcp, frame, read_pdu, write_pdu
 
 from service.core.errors import UserError
 from service.daemon.teach import offset_from_nominal
+from service.modbus import tcp
 from service.modbus.client import PlcClient
 from service.modbus.events import ProtocolEvents
 from service.modbus.plc_sim import run_plc_sim
 from service.modbus.registers import Control, ErrorCode, Status
+from service.modbus.tcp import GRACE_CONNECTIONS, GRACE_S
 
 INTRUDER = "127.0.0.2"
 NETWORK = {"write_allow": ["127.0.0.1"], "read_allow": ["127.0.0.0/8"]}  # the PLC writes, the rest of 127/8 reads
@@ -347,7 +349,9 @@ def test_a_flood_from_the_plcs_own_address_never_pushes_out_its_working_connecti
             await flood.start()
             await flood.connected
             last = d.cycles - base
-            return quiet, await plc, first, last, await flood.closed()
+            out = await plc
+            await asyncio.sleep(2 * GRACE_S)  # the newest sockets' grace over: they count against the limits too
+            return quiet, out, first, last, await flood.closed()
 
     quiet, out, first, last, closed = asyncio.run(main())
     assert out["ok"], out.get("error")  # the PLC's connection was never closed
@@ -358,17 +362,44 @@ def test_a_flood_from_the_plcs_own_address_never_pushes_out_its_working_connecti
           f"(quiet: median {np.median([c['trigger_to_valid_ms'] for c in quiet]):.1f} ms)")
 
 
-def test_a_plc_reconnecting_every_cycle_beside_a_flood_from_its_own_address_loses_under_1_in_100_requests(tmp_path):
-    """asyncio admits a backlog's worth of connections before it reads any: a PLC connection accepted in the
-    same batch as a flood's sockets from its own address was closed as that address's longest-unused one with
-    its first request waiting unread (3 of 65 reconnects before; its waiting request now counts).  Not yet none:
-    a connection whose request has not arrived yet still looks idle (2 of 1,050 lost in a clean clone's run, 0 of
-    236 in another).  The tests' small bundle (every cycle "part not found" in ~1 ms): hundreds of reconnects."""
+def test_a_plc_reconnecting_every_cycle_beside_a_flood_from_its_own_address_loses_no_request(tmp_path):
+    """asyncio admits a backlog's worth of connections before it reads any: a PLC connection accepted beside a
+    flood's sockets from its own address was closed as that address's least-used one before its first request
+    arrived (2 of 1,050 plc-sim reconnects in a clean clone's run; a PLC that sends one 10 ms scan after its
+    connection opens lost most of them).  A new write_allow connection's grace (``GRACE_S``) keeps it.  The
+    tests' small bundle (every cycle "part not found" in ~1 ms): hundreds of reconnects of each kind."""
     bundle, frames = make_bundle(tmp_path / "p.pinb"), write_frames(tmp_path / "frames", (10, 20, 30))
     quiet, flood, attackers = flood_at_fd_limit(bundle, frames, tmp_path, target="modbus", source="127.0.0.1",
-                                                per_connection=1, seconds=15.0)
-    assert_plc_unharmed("Modbus flood from the PLC's own address, a new PLC connection every cycle", quiet, flood, attackers,
-                        failures_allowed=0.01)
+                                                per_connection=1, seconds=15.0, scan_s=0.01)
+    assert flood["cycles"] >= 50 and flood["slow_reconnects"] >= 100, flood  # the rule before lost 55 of 625 slow ones
+    assert_plc_unharmed("Modbus flood from the PLC's own address, a new PLC connection every cycle", quiet, flood, attackers)
+
+
+def test_new_connections_in_their_grace_are_bounded_in_number_and_in_time(tmp_path, monkeypatch):
+    """A flood of fresh sockets from an address in write_allow (loopback, by default) is held at most
+    GRACE_CONNECTIONS beyond the per-source cap, and only for the grace: then it counts against the cap.  The
+    grace lengthened to 5 s so that two flood processes at this machine's pace (~70 sockets/s each) reach the
+    count."""
+    raise_fd_limit(4096)
+    cfg = _cfg(tmp_path)
+    grace_s = 5.0
+    monkeypatch.setattr(tcp, "GRACE_S", grace_s)
+
+    async def main():
+        async with running(cfg, inspector_factory=factory()) as d:
+            floods = [Flood(port_of(d), 300, "127.0.0.1") for _ in range(2)]
+            for flood in floods:
+                await flood.start()
+            most = 0
+            while not all(flood.connected.done() for flood in floods):
+                most = max(most, len(d.endpoint.tcp.connections))
+                await asyncio.sleep(0.002)
+            await asyncio.sleep(2 * grace_s)
+            return most, len(d.endpoint.tcp.connections), sum([await flood.closed() for flood in floods])
+
+    most, after, closed = asyncio.run(main())
+    print(f"\n600 idle sockets from 127.0.0.1: at most {most} held, {after} after their grace, {closed} closed")
+    assert GRACE_CONNECTIONS <= most <= GRACE_CONNECTIONS + 4 and after <= 4 and closed >= 600 - 4, (most, after, closed)
 
 
 # 16 masters that poll as fast as they can and reconnect at once when closed (another process, as in Flood)
@@ -441,6 +472,7 @@ def test_at_the_limit_read_only_and_unused_connections_go_first(tmp_path):
         hmi.read(100, 1)
         idle_plc = RawModbusTcp(port)  # a second PLC connection that has not asked anything yet
         burst = [RawModbusTcp(port, source="127.0.0.3") for _ in range(20)]
+        time.sleep(2 * GRACE_S)  # idle_plc's grace over: it counts against the limit now, and still ranks above a reader
         try:
             survived = {"plc": plc.read(100, 1) is not None, "idle_plc": not _closed_by_server(idle_plc.sock, 0.1)}
             survived["hmi"] = not _closed_by_server(hmi.sock, 0.1)
