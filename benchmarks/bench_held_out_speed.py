@@ -23,7 +23,7 @@ the truth (mm; p50 / max), parts not found, decisions against the truth (a pin o
 deviation: reject).  No plain LINE-2D + least-squares matcher lives in benchmarks/ to compare with.
 
 Usage: python benchmarks/bench_held_out_speed.py [--parts led5mm header_1x4 dsub9] [--frames 100] [--runs 3]
-       [--baseline 59deff9] [--cpu 0] [--bundle PART=PATH ...] [--out .cache/bench_held_out_speed]
+       [--baseline 59deff9] [--cpu 0] [--bundle PART=PATH ...] [--commissioning-cell] [--out .cache/bench_held_out_speed]
        python benchmarks/bench_held_out_speed.py worker BUNDLE SET [--frames N]   (one run: a JSON line)
 """
 
@@ -43,11 +43,14 @@ import numpy as np
 FALLBACKS = ("match_second_search", "second_opinion", "match_without_one_pin", "match_second_hypothesis")
 POSE_STAGES = ("match", "second_opinion", "polish")
 HOLES = {"led5mm": 0.9, "header_1x4": 1.2, "dsub9": 1.1}  # the paper's holes (as bench_matching)
+COMMISSIONING_TURN_DEG, COMMISSIONING_SEED = (2.0, -1.5), 27  # bench_commission's defaults: its real cell
 ONE_CORE = {"NUMBA_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1"}
 
 
-def prepare(name: str, out: Path, frames: int, seed: int, bundle: Path | None) -> tuple[Path, Path]:
-    """(bundle, set folder) of a part: built and rendered once, reused while they exist."""
+def prepare(name: str, out: Path, frames: int, seed: int, bundle: Path | None, cell_of_commissioning: bool = False) -> tuple[Path, Path]:
+    """(bundle, set folder) of a part: built and rendered once, reused while they exist.  ``cell_of_commissioning``:
+    the frames of bench_commission's real cell instead (its one held-out look, the camera turned 2 / -1.5 deg,
+    the standard disturbances; this bench's seed), the cell a bundle it commissioned was commissioned for."""
     from setup_tools.build.bundle_builder import build_bundle
     from setup_tools.cell.description import default_cell
     from setup_tools.cell.grasp import default_grasp
@@ -63,10 +66,19 @@ def prepare(name: str, out: Path, frames: int, seed: int, bundle: Path | None) -
         bundle = root / f"{name}.pinb"
         if not bundle.exists():
             build_bundle(part, cell, grasp, bundle, hole_diameter_mm=HOLES.get(name))
-    set_dir = root / f"heldout_{frames}_{seed}"
+    set_dir = root / f"{'commissioning_cell' if cell_of_commissioning else 'heldout'}_{frames}_{seed}"
     if not (set_dir / "set.json").exists():
-        spec = SimulationSpec(frames=frames, seed=seed, disturbances=DisturbanceRange(noise_sigma=3.0, blur_sigma_px=1.0,
-                              exposure=0.3), appearance=AppearanceRange(), shading="heldout")
+        if cell_of_commissioning:
+            from bench_commission import real_cell
+
+            from setup_tools.build.pin_models import STANDARD_DISTURBANCES
+
+            cell = real_cell(name, cell, part, grasp, COMMISSIONING_TURN_DEG, COMMISSIONING_SEED, ())
+            spec = SimulationSpec(frames=frames, seed=seed, disturbances=STANDARD_DISTURBANCES, shading="heldout",
+                                  camera_turn_deg=COMMISSIONING_TURN_DEG)
+        else:
+            spec = SimulationSpec(frames=frames, seed=seed, disturbances=DisturbanceRange(noise_sigma=3.0, blur_sigma_px=1.0,
+                                  exposure=0.3), appearance=AppearanceRange(), shading="heldout")
         simulate_set(part, cell, grasp, spec, set_dir, overwrite=True, show_progress=False)
     return bundle, set_dir
 
@@ -160,11 +172,14 @@ def main() -> None:
     ap.add_argument("--cpu", default="0", help="the one core (taskset -c)")
     ap.add_argument("--bundle", nargs="*", default=[], metavar="PART=PATH",
                     help="a part's bundle instead of the one built here (e.g. the commissioned bundle)")
+    ap.add_argument("--commissioning-cell", action="store_true",
+                    help="frames of bench_commission's real cell (for the bundles it commissioned), not random looks")
     ap.add_argument("--prepare-only", action="store_true", help="build the bundles and render the sets, then stop")
     ap.add_argument("--out", type=Path, default=Path(".cache/bench_held_out_speed"))
     args = ap.parse_args()
     given = dict(b.split("=", 1) for b in args.bundle)
-    data = {n: prepare(n, args.out, args.frames, args.seed, Path(given[n]) if n in given else None) for n in args.parts}
+    data = {n: prepare(n, args.out, args.frames, args.seed, Path(given[n]) if n in given else None, args.commissioning_cell)
+            for n in args.parts}
     if args.prepare_only:
         return
     from baseline import REPO, commit_of, pair_ratio, run_json, worktree
