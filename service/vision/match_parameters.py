@@ -24,7 +24,7 @@ class MatchParameters:
     second_search_gain: float = 0.01  # the second search must beat the first's score by this much...
     second_search_loss_weight: float = 5.0  # ...plus this times what it loses on the points both fits share
     # Gauss-Newton refinement (point-to-edge distances along the projected normals)
-    iterations: int = 12  # a start some degrees off (a radial capacitor's pin bases barely fix the angle) needs 7-12
+    iterations: int = 6
     first_search_px: float = 4.0  # edge search of the first iteration; then 4 px, then 2 px
     whole_pin_first_search_px: float = 8.0  # a small angle error moves long lead tips by several pixels
     converged_mm: float = 5e-4  # stop when a step moves less than 0.5 um...

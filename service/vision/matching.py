@@ -68,7 +68,8 @@ class MatchModel(PartModel):
     (the compiled form once warm).  The manifest's ``search.min_score`` is what a found pose must score;
     its ``search.second_search_below``, where commissioning learned one from the cell's good parts, replaces
     the parameters' (a look that scores right poses lower than the set-up's would run the second search
-    on most frames).
+    on most frames); a part with ``short_pins`` does not consult it (its first search starts from the whole
+    pins already).
     """
 
     def __init__(self, manifest: dict, arrays: dict, params: MatchParameters = DEFAULT, kernels=None):
