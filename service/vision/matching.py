@@ -74,6 +74,8 @@ class MatchModel(PartModel):
 
     def __init__(self, manifest: dict, arrays: dict, params: MatchParameters = DEFAULT, kernels=None):
         super().__init__(manifest, arrays)
+        # every template's first fit holds the pins whole (a DE-9's tails, a header's: ``first_fit_whole``)
+        self.short_pins = all(len(r) == self.offsets[k + 1] - self.offsets[k] for k, r in enumerate(self.refine_rows))
         learned = manifest["search"].get("second_search_below")
         self.params = params if learned is None else replace(params, second_search_below=float(learned))
         self.min_score = float(manifest["search"]["min_score"])

@@ -68,8 +68,6 @@ class PartModel:
         self.angle_step = float(np.median(np.diff(self.angles))) if len(self.angles) > 1 else np.radians(1.0)
         self.shift_jacobian = self._image_shift_per_mm()
         self.whole_pins_first = self._body_hidden()
-        # every template's first fit holds the pins whole (a DE-9's tails, a header's): see ``first_fit_whole``
-        self.short_pins = all(len(r) == self.offsets[k + 1] - self.offsets[k] for k, r in enumerate(self.refine_rows))
 
     def g_T_obj(self, dx_mm: float, dy_mm: float, dtheta_rad: float) -> np.ndarray:
         """The in-hand pose ``in_hand_offset(dx, dy, dtheta) @ g_T_nominal``."""
