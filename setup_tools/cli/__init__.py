@@ -3,9 +3,11 @@
 from __future__ import annotations
 
 import argparse
+import sys
 
 from service.core.cli_support import add_version_flag, run
 from setup_tools.cli import bundle, calibrate, commission, parts, segmentation, simulate
+from setup_tools.cli.segmentation import axis_values_joined
 
 # The workstation extras of pyproject.toml: extra -> {distribution: top-level module}; a command that
 # imports a missing one is refused naming its extra (a device install has the command, not the packages).
@@ -26,4 +28,4 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    return run(build_parser(), argv, EXTRAS)
+    return run(build_parser(), axis_values_joined(sys.argv[1:] if argv is None else argv), EXTRAS)

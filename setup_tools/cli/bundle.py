@@ -24,14 +24,11 @@ def _labelled_part(spec: str, *, units: str | None, grasp_file: str | None, pins
         part = load_part(spec, units=units)
     if part.pins:
         return part, []
-    import logging
-
     from setup_tools.cell.grasp import load_grasp
+    from setup_tools.cli.segmentation import quiet_segmentation_log
     from setup_tools.segmentation.instances import grasp_insertion_direction, segment_part
 
-    log = logging.getLogger("setup_tools.segmentation")
-    if not log.handlers:  # its warnings come back in the build report, not twice on stderr
-        log.addHandler(logging.NullHandler())
+    quiet_segmentation_log()
     with clock.stage("segmentation"):
         direction = None
         if grasp_file:

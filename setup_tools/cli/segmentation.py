@@ -56,6 +56,7 @@ def _segment(args) -> Report:
         part = seg.part
     else:
         part = load_part(args.cad, units=args.units)
+        quiet_segmentation_log()
         direction = None
         if args.grasp:
             grasp = load_grasp(args.grasp, part, load_cell(args.cell).gripper)
@@ -124,9 +125,34 @@ def frame_options(args) -> dict:
             "seating_mm": args.seating_z}
 
 
+AXIS_FLAG = "--insertion-axis"
+
+
+def axis_values_joined(argv: list[str]) -> list[str]:
+    """``argv`` with a value of ``--insertion-axis`` that starts with a minus joined to its flag: argparse
+    takes ``-z`` (or ``-0.1,0,-1``) after a flag for another option and refuses the command."""
+    out: list[str] = []
+    for token in argv:
+        if out and out[-1] == AXIS_FLAG and token.startswith("-") and not token.startswith("--"):
+            out[-1] = f"{AXIS_FLAG}={token}"
+        else:
+            out.append(token)
+    return out
+
+
+def quiet_segmentation_log() -> None:
+    """The segmentation's warnings come back in the command's report: not once more on stderr through
+    logging's last-resort handler."""
+    import logging
+
+    log = logging.getLogger("setup_tools.segmentation")
+    if not log.handlers:
+        log.addHandler(logging.NullHandler())
+
+
 def add_frame_options(p) -> None:
     """``--insertion-axis`` and ``--seating-z``: the part's frame where its geometry cannot decide it."""
-    p.add_argument("--insertion-axis", help="the direction the leads point in the CAD file's frame (-z, +x, ... or "
+    p.add_argument(AXIS_FLAG, help="the direction the leads point in the CAD file's frame (-z, +x, ... or "
                                             "'x,y,z'; default: found from the geometry)")
     p.add_argument("--seating-z", type=float, help="the seating plane (where the body meets the board), mm along the "
                                                    "opposite of the insertion axis (default: found from the geometry)")

@@ -67,7 +67,7 @@ PAD_LAYER_MM = 0.6
 THT_MIN_LEAD_MM = 1.2
 _MODE_DEG = 5.0
 _AXES = {"+x": (1, 0, 0), "-x": (-1, 0, 0), "+y": (0, 1, 0), "-y": (0, -1, 0), "+z": (0, 0, 1), "-z": (0, 0, -1)}
-HINT = ("give the direction the leads point in the file's frame (e.g. --insertion-axis=-z or --insertion-axis=0,0,-1) "
+HINT = ("give the direction the leads point in the file's frame (e.g. --insertion-axis -z or --insertion-axis 0,0,-1) "
         "and, if needed, the seating plane's height along the opposite direction (--seating-z, mm)")
 
 

@@ -162,6 +162,22 @@ def test_mesh_without_pins_gives_zero_pins_and_a_warning(caplog):
     assert "--insertion-axis" in seg.refusal() and "--pins" in seg.refusal()  # what to give, in one line
 
 
+def test_cli_takes_a_minus_axis_after_its_flag_and_says_each_warning_once(tmp_path):
+    """``--insertion-axis -z`` is the form a user types (argparse alone took ``-z`` for an option); a
+    warning of the segmentation is one line of the report, not once more through logging on stderr."""
+    import subprocess
+    import sys
+
+    box = export_mesh(make_box((10.0, 6.0, 4.0), (0.0, 0.0, 2.0)), tmp_path / "box.stl")
+    done = subprocess.run([sys.executable, "-c", "from setup_tools.cli import main; raise SystemExit(main())",
+                           "segment", str(box), "--units", "mm", "--insertion-axis", "-z", "--seating-z", "0",
+                           "--out", str(tmp_path)],
+                          capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr
+    assert "leads along -z" in done.stdout or "leads along [" in done.stdout
+    assert (done.stdout + done.stderr).count("no pins found") == 1, done.stdout + done.stderr
+
+
 def test_mesh_units_come_from_its_leads_and_a_wrong_size_is_refused(tmp_path, capsys):
     """A file that states no units is read in the unit its leads' widths say (metres, inches); a mesh whose
     size is no THT part's in mm is refused in one line naming the units, not segmented for minutes."""
