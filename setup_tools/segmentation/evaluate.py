@@ -181,17 +181,34 @@ def random_placement(rng: np.random.Generator, size_mm: float) -> np.ndarray:
 
 
 def truth_pins(model) -> list:
-    """The pins of a labelled KiCad model (``dataset.LabelledModel``) fitted to the faces of its lead solids
-    reaching below the cut (whole STEP faces: the solid's own), with the same fit as segmentation
-    (``instances.pin_geometry``): the truth for axes and widths."""
+    """The straight pins of a labelled KiCad model (``dataset.LabelledModel``) as (base, tip, width), fitted
+    to the faces of its lead solids below the cut (whole STEP faces: the solid's own, clipped at ``cut_z``:
+    the lead as it sticks out, which is what segmentation finds and the device inspects; a lead modelled as
+    one solid with the body, as a KiCad MKT capacitor's, is no lead above it), with the same fit as
+    segmentation (``instances.pin_geometry``): the truth for axes and widths.  A lead bent in the CAD (a
+    TO-220-11's jogged leads: a corner 0.25 mm or more below the cut farther from the fitted axis than
+    the lead's width) has no one axis
+    to compare and is left out; ``len`` of the result against ``model.pin_count`` says how many."""
+    from trimesh.intersections import slice_faces_plane
+
     from setup_tools.segmentation.instances import pin_geometry
 
-    tri = model.vertices_mm[model.faces]
-    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
     centre = model.vertices_mm.mean(axis=0)
-    return [pin_geometry(tri[sel], area[sel], centre)
-            for k in range(1, model.pin_count + 1)
-            if (sel := model.face_instance == k).any() and area[sel].sum() > 0]
+    pins = []
+    for k in range(1, model.pin_count + 1):
+        vertices, faces, _ = slice_faces_plane(model.vertices_mm, model.faces[model.face_instance == k],
+                                               np.array([0.0, 0.0, -1.0]), np.array([0.0, 0.0, model.cut_z]))
+        tri = vertices[faces]
+        area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+        if not len(tri) or area.sum() <= 0:
+            continue
+        base, tip, width = pin_geometry(tri, area, centre)
+        axis = (tip - base) / np.linalg.norm(tip - base)
+        corners = vertices[np.unique(faces)]
+        corners = corners[corners[:, 2] < model.cut_z - 0.25]  # not the body's underside the cut may graze
+        if len(corners) and np.linalg.norm(np.cross(corners - base, axis), axis=1).max() <= width:
+            pins.append((base, tip, width))
+    return pins
 
 
 def pin_errors(pins, truth: list) -> tuple[list, list]:

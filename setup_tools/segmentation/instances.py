@@ -40,10 +40,11 @@ the net was trained in) and the labelled mesh and pins are moved back.
 An SMD part whose posts or pads look like a lead end
 (``part_frame.not_through_hole``) gets no pins and a one-line refusal
 (``Segmentation.refusal``).  Where no end of the geometry shows a lead, the
-network runs in the file's own frame and its pins are kept: right for a part in
-KiCad's frame whose leads the cross-sections miss (a few KiCad radial parts),
-wrong for an SMD part turned out of it (an SMD DIP socket: some contacts taken
-for pins).
+network runs in the file's own frame and its pins are kept where they stick out
+below the body as through-hole leads do: right for a part in KiCad's frame whose
+leads the cross-sections miss (a few KiCad radial parts); an SMD part turned out
+of that frame (an SMD DIP socket: some contacts taken for pins) gets none and the
+refusal that says what to give.
 """
 
 from __future__ import annotations
@@ -62,7 +63,7 @@ from setup_tools.segmentation import DEFAULT_MODEL
 from setup_tools.segmentation.checks import pin_warnings
 from setup_tools.segmentation.infer import load_net
 from setup_tools.segmentation.leads import split_leads
-from setup_tools.segmentation.part_frame import HINT, PART_EXTENT_MM, part_frame
+from setup_tools.segmentation.part_frame import HINT, PART_EXTENT_MM, THT_MIN_LEAD_MM, part_frame
 from setup_tools.segmentation.sampling import sample_surface
 
 log = logging.getLogger(__name__)
@@ -221,6 +222,10 @@ def segment_part(
         keep = [p for p, ok in zip(pins, along) if ok]
         dropped = tuple(p for p, ok in zip(pins, along) if not ok)
         labels, pins = _renumber(labels, keep)
+    unframed = 0
+    if frame.source == "file" and pins and not _below_the_body(vertices, faces, labels, pins):
+        unframed = len(pins)
+        labels, pins = _renumber(labels, [])
     pins = _equal_widths(pins)
     problems = [] if frame.leads is None else _phantoms(part.name, pins, apply(frame.net_T_obj, frame.leads.sections_mm))
     warnings = pin_warnings(part.name, pins) + problems
@@ -228,7 +233,10 @@ def segment_part(
         message = f"{part.name}: no pins found" + (
             f" ({len(dropped)} found but none along the insertion direction)" if dropped else "")
         if frame.source == "file":
-            message += f"; the geometry shows no leads, so the file's own frame was used (leads along -z): {HINT}"
+            found = (f" (the {unframed} the network found there do not stick out {THT_MIN_LEAD_MM} mm below the body: "
+                     "not leads)") if unframed else ""
+            message += (f"; the geometry shows no leads, so the file's own frame was used (leads along -z){found}: "
+                        f"{HINT}")
             problems.append(message)
         warnings.append(message)
     for message in warnings:
@@ -382,15 +390,21 @@ def _used(count: int, faces: np.ndarray) -> np.ndarray:
     return mask
 
 
+# The last refinement of a lead's axis takes only faces within ~3 deg of square to it: its true sides, not
+# a tip's taper or a chamfer (a Phoenix MSTB lead's one-sided taper tilted its fitted axis 1-2.8 deg).
+SIDE_SQUARE = 0.05
+
+
 def pin_geometry(tri: np.ndarray, area: np.ndarray, body_centre: np.ndarray):
     """(base, tip, width) of one pin's triangles (M, 3, 3), fitted to its own side faces.
 
     Axis: the direction square to the side faces' normals (a prism's or a cylinder's sides; their normal
-    tensor's null direction), found from the PCA axis and refined twice; the chamfer, the tip face and any
-    body face (normals along the axis) take no part.  Width: across the pair of opposite sides closest
-    together, each side's offset the area-weighted median of its faces' distances from the axis along their
-    own normals (a square lead's side, a round lead's diameter less the facets' sag).  Base and tip: the
-    corners' extent along the axis through the sides' centroid, the base the end nearer ``body_centre``.
+    tensor's null direction), found from the PCA axis and refined twice, then once more on the faces within
+    ``SIDE_SQUARE`` of square to it; the chamfer, the tip face and any body face take no part. Width: across the
+    pair of opposite sides closest together, each side's offset the area-weighted median of its faces' distances
+    from the axis along their own normals (a square lead's side, a round lead's diameter less the facets' sag).
+    Base and tip: the corners' extent along the axis through the sides' centroid, the base the end nearer
+    ``body_centre``.
     """
     centres = tri.mean(axis=1)
     cross = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
@@ -400,10 +414,11 @@ def pin_geometry(tri: np.ndarray, area: np.ndarray, body_centre: np.ndarray):
     cov = (centres - centroid).T @ ((centres - centroid) * w[:, None])
     axis = np.linalg.eigh(cov)[1][:, -1]
     side = np.ones(len(tri), dtype=bool)
-    for _ in range(2):
-        side = np.abs(normals @ axis) < 0.3
-        if area[side].sum() < 0.5 * area.sum():
+    for limit in (0.3, 0.3, SIDE_SQUARE):
+        sides = np.abs(normals @ axis) < limit
+        if area[sides].sum() < (0.5 if limit > SIDE_SQUARE else 0.25) * area.sum():
             break
+        side = sides
         values, vectors = np.linalg.eigh((normals[side] * area[side, None]).T @ normals[side])
         if values[0] > 0.1 * values[1]:
             break
@@ -477,6 +492,14 @@ def _phantoms(name: str, pins: tuple, sections_mm: np.ndarray) -> list[str]:
             out.append(f"{name}: pin {pin.index} at {np.round(pin.tip_mm, 2).tolist()} mm is no lead of the geometry "
                        "(nothing narrow stands out of the body there)")
     return out
+
+
+def _below_the_body(vertices: np.ndarray, faces: np.ndarray, labels: np.ndarray, pins) -> bool:
+    """Whether every pin's tip sticks out ``THT_MIN_LEAD_MM`` below the body's lowest point (network frame,
+    leads along -z): what through-hole leads do in a file drawn in KiCad's frame; pins found in a file
+    placed otherwise (an SMD socket turned out of that frame) sit among the body's faces."""
+    body = vertices[faces[labels == BODY]].reshape(-1, 3)
+    return not len(body) or all(p.tip_mm[2] <= body[:, 2].min() - THT_MIN_LEAD_MM for p in pins)
 
 
 def _renumber(labels: np.ndarray, keep: list):

@@ -121,6 +121,20 @@ def test_smd_parts_are_refused_in_any_placement(model):
 
 
 @needs_kicad
+def test_an_smd_socket_no_end_of_which_shows_a_lead_gets_no_pins_in_any_placement():
+    """No end of this SMD DIP socket shows a lead, so the network runs in the file's own frame; turned out
+    of KiCad's frame its contacts were taken for 1-11 pins (5 of 10 placements): now pins count only where
+    they stick out below the body, so every placement gets none and the refusal that says what to give."""
+    part = read_cad(KICAD_ROOT / "Package_DIP.3dshapes/DIP-10_W8.89mm_SMDSocket.step").part
+    size = float(np.max(np.ptp(part.vertices_mm, axis=0)))
+    rng = np.random.default_rng(0)
+    for moved in [part] + [part.transformed(random_placement(rng, size)) for _ in range(5)]:
+        seg = segment_part(moved)
+        assert not seg.pins and np.all(seg.part.face_labels == BODY)
+        assert "--insertion-axis" in seg.refusal() and "--pins" in seg.refusal()
+
+
+@needs_kicad
 def test_the_through_hole_twin_of_an_smd_header_is_not_refused():
     part = read_cad(KICAD_ROOT / SMD.replace("_SMD_Pin1Left", "")).part
     for moved in (part, part.transformed(random_placement(np.random.default_rng(5), 10.0))):

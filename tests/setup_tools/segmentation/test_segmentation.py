@@ -101,6 +101,25 @@ def test_kicad_models_pin_counts(library, model, tmp_path):
 
 
 @needs_kicad
+def test_lead_axes_and_widths_come_from_the_leads_own_sides(tmp_path):
+    """A Phoenix MSTB lead's tip tapers on one side: fitted with its taper, its axis tilted 1-2.8 deg off
+    the -z KiCad draws it along; a KiCad MKT capacitor's leads are one solid with its body: the truth fitted
+    to that whole solid was the body's 3.3 mm, not the 0.5 mm lead below the board."""
+    from setup_tools.segmentation.evaluate import pin_errors, truth_pins
+
+    path = KICAD_ROOT / "Connector_Phoenix_MSTB.3dshapes/PhoenixContact_MSTBV_2,5_12-GF_1x12_P5.00mm_Vertical_ThreadedFlange.step"
+    seg = segment_part(read_cad(path).part)
+    assert len(seg.pins) == 12
+    assert max(np.degrees(np.arccos(-p.axis[2])) for p in seg.pins) < 0.5
+    mkt = kicad_model("Capacitor_THT", KICAD_ROOT / "Capacitor_THT.3dshapes/C_Rect_L9.0mm_W3.3mm_P7.50mm_MKT.step",
+                      cache_dir=tmp_path)
+    truth = truth_pins(mkt)
+    assert len(truth) == 2 and all(0.4 < width < 0.6 for _, _, width in truth)
+    angles, widths = pin_errors(list(segment_part(mkt.part()).pins), truth)
+    assert max(angles) < 0.5 and max(widths) < 0.05
+
+
+@needs_kicad
 def test_label_rule_on_kicad_models(tmp_path):
     led = kicad_model("LED_THT", KICAD_ROOT / "LED_THT.3dshapes/LED_D5.0mm.step", cache_dir=tmp_path)
     assert (led.pin_count, led.cut_z) == (2, pytest.approx(3.0))  # leads from the 3 mm stand-off down
