@@ -92,7 +92,7 @@ def main() -> None:
     load_before = os.getloadavg()
     runs, medians, refused = {}, {}, {}
     cad = [(name, export_mesh(make_part(name), args.out / f"{name}.step")) for name in args.parts]
-    cad += _vendor_files(args.vendor, args.out)
+    cad += vendor_files(args.vendor, args.out)
     for name, step in cad:
         try:
             runs[name] = [build_once(step, args.out / f"{name}.pinb", holes.get(name), args.views)
@@ -122,7 +122,7 @@ def main() -> None:
         indent=1) + "\n")
 
 
-def _vendor_files(count: int, out: Path) -> list:
+def vendor_files(count: int, out: Path) -> list:
     """[(name, PLY path)] of ``count`` labelled vendor-like test meshes, the first of each library in turn, each
     turned and moved at random (seeded) and written without units."""
     from setup_tools.segmentation import CACHE_DIR

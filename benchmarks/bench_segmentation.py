@@ -82,7 +82,7 @@ def placements(count: int, *, libraries=None, per_library: int | None = None, se
                     found, seconds, refused, seg = 0, 0.0, str(exc), None
                 row = {"group": group, "library": lib, "name": part.name, "placement": k, "found": found,
                        "labelled": pin_count, "seconds": round(seconds, 3), "refused": refused}
-                if truth and seg is not None:
+                if truth is not None and seg is not None:
                     moved = [(a_T_obj[:3, :3] @ b + a_T_obj[:3, 3], a_T_obj[:3, :3] @ t + a_T_obj[:3, 3], w)
                              for b, t, w in truth]
                     angles, widths = pin_errors(list(seg.pins), moved)
@@ -93,7 +93,7 @@ def placements(count: int, *, libraries=None, per_library: int | None = None, se
                 print(f"{group}/{lib}/{part.name} placement {k}: {found}/{pin_count} pins"
                       + (f"  axis {row.get('axis_err_deg_max')} deg  width {row.get('width_err_mm_max')} mm"
                          f"{f'  ({x} leads bent in the CAD)' if (x := row.get('cad_bent_leads')) else ''}"
-                         if truth else "") + (f"  refused: {refused}" if refused else ""), flush=True)
+                         if truth is not None else "") + (f"  refused: {refused}" if refused else ""), flush=True)
     summary = {}
     for group in ("kicad", "vendor"):
         for moved, title in ((False, "unmoved"), (True, "moved")):

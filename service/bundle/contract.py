@@ -306,12 +306,11 @@ def check_manifest(manifest, source: str) -> dict:
         if len(views) + 1 > MAX_VIEWS:
             raise ConfigError(f"{source}: views: {len(views) + 1} views, a bundle holds at most {MAX_VIEWS}")
         indices = sorted(p["index"] for p in pins)
-        names = [m["inspection_pose"]["name"]]
+        names = view_names(m)
         for k, v in enumerate(views):
             where = f"{source}: views[{k}]"
-            if v["name"] in names:
+            if v["name"] in names[:k + 1]:
                 raise ConfigError(f"{where}.name: view '{v['name']}' appears twice")
-            names.append(v["name"])
             _check_window(v["camera"], v["window"], f"{where}.window")
             if sorted(p["index"] for p in v["pins"]) != indices:
                 raise ConfigError(f"{where}.pins: must list the manifest's pins {indices} once each")
@@ -332,6 +331,11 @@ def view_count(manifest: dict) -> int:
 def view_array_name(view: int, name: str) -> str:
     """The bundle's name of view ``view``'s array ``name`` (view 0 keeps the plain names)."""
     return name if view == 0 else f"view{view}_{name}"
+
+
+def view_names(m: dict) -> list[str]:
+    """The inspection poses' names of manifest ``m``, the first view's first."""
+    return [m["inspection_pose"]["name"]] + [v["name"] for v in m.get("views") or ()]
 
 
 def view_manifest(manifest: dict, view: int) -> dict:

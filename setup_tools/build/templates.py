@@ -79,6 +79,27 @@ def angle_step_deg(max_radius_px: float, *, level: int = COARSE_LEVEL) -> float:
     return float(np.degrees(1.5 * 2**level / max(max_radius_px, 1.0)))
 
 
+WELD_MM = 0.05  # over a vendor exporter's cracks (0.001-0.05 mm), far under the finest lead (0.4 mm)
+
+
+def welded(vertices: np.ndarray, faces: np.ndarray, tol_mm: float) -> tuple[np.ndarray, np.ndarray]:
+    """(vertices, faces) with vertices closer than ``tol_mm`` joined at their mean; faces that lose a corner
+    to the join are dropped."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+    from scipy.spatial import cKDTree
+
+    pairs = cKDTree(vertices).query_pairs(tol_mm, output_type="ndarray")
+    n = len(vertices)
+    count, label = connected_components(coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(n, n)),
+                                        directed=False)
+    joined = np.zeros((count, 3))
+    np.add.at(joined, label, vertices)
+    joined /= np.bincount(label, minlength=count)[:, None]
+    f = label[faces]
+    return joined, f[(f[:, 0] != f[:, 1]) & (f[:, 1] != f[:, 2]) & (f[:, 0] != f[:, 2])]
+
+
 class MeshEdges:
     """The part's edges with both adjacent faces, for exact depths of image edges.
 
@@ -91,7 +112,9 @@ class MeshEdges:
     def __init__(self, part: PartMesh, *, crease_deg: float = 30.0):
         import trimesh
 
-        tm = trimesh.Trimesh(part.vertices_mm, part.faces, process=True)  # merged: creases become adjacencies
+        # welded: creases become adjacencies, also where an exporter meshed each face on its own and the copies
+        # of an edge's vertices lie apart (a vendor KK-254 mesh: 386 pieces, no edge left to sample)
+        tm = trimesh.Trimesh(*welded(part.vertices_mm, part.faces, WELD_MM), process=True)
         self.vertices = np.asarray(tm.vertices, dtype=np.float64)
         self.faces = np.asarray(tm.faces)
         self.pairs = np.asarray(tm.face_adjacency)
@@ -118,7 +141,7 @@ class MeshEdges:
         length_px = np.linalg.norm(camera.project(a) - camera.project(b), axis=1)
         count = np.maximum(2, np.ceil(length_px / step_px).astype(int) + 1)
         seg = np.repeat(np.arange(len(a)), count)
-        frac = np.concatenate([np.linspace(0, 1, c) for c in count])[:, None]
+        frac = ((np.arange(len(seg)) - np.repeat(np.cumsum(count) - count, count)) / np.repeat(count - 1, count))[:, None]
         xyz = a[seg] * (1 - frac) + b[seg] * frac
         return camera.project(xyz), xyz, silhouette[seg], edge_on[seg]
 

@@ -61,6 +61,43 @@ def _body_vertices(part: PartMesh) -> np.ndarray:
 
 
 def default_grasp(part: PartMesh, gripper: GripperSpec) -> Grasp:
+    """The automatic grasp (see the module docstring), found in the frame of the part's pins (``pins_frame``)
+    where the file is placed otherwise than KiCad draws parts, and given in the file's own frame."""
+    f_T_obj = pins_frame(part)
+    if f_T_obj is None:
+        return _kicad_frame_grasp(part, gripper)
+    grasp = _kicad_frame_grasp(part.transformed(f_T_obj), gripper)
+    return Grasp(g_T_obj=grasp.g_T_obj @ f_T_obj, gap_mm=grasp.gap_mm, source=grasp.source)
+
+
+def pins_frame(part: PartMesh, *, tol_deg: float = 1.0) -> np.ndarray | None:
+    """f_T_obj (4x4): the frame KiCad would draw ``part`` in, from its pins: leads along -z, their bases at
+    z = 0, the long direction of their footprint along x; None where the file's own frame is that one
+    already (within ``tol_deg``), or where the part has no pins to go by.  A vendor file turned or moved
+    anyhow (its frame found by the segmentation) is grasped as its KiCad twin would be."""
+    if not part.pins:
+        return None
+    axis = np.mean([p.axis for p in part.pins], axis=0)
+    up = -axis / np.linalg.norm(axis)
+    bases = np.array([p.base_mm for p in part.pins])
+    flat = (bases - bases.mean(axis=0)) - np.outer((bases - bases.mean(axis=0)) @ up, up)
+    if len(bases) > 1 and np.linalg.norm(flat) > 1e-6:
+        x = np.linalg.eigh(flat.T @ flat)[1][:, -1]  # the footprint's long direction
+    else:
+        x = np.cross(up, [1.0, 0.0, 0.0] if abs(up[0]) < 0.9 else [0.0, 1.0, 0.0])
+    x = x - (x @ up) * up
+    x /= np.linalg.norm(x)
+    cos_tol = np.cos(np.radians(tol_deg))
+    if up[2] > cos_tol and max(abs(x[0]), abs(x[1])) > cos_tol:
+        return None
+    rows = np.stack([x, np.cross(up, x), up])
+    f_T_obj = np.eye(4)
+    f_T_obj[:3, :3] = rows
+    f_T_obj[:3, 3] = -rows @ bases.mean(axis=0)
+    return f_T_obj
+
+
+def _kicad_frame_grasp(part: PartMesh, gripper: GripperSpec) -> Grasp:
     """The automatic grasp for a part whose leads point along the object's -z (KiCad convention)."""
     body = _body_vertices(part)
     lo, hi = body.min(axis=0), body.max(axis=0)

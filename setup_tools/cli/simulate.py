@@ -25,13 +25,14 @@ def _range_pair(text: str) -> tuple[float, float]:
 
 
 def _as_bundled(args):
-    """(the part labelled with the bundle's pins, the bundle's grasp): the set shows the part exactly as the
-    bundle about to be deployed sees it, straight or bent, for any CAD."""
+    """(the part labelled with the bundle's pins, the bundle's grasp, its inspection poses' names): the set
+    shows the part exactly as the bundle about to be deployed sees it, straight or bent, for any CAD."""
     import hashlib
 
     import numpy as np
 
     from service.bundle.archive import read_bundle
+    from service.bundle.contract import view_names
     from setup_tools.cad.mesh import METAL, PLASTIC, Pin
     from setup_tools.cell.grasp import Grasp
     from setup_tools.segmentation.pins_file import pin_face_labels
@@ -49,7 +50,7 @@ def _as_bundled(args):
     labels = pin_face_labels(part, pins)
     part = replace(part, face_labels=labels, face_materials=np.where(labels > 0, METAL, PLASTIC), pins=pins)
     g = manifest["grasp"]
-    return part, Grasp(np.array(g["g_T_obj"], dtype=np.float64), float(g["gap_mm"]), source="bundle")
+    return part, Grasp(np.array(g["g_T_obj"], dtype=np.float64), float(g["gap_mm"]), source="bundle"), view_names(manifest)
 
 
 def _turn(text: str) -> tuple[float, float]:
@@ -70,8 +71,12 @@ def _simulate(args) -> Report:
     from setup_tools.sim.simulate import BendRange, SimulationSpec, simulate_set
 
     cell = load_cell(args.cell)
+    poses = tuple(n.strip() for n in args.views.split(",")) if args.views else ()
     if args.bundle:
-        part, grasp = _as_bundled(args)
+        part, grasp, bundled = _as_bundled(args)
+        if not args.pose and not poses:  # where the bundle inspects, not the cell's first pose
+            poses = tuple(bundled) if len(bundled) > 1 else ()
+            args.pose = bundled[0]
     else:
         part = load_part(args.part, units=args.units)
         grasp = load_grasp(args.grasp, part, cell.gripper) if args.grasp else default_grasp(part, cell.gripper)
@@ -110,7 +115,7 @@ def _simulate(args) -> Report:
         bit_depth=args.bit_depth,
         protocol=args.protocol,
         pose=args.pose,
-        views=tuple(n.strip() for n in args.views.split(",")) if args.views else (),
+        views=poses,
         jitter=1 if args.fast else 4,
         appearance=looks,
         shading=args.appearance_model,
@@ -140,7 +145,8 @@ def add_commands(sub) -> None:
     p.add_argument("--grasp", help="grasp YAML with g_T_obj (default: automatic grasp on the body)")
     p.add_argument("--bundle", help="render the part as this bundle labelled it: its pins and its grasp (PART is the "
                                     "CAD file it was built from, or the procedural part's name)")
-    p.add_argument("--pose", help="inspection pose name from the cell (default: the first)")
+    p.add_argument("--pose", help="inspection pose name from the cell (default: the bundle's with --bundle, else the "
+                                  "cell's first)")
     p.add_argument("--views", help="several inspection poses 'a,b': every frame rendered in each, the same in-hand state "
                                    "(frame_NNNN.png the first, frame_NNNN.viewK.png the others)")
     p.add_argument("--units", choices=["m", "mm", "in"], help="units of a CAD file that does not state them")

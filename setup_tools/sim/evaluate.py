@@ -26,6 +26,7 @@ import cv2
 import numpy as np
 
 from service.bundle.archive import Bundle
+from service.bundle.contract import view_names
 from service.core import transforms as T
 from service.core.errors import UserError
 from service.vision import kernels
@@ -203,7 +204,7 @@ def summarise(rows: list[dict]) -> dict:
 
 
 def _check_same_part(bundle: Bundle, set_dir: Path, *, tol_mm: float = 1e-3) -> None:
-    """UserError where the set was rendered with another grasp or other pins than ``bundle`` holds: its
+    """UserError where the set was rendered with another grasp, other pins or from other poses than ``bundle`` holds: its
     pose errors and decisions would measure the difference, not the bundle."""
     try:
         rendered = json.loads((set_dir / "set.json").read_text())
@@ -214,6 +215,10 @@ def _check_same_part(bundle: Bundle, set_dir: Path, *, tol_mm: float = 1e-3) -> 
     if np.abs(offset[:3, 3]).max() > tol_mm or np.abs(offset[:3, :3]).max() > 1e-6:
         raise UserError(f"{set_dir}: rendered with another grasp than {bundle.path} "
                         f"({np.linalg.norm(offset[:3, 3]):.3f} mm off); {hint}")
+    seen_from = [v["name"] for v in rendered.get("views") or [{"name": rendered.get("inspection_pose")}]]
+    if seen_from != view_names(bundle.manifest):
+        raise UserError(f"{set_dir}: rendered from pose {', '.join(map(str, seen_from))}, but {bundle.path} inspects from "
+                        f"{', '.join(view_names(bundle.manifest))}; {hint}")
     mine = [(p["base_mm"], p["tip_mm"]) for p in bundle.manifest["pins"]]
     theirs = [(p["base_mm"], p["tip_mm"]) for p in rendered.get("pins", [])]
     if len(mine) != len(theirs) or np.abs(np.asarray(mine) - np.asarray(theirs)).max(initial=0.0) > tol_mm:

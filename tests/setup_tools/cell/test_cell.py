@@ -93,3 +93,27 @@ def test_appearance_keys_reach_the_renderers_lighting(tmp_path):
     assert lit.materials.fingers == Material(0.9, Lighting().materials.fingers.specular, Lighting().materials.fingers.shininess)
     assert lit.materials.plastic == Lighting().materials.plastic
     assert load_cell(None).lighting == Lighting()
+
+
+@pytest.mark.parametrize("name", ["header_1x4", "dsub9", "led5mm"])
+def test_the_automatic_grasp_holds_a_moved_part_as_it_holds_it_in_kicads_frame(name):
+    """A vendor file comes turned and moved anyhow: the automatic grasp is found in the frame of the part's
+    pins, so it holds the part at the same body point with the pins along g's -y and the pin row square to
+    the closing axis (before: taken in the file's frame, a moved 1x14 header pointed its pins at the camera
+    and every pose hid them)."""
+    from setup_tools.cell.description import default_cell
+    from setup_tools.cell.grasp import default_grasp
+    from setup_tools.parts import make_part
+    from setup_tools.segmentation.evaluate import random_placement
+
+    part, gripper = make_part(name), default_cell().gripper
+    home = default_grasp(part, gripper)
+    rng = np.random.default_rng(4)
+    for _ in range(3):
+        a_T_obj = random_placement(rng, 20.0)
+        g_T_obj = default_grasp(part.transformed(a_T_obj), gripper).g_T_obj @ a_T_obj  # back in the part's frame
+        np.testing.assert_allclose(T.invert(g_T_obj)[:3, 3], T.invert(home.g_T_obj)[:3, 3], atol=1e-6)  # same pad centre
+        for pin in part.pins:
+            np.testing.assert_allclose(g_T_obj[:3, :3] @ pin.axis, [0.0, -1.0, 0.0], atol=1e-6)
+        # the closing axis: the unmoved grasp's, or turned half round about the pins' axis (the same view mirrored)
+        assert abs(g_T_obj[2, :3] @ home.g_T_obj[2, :3]) == pytest.approx(1.0, abs=1e-6)

@@ -75,3 +75,25 @@ def test_simulate_bundle_refuses_another_cad_file(built, tmp_path, capsys):
     other = export_mesh(make_part("header_1x4"), tmp_path / "other.stl")  # not the file the bundle was built from
     assert main(["simulate", str(other), "--bundle", str(bundle.path), "--out", str(tmp_path / "s")]) == 2
     assert "not the CAD file" in capsys.readouterr().err
+
+
+def test_simulate_bundle_renders_from_the_bundles_pose_and_evaluate_refuses_another(built, tmp_path, capsys):
+    """A bundle that inspects from another pose than the cell's first: its set is rendered from that pose
+    (before, from the cell's first: a vendor crystal built at left30 was found in 0 of 20 frames), and a set
+    from another pose is refused in one line."""
+    root, cad, _ = built
+    turned = tmp_path / "left30.pinb"
+    assert main(["build", str(cad), "-o", str(turned), "--pose", "left30", "--json"]) == 0
+    out = tmp_path / "set"
+    assert main(["simulate", str(cad), "--bundle", str(turned), "--frames", "2", "--fast", "--out", str(out)]) == 0
+    assert [v["name"] for v in json.loads((out / "set.json").read_text())["views"]] == ["left30"]
+    capsys.readouterr()
+    assert main(["evaluate", str(turned), str(out), "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["summary"]["found_rate"] == 1.0
+    front = tmp_path / "front"
+    assert main(["simulate", str(cad), "--bundle", str(turned), "--pose", "front", "--frames", "1", "--fast",
+                 "--out", str(front)]) == 0
+    capsys.readouterr()
+    assert main(["evaluate", str(turned), str(front)]) == 2
+    err = capsys.readouterr().err
+    assert "pose front" in err and "left30" in err and len(err.strip().splitlines()) == 1
