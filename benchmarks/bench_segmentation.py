@@ -11,8 +11,7 @@ Prints the metrics as a Markdown table for the README and the model card.
 ``--placements N`` (issue 28) instead segments every KiCad test model and its vendor-like mesh as it is
 and under N random rigid placements (a turn about any axis, an offset up to the part's size, seeded):
 exact pin counts (goal >= 99 %, the same as unmoved), and on the KiCad models every pin's axis and width
-against the lead solid's own below the board (goal 0.5 deg, 0.05 mm; leads bent in the CAD, which have
-no one axis, are left out and counted).  Needs only the test models' cached meshes and
+against the lead solid's own below the cut (goal 0.5 deg, 0.05 mm).  Needs only the test models' cached meshes and
 vendor-like meshes (``--libraries`` / ``--per-library`` to run a subset).  SMD models (no lead below the
 board: 0 pins by the label rule) count as exact when no pins are found; a run is refused where a build
 would refuse its pins (``Segmentation.refusal``: "no through-hole leads", a phantom pin, no pins in the file's frame);
@@ -86,13 +85,11 @@ def placements(count: int, *, libraries=None, per_library: int | None = None, se
                     moved = [(a_T_obj[:3, :3] @ b + a_T_obj[:3, 3], a_T_obj[:3, :3] @ t + a_T_obj[:3, 3], w)
                              for b, t, w in truth]
                     angles, widths = pin_errors(list(seg.pins), moved)
-                    row["cad_bent_leads"] = pin_count - len(truth)
                     row["axis_err_deg_max"] = round(max(angles, default=0.0), 3)
                     row["width_err_mm_max"] = round(max(widths, default=0.0), 4)
                 rows.append(row)
                 print(f"{group}/{lib}/{part.name} placement {k}: {found}/{pin_count} pins"
                       + (f"  axis {row.get('axis_err_deg_max')} deg  width {row.get('width_err_mm_max')} mm"
-                         f"{f'  ({x} leads bent in the CAD)' if (x := row.get('cad_bent_leads')) else ''}"
                          if truth is not None else "") + (f"  refused: {refused}" if refused else ""), flush=True)
     summary = {}
     for group in ("kicad", "vendor"):
@@ -106,7 +103,6 @@ def placements(count: int, *, libraries=None, per_library: int | None = None, se
                 "exact_tht": round(float(np.mean([x["found"] == x["labelled"] for x in tht])), 4) if tht else None,
                 "smd_runs": len(r) - len(tht), "smd_refused": sum(bool(x["refused"]) for x in r if x["labelled"] == 0),
                 "tht_refused": sum(bool(x["refused"]) for x in tht),
-                "cad_bent_leads": sum(x.get("cad_bent_leads", 0) for x in r),
                 "axis_err_deg_max": max((x.get("axis_err_deg_max", 0.0) for x in r), default=None),
                 "axis_within_0.5deg": round(float(np.mean([x.get("axis_err_deg_max", 0.0) <= 0.5 for x in r])), 4),
                 "width_err_mm_max": max((x.get("width_err_mm_max", 0.0) for x in r), default=None),
@@ -129,13 +125,13 @@ def main() -> None:
         result = placements(args.placements, libraries=args.libraries, per_library=args.per_library)
         Path(args.output).write_text(json.dumps(result, indent=1) + "\n")
         print("| set | runs | exact count | exact THT | SMD runs refused | THT runs refused | axes within 0.5 deg (max) "
-              "| widths within 0.05 mm (max) | leads bent in the CAD | s median |")
-        print("|---|---|---|---|---|---|---|---|---|---|")
+              "| widths within 0.05 mm (max) | s median |")
+        print("|---|---|---|---|---|---|---|---|---|")
         for key, m in result["summary"].items():
             print(f"| {key} | {m['runs']} | {100 * m['exact']:.1f} % | {100 * m['exact_tht']:.1f} % | "
                   f"{m['smd_refused']}/{m['smd_runs']} | {m['tht_refused']} | {100 * m['axis_within_0.5deg']:.1f} % "
                   f"({m['axis_err_deg_max']}) | {100 * m['width_within_0.05mm']:.1f} % ({m['width_err_mm_max']}) | "
-                  f"{m['cad_bent_leads']} | {m['seconds_median']} |")
+                  f"{m['seconds_median']} |")
         return
     result = evaluate_split(load_split(SPLIT_FILE), cache_dir=CACHE_DIR, model=args.model, runs=args.runs)
     Path(args.output).write_text(json.dumps(result, indent=1) + "\n")

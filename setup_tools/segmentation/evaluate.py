@@ -181,14 +181,12 @@ def random_placement(rng: np.random.Generator, size_mm: float) -> np.ndarray:
 
 
 def truth_pins(model) -> list:
-    """The straight pins of a labelled KiCad model (``dataset.LabelledModel``) as (base, tip, width), fitted
+    """The pins of a labelled KiCad model (``dataset.LabelledModel``) as (base, tip, width), fitted
     to the faces of its lead solids below the cut (whole STEP faces: the solid's own, clipped at ``cut_z``:
     the lead as it sticks out, which is what segmentation finds and the device inspects; a lead modelled as
     one solid with the body, as a KiCad MKT capacitor's, is no lead above it), with the same fit as
-    segmentation (``instances.pin_geometry``): the truth for axes and widths.  A lead bent in the CAD (a
-    TO-220-11's jogged leads: a corner 0.25 mm or more below the cut farther from the fitted axis than
-    the lead's width) has no one axis
-    to compare and is left out; ``len`` of the result against ``model.pin_count`` says how many."""
+    segmentation (``instances.pin_geometry``): the truth for axes and widths (a lead jogged in the CAD, as a
+    TO-220-11's, has no one axis: its figure says so)."""
     from trimesh.intersections import slice_faces_plane
 
     from setup_tools.segmentation.instances import pin_geometry
@@ -202,12 +200,7 @@ def truth_pins(model) -> list:
         area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
         if not len(tri) or area.sum() <= 0:
             continue
-        base, tip, width = pin_geometry(tri, area, centre)
-        axis = (tip - base) / np.linalg.norm(tip - base)
-        corners = vertices[np.unique(faces)]
-        corners = corners[corners[:, 2] < model.cut_z - 0.25]  # not the body's underside the cut may graze
-        if len(corners) and np.linalg.norm(np.cross(corners - base, axis), axis=1).max() <= width:
-            pins.append((base, tip, width))
+        pins.append(pin_geometry(tri, area, centre))
     return pins
 
 

@@ -227,7 +227,9 @@ def segment_part(
         unframed = len(pins)
         labels, pins = _renumber(labels, [])
     pins = _equal_widths(pins)
-    problems = [] if frame.leads is None else _phantoms(part.name, pins, apply(frame.net_T_obj, frame.leads.sections_mm))
+    sections = None if frame.leads is None else apply(frame.net_T_obj, frame.leads.sections_mm)
+    problems = [] if sections is None else _phantoms(part.name, pins, sections) + _missed(part.name, pins, sections,
+                                                                                          frame.net_T_obj)
     warnings = pin_warnings(part.name, pins) + problems
     if not pins:
         message = f"{part.name}: no pins found" + (
@@ -491,6 +493,37 @@ def _phantoms(name: str, pins: tuple, sections_mm: np.ndarray) -> list[str]:
         if not np.any(gap < max(0.5, pin.diameter_mm)):
             out.append(f"{name}: pin {pin.index} at {np.round(pin.tip_mm, 2).tolist()} mm is no lead of the geometry "
                        "(nothing narrow stands out of the body there)")
+    return out
+
+
+def _missed(name: str, pins: tuple, sections_mm: np.ndarray, net_T_obj: np.ndarray) -> list[str]:
+    """One line per lead of the geometry no pin runs along (network frame): narrow cross-sections of the
+    part's lead end joined closer than the finest pitch, none within a lead's width of a pin's axis, that
+    reach the pins' tips over half their length (a vendor 2x31 socket's lead the network left out: 61 pins, that lead never inspected)."""
+    from scipy.sparse.csgraph import connected_components
+
+    from setup_tools.segmentation.part_frame import JOIN_MM, SLAB_MM, _near_pairs
+
+    free = np.ones(len(sections_mm), dtype=bool)
+    for pin in pins:
+        rel = sections_mm - pin.base_mm
+        along = np.clip(rel @ pin.axis, 0.0, pin.length_mm)
+        free &= np.linalg.norm(rel - along[:, None] * pin.axis, axis=1) >= max(0.5, pin.diameter_mm)
+    loose = sections_mm[free]
+    if len(loose) < 2:
+        return []
+    group = connected_components(_near_pairs(loose[:, :2], JOIN_MM), directed=False)[1]
+    tips = np.median([p.tip_mm[2] for p in pins]) if pins else -np.inf
+    length = np.median([p.length_mm for p in pins]) if pins else 0.0
+    out = []
+    for g in np.unique(group):
+        members = loose[group == g]
+        # a lead like the others: down to their tips, over half their length (not a jog's, a post's or a
+        # tab's stub under the body)
+        if members[:, 2].min() <= tips + SLAB_MM and np.ptp(members[:, 2]) >= 0.5 * length - SLAB_MM:
+            end = apply(np.linalg.inv(net_T_obj), members[np.argmin(members[:, 2])][None])[0]
+            out.append(f"{name}: a lead ending near {np.round(end, 2).tolist()} mm (the file's frame) that no pin "
+                       "found runs along")
     return out
 
 

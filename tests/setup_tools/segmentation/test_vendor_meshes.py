@@ -150,3 +150,14 @@ def test_a_jogged_lead_gets_a_positive_width(tmp_path):
     model = vendor_model(path, cache_dir=tmp_path, library="Package_TO_SOT_THT")
     pins = segment_part(model.part).pins
     assert len(pins) == 11 and all(p.diameter_mm > 0.3 for p in pins), [round(p.diameter_mm, 3) for p in pins]
+
+
+@needs_kicad
+def test_a_lead_the_network_misses_is_a_refusal_not_an_uninspected_lead():
+    """On the vendor-like mesh of a 2x31 socket the network finds 61 of 62 leads (a warning only before: the
+    build went on and that lead was never inspected); the geometry's lead end shows the 62nd, so the
+    segmentation is refused in one line that points at --pins."""
+    seg = segment_part(vendor_model(KICAD_ROOT / "Connector_PinSocket_2.54mm.3dshapes/PinSocket_2x31_P2.54mm_Vertical.step").part)
+    assert len(seg.pins) == 61
+    assert "no pin found runs along" in seg.refusal() and "--pins" in seg.refusal()
+    assert len(seg.refusal().splitlines()) == 1
