@@ -19,7 +19,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from service.bundle.contract import COARSE_LEVEL, SEARCH_LEVELS, search_rows_arrays
+from service.bundle.contract import COARSE_LEVEL, MAX_TEMPLATE_POINTS, SEARCH_LEVELS, SYMBOL_LIMITS, search_rows_arrays
 from service.core import transforms as T
 from service.vision.edges import edge_offsets, smoothed
 from setup_tools.cad.mesh import PartMesh
@@ -250,6 +250,15 @@ def _thin(uv: np.ndarray, spacing_px: float) -> np.ndarray:
     return np.sort(first)
 
 
+def _thin_to(uv: np.ndarray, spacing_px: float, budget: int) -> tuple[np.ndarray, float]:
+    """(indices, spacing): ``_thin`` at ``spacing_px``, or sparser (by 1.25 steps) until ``budget`` at most remain."""
+    kept = _thin(uv, spacing_px)
+    while len(kept) > budget:
+        spacing_px *= 1.25
+        kept = _thin(uv, spacing_px)
+    return kept, spacing_px
+
+
 def build_templates(
     part: PartMesh,
     camera,
@@ -262,7 +271,8 @@ def build_templates(
     pin_search_length_mm: float = 1.5,
     renderer: Renderer | None = None,
 ) -> TemplateSet:
-    """Render and extract one template per angle (rotation about the closing axis, degrees)."""
+    """Render and extract one template per angle (rotation about the closing axis, degrees): its edge points
+    one per 2 px, or sparser where all templates would hold more than the device runs in its cycle."""
     own = renderer is None
     renderer = renderer or Renderer(camera)
     pts, tans, labs, refine, fars, flips, offsets = [], [], [], [], [], [], [0]
@@ -271,6 +281,9 @@ def build_templates(
     level_offsets = {key: [0] for key in keys}
     pins = {p.index: p for p in part.pins}
     mesh_edges = MeshEdges(part)
+    # what the device runs within its cycle, shared by the templates
+    budget = min(MAX_TEMPLATE_POINTS, SYMBOL_LIMITS["N"] // max(len(angles_deg), 1))
+    search_budget = SYMBOL_LIMITS["M"] // max(len(angles_deg), 1)
     try:
         for angle in angles_deg:
             g_T_obj = T.in_hand_offset(0.0, 0.0, np.radians(angle)) @ g_T_obj_nominal
@@ -283,8 +296,9 @@ def build_templates(
             x_obj = T.apply(obj_T_cam, x_cam)
             far_obj = T.apply(obj_T_cam, far_cam)
             flip_obj = T.rotate_vectors(obj_T_cam, flip_cam)
-            keep = lab >= 0
-            order = np.flatnonzero(keep)[_thin(uv[keep], 2.0)]
+            keep = np.flatnonzero(lab >= 0)
+            kept, spacing = _thin_to(uv[keep], 2.0, budget)  # sparser for a detailed outline (a 16-way terminal block)
+            order = keep[kept]
             uv, g, x_obj, lab, far_obj, flip_obj = uv[order], g[order], x_obj[order], lab[order], far_obj[order], flip_obj[order]
             stable = np.ones(len(lab), dtype=bool)
             searchable = np.ones(len(lab), dtype=bool)
@@ -302,8 +316,8 @@ def build_templates(
             for lv in SEARCH_LEVELS:
                 # the first search sees pins only near their base: a bent lead must not steer the pose
                 rows_lv = np.flatnonzero(searchable)
-                selections = {(lv, False): rows_lv[_thin(uv[searchable], 2.0 * 2**lv)],
-                              (lv, True): _thin(uv, 2.0 * 2**lv)}
+                selections = {(lv, False): rows_lv[_thin_to(uv[searchable], spacing * 2**lv, search_budget)[0]],
+                              (lv, True): _thin_to(uv, spacing * 2**lv, search_budget)[0]}
                 for key, sel in selections.items():
                     level_index[key].append(sel + offsets[-1])
                     level_offsets[key].append(level_offsets[key][-1] + len(sel))

@@ -358,3 +358,33 @@ def test_a_view_over_the_device_caps_is_one_line_before_anything_is_written():
         _within_the_device_caps("block", view(SYMBOL_LIMITS["N"] + 1, 1))
     with pytest.raises(UserError, match=r"model points in one template, more than the 8,192"):
         _within_the_device_caps("block", view(2 * (MAX_TEMPLATE_POINTS + 1), MAX_TEMPLATE_POINTS + 1))
+
+
+def test_templates_of_a_detailed_outline_are_thinned_to_what_the_device_runs(monkeypatch):
+    """A vendor 16-way terminal block (173,005 model points) and a DE-25 (141,260) were refused over the device's
+    caps; the templates now take their edge points sparser until they fit, over the whole outline."""
+    from setup_tools.build import templates
+    from setup_tools.cell.description import default_cell
+    from setup_tools.cell.grasp import default_grasp
+    from setup_tools.parts import make_part
+
+    part, cell = make_part("dsub9"), default_cell()
+    pose, grasp = cell.pose("front"), default_grasp(part, cell.gripper)
+    angles = np.linspace(-10.0, 10.0, 5)
+
+    def build():
+        return templates.build_templates(part, cell.camera, pose.cam_T_g, grasp.g_T_obj, angles, lighting=cell.lighting)
+
+    full = build()
+    monkeypatch.setitem(templates.SYMBOL_LIMITS, "N", 5 * 400)
+    monkeypatch.setitem(templates.SYMBOL_LIMITS, "M", 5 * 150)
+    thin = build()
+    assert np.diff(full.offsets).min() > 400 and np.diff(thin.offsets).max() <= 400
+    for rows, offsets in thin.search_rows.values():
+        assert np.diff(offsets).max() <= 150
+    # the same outline, only sparser: every thinned point lies on the full template's edges (within its 2 px spacing)
+    first = full.points_obj[:full.offsets[1]]
+    gap = np.linalg.norm(thin.points_obj[:thin.offsets[1], None] - first[None], axis=2).min(axis=1)
+    assert gap.max() < 0.2
+    span = lambda p: np.ptp(p, axis=0)  # noqa: E731
+    np.testing.assert_allclose(span(thin.points_obj[:thin.offsets[1]]), span(first), atol=0.3)
