@@ -380,7 +380,7 @@ def test_templates_of_a_detailed_outline_are_thinned_to_what_the_device_runs(mon
     monkeypatch.setitem(templates.SYMBOL_LIMITS, "M", 5 * 150)
     thin = build()
     assert np.diff(full.offsets).min() > 400 and np.diff(thin.offsets).max() <= 400
-    for rows, offsets in thin.search_rows.values():
+    for _, offsets in thin.search_rows.values():
         assert np.diff(offsets).max() <= 150
     # the same outline, only sparser: every thinned point lies on the full template's edges (within its 2 px spacing)
     first = full.points_obj[:full.offsets[1]]
