@@ -11,7 +11,7 @@ Prints the metrics as a Markdown table for the README and the model card.
 ``--placements N`` (issue 28) instead segments every KiCad test model and its vendor-like mesh as it is
 and under N random rigid placements (a turn about any axis, an offset up to the part's size, seeded):
 exact pin counts (goal >= 99 %, the same as unmoved), and on the KiCad models every pin's axis and width
-against the lead solid's own (goal 0.5 deg, 0.05 mm).  Needs only the test models' cached meshes and
+against the lead solid's own below the cut (goal 0.5 deg, 0.05 mm).  Needs only the test models' cached meshes and
 vendor-like meshes (``--libraries`` / ``--per-library`` to run a subset).  SMD models (no lead below the
 board: 0 pins by the label rule) count as exact when no pins are found; a run is refused where a build
 would refuse its pins (``Segmentation.refusal``: "no through-hole leads", a phantom pin, no pins in the file's frame);
@@ -81,7 +81,7 @@ def placements(count: int, *, libraries=None, per_library: int | None = None, se
                     found, seconds, refused, seg = 0, 0.0, str(exc), None
                 row = {"group": group, "library": lib, "name": part.name, "placement": k, "found": found,
                        "labelled": pin_count, "seconds": round(seconds, 3), "refused": refused}
-                if truth and seg is not None:
+                if truth is not None and seg is not None:
                     moved = [(a_T_obj[:3, :3] @ b + a_T_obj[:3, 3], a_T_obj[:3, :3] @ t + a_T_obj[:3, 3], w)
                              for b, t, w in truth]
                     angles, widths = pin_errors(list(seg.pins), moved)
@@ -90,7 +90,7 @@ def placements(count: int, *, libraries=None, per_library: int | None = None, se
                 rows.append(row)
                 print(f"{group}/{lib}/{part.name} placement {k}: {found}/{pin_count} pins"
                       + (f"  axis {row.get('axis_err_deg_max')} deg  width {row.get('width_err_mm_max')} mm"
-                         if truth else "") + (f"  refused: {refused}" if refused else ""), flush=True)
+                         if truth is not None else "") + (f"  refused: {refused}" if refused else ""), flush=True)
     summary = {}
     for group in ("kicad", "vendor"):
         for moved, title in ((False, "unmoved"), (True, "moved")):

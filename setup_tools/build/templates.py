@@ -19,7 +19,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from service.bundle.contract import COARSE_LEVEL, SEARCH_LEVELS, search_rows_arrays
+from service.bundle.contract import COARSE_LEVEL, MAX_TEMPLATE_POINTS, SEARCH_LEVELS, SYMBOL_LIMITS, search_rows_arrays
 from service.core import transforms as T
 from service.vision.edges import edge_offsets, smoothed
 from setup_tools.cad.mesh import PartMesh
@@ -79,6 +79,27 @@ def angle_step_deg(max_radius_px: float, *, level: int = COARSE_LEVEL) -> float:
     return float(np.degrees(1.5 * 2**level / max(max_radius_px, 1.0)))
 
 
+WELD_MM = 0.05  # over a vendor exporter's cracks (0.001-0.05 mm), far under the finest lead (0.4 mm)
+
+
+def welded(vertices: np.ndarray, faces: np.ndarray, tol_mm: float) -> tuple[np.ndarray, np.ndarray]:
+    """(vertices, faces) with vertices closer than ``tol_mm`` joined at their mean; faces that lose a corner
+    to the join are dropped."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+    from scipy.spatial import cKDTree
+
+    pairs = cKDTree(vertices).query_pairs(tol_mm, output_type="ndarray")
+    n = len(vertices)
+    count, label = connected_components(coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(n, n)),
+                                        directed=False)
+    joined = np.zeros((count, 3))
+    np.add.at(joined, label, vertices)
+    joined /= np.bincount(label, minlength=count)[:, None]
+    f = label[faces]
+    return joined, f[(f[:, 0] != f[:, 1]) & (f[:, 1] != f[:, 2]) & (f[:, 0] != f[:, 2])]
+
+
 class MeshEdges:
     """The part's edges with both adjacent faces, for exact depths of image edges.
 
@@ -91,7 +112,9 @@ class MeshEdges:
     def __init__(self, part: PartMesh, *, crease_deg: float = 30.0):
         import trimesh
 
-        tm = trimesh.Trimesh(part.vertices_mm, part.faces, process=True)  # merged: creases become adjacencies
+        # welded: creases become adjacencies, also where an exporter meshed each face on its own and the copies
+        # of an edge's vertices lie apart (a vendor KK-254 mesh: 386 pieces, no edge left to sample)
+        tm = trimesh.Trimesh(*welded(part.vertices_mm, part.faces, WELD_MM), process=True)
         self.vertices = np.asarray(tm.vertices, dtype=np.float64)
         self.faces = np.asarray(tm.faces)
         self.pairs = np.asarray(tm.face_adjacency)
@@ -118,7 +141,7 @@ class MeshEdges:
         length_px = np.linalg.norm(camera.project(a) - camera.project(b), axis=1)
         count = np.maximum(2, np.ceil(length_px / step_px).astype(int) + 1)
         seg = np.repeat(np.arange(len(a)), count)
-        frac = np.concatenate([np.linspace(0, 1, c) for c in count])[:, None]
+        frac = ((np.arange(len(seg)) - np.repeat(np.cumsum(count) - count, count)) / np.repeat(count - 1, count))[:, None]
         xyz = a[seg] * (1 - frac) + b[seg] * frac
         return camera.project(xyz), xyz, silhouette[seg], edge_on[seg]
 
@@ -227,6 +250,15 @@ def _thin(uv: np.ndarray, spacing_px: float) -> np.ndarray:
     return np.sort(first)
 
 
+def _thin_to(uv: np.ndarray, spacing_px: float, budget: int) -> tuple[np.ndarray, float]:
+    """(indices, spacing): ``_thin`` at ``spacing_px``, or sparser (by 1.25 steps) until ``budget`` at most remain."""
+    kept = _thin(uv, spacing_px)
+    while len(kept) > budget:
+        spacing_px *= 1.25
+        kept = _thin(uv, spacing_px)
+    return kept, spacing_px
+
+
 def build_templates(
     part: PartMesh,
     camera,
@@ -239,7 +271,8 @@ def build_templates(
     pin_search_length_mm: float = 1.5,
     renderer: Renderer | None = None,
 ) -> TemplateSet:
-    """Render and extract one template per angle (rotation about the closing axis, degrees)."""
+    """Render and extract one template per angle (rotation about the closing axis, degrees): its edge points
+    one per 2 px, or sparser where all templates would hold more than the device runs in its cycle."""
     own = renderer is None
     renderer = renderer or Renderer(camera)
     pts, tans, labs, refine, fars, flips, offsets = [], [], [], [], [], [], [0]
@@ -248,6 +281,9 @@ def build_templates(
     level_offsets = {key: [0] for key in keys}
     pins = {p.index: p for p in part.pins}
     mesh_edges = MeshEdges(part)
+    # what the device runs within its cycle, shared by the templates
+    budget = min(MAX_TEMPLATE_POINTS, SYMBOL_LIMITS["N"] // max(len(angles_deg), 1))
+    search_budget = SYMBOL_LIMITS["M"] // max(len(angles_deg), 1)
     try:
         for angle in angles_deg:
             g_T_obj = T.in_hand_offset(0.0, 0.0, np.radians(angle)) @ g_T_obj_nominal
@@ -260,8 +296,9 @@ def build_templates(
             x_obj = T.apply(obj_T_cam, x_cam)
             far_obj = T.apply(obj_T_cam, far_cam)
             flip_obj = T.rotate_vectors(obj_T_cam, flip_cam)
-            keep = lab >= 0
-            order = np.flatnonzero(keep)[_thin(uv[keep], 2.0)]
+            keep = np.flatnonzero(lab >= 0)
+            kept, spacing = _thin_to(uv[keep], 2.0, budget)  # sparser for a detailed outline (a 16-way terminal block)
+            order = keep[kept]
             uv, g, x_obj, lab, far_obj, flip_obj = uv[order], g[order], x_obj[order], lab[order], far_obj[order], flip_obj[order]
             stable = np.ones(len(lab), dtype=bool)
             searchable = np.ones(len(lab), dtype=bool)
@@ -279,8 +316,8 @@ def build_templates(
             for lv in SEARCH_LEVELS:
                 # the first search sees pins only near their base: a bent lead must not steer the pose
                 rows_lv = np.flatnonzero(searchable)
-                selections = {(lv, False): rows_lv[_thin(uv[searchable], 2.0 * 2**lv)],
-                              (lv, True): _thin(uv, 2.0 * 2**lv)}
+                selections = {(lv, False): rows_lv[_thin_to(uv[searchable], spacing * 2**lv, search_budget)[0]],
+                              (lv, True): _thin_to(uv, spacing * 2**lv, search_budget)[0]}
                 for key, sel in selections.items():
                     level_index[key].append(sel + offsets[-1])
                     level_offsets[key].append(level_offsets[key][-1] + len(sel))
