@@ -43,6 +43,7 @@ from service.vision.pins.model import PinModel, inspection_crop
 from service.vision.pins.occlusion import BodyOutline
 from service.vision.pins.scores import score_pins, with_scores
 from service.vision.pins.stations import deviation_directions
+from service.vision.pins.tip_ends import tip_ends
 from service.vision.result import InspectionResult, PinVerdict, ResultCode, worst_pin
 
 
@@ -118,21 +119,31 @@ class Inspector:
         active = [p for p in self.pins if p.inspect]
         return with_scores(verdicts, score_pins(crop, self.model.camera, cam_T_obj, active, edges))
 
-    def moved_to_the_pins(self, m: MatchResult, pins: list[PinVerdict]) -> MatchResult:
+    def moved_to_the_pins(self, m: MatchResult, pins: list[PinVerdict], image: np.ndarray) -> MatchResult:
         """With ``pin_reference: pins``: the pose shifted in the grasp plane to where the pins' tips are.
 
-        Each observed pin's reference, the other pins' common shift against the pose, is how far the
-        tips sit from where the pose puts them along that pin's measuring direction; the shift is their
-        least-squares fit over the grasp plane (a direction no pin measures is left as the pose has it).
-        Insertion needs the tips over their holes: read against each other, the pins say where they are
-        better than a pose that scatters by more than their allowance."""
+        Across each observed pin, its reference (the other pins' common shift against the pose) is how
+        far the tips sit from where the pose puts them along that pin's measuring direction; along each
+        straight pin, where its tip end lies (``pins.tip_ends``: a look that shifts the body's edges along
+        the leads, a capacitor's can under a side light by 0.3 mm, does not move the leads' ends).  The
+        shift is their least-squares fit over the grasp plane (a direction no pin measures is left as the
+        pose has it).  Insertion needs the tips over their holes: read against each other, the pins say
+        where they are better than a pose that scatters by more than their allowance."""
         seen = [(model, v) for model, v in zip(self.pins, pins) if v.observable and "pose_signed_mm" in v.scores]
         if len(seen) < MIN_PINS_FOR_REFERENCE:
             return m
-        directions = deviation_directions(self.model.camera, self.model.cam_T_g @ m.g_T_obj, [p for p, _ in seen])
-        across = T.rotate_vectors(m.g_T_obj, directions)[:, :2]
-        common = np.array([v.scores["pose_signed_mm"] - v.scores["signed_mm"] for _, v in seen])
-        shift = np.linalg.lstsq(across, common, rcond=0.05)[0]
+        cam_T_obj = self.model.cam_T_g @ m.g_T_obj
+        directions = deviation_directions(self.model.camera, cam_T_obj, [p for p, _ in seen])
+        rows = [T.rotate_vectors(m.g_T_obj, directions)[:, :2]]
+        values = [np.array([v.scores["pose_signed_mm"] - v.scores["signed_mm"] for _, v in seen])]
+        straight = [p for p, v in seen if v.ok]
+        crop = inspection_crop(image, self.model.camera, cam_T_obj, straight, unseen=self.model.finger_mask, body=self.body)
+        ends = tip_ends(crop, self.model.camera, cam_T_obj, straight)
+        if ends:
+            axes = np.stack([(p.tip_mm - p.base_mm) / p.length_mm for p in straight if p.index in ends])
+            rows.append(T.rotate_vectors(m.g_T_obj, axes)[:, :2])
+            values.append(np.array([ends[p.index] for p in straight if p.index in ends]))
+        shift = np.linalg.lstsq(np.concatenate(rows), np.concatenate(values), rcond=0.05)[0]
         dx, dy, dth = m.dx_mm + float(shift[0]), m.dy_mm + float(shift[1]), np.radians(m.dtheta_deg)
         return replace(m, dx_mm=dx, dy_mm=dy, g_T_obj=self.model.g_T_obj(dx, dy, dth))
 
@@ -177,7 +188,7 @@ class Inspector:
             if again and all(p.ok for p in again) and pins_agree(again, self.pins, guard_band_mm=self.guard_band_mm):
                 m, pins = second, again
         if self.pin_reference == "pins":
-            m = self.moved_to_the_pins(m, pins)
+            m = self.moved_to_the_pins(m, pins, image)
         timings["pins"] = _ms(t)
         failed = [p for p in pins if not p.ok]
         dx, dy, dth = planar_correction(self.reference_pose(reference_g_T_obj), m.g_T_obj, self.tcp_T_g)

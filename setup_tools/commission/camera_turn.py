@@ -14,6 +14,8 @@ from setup_tools.sim.scene import turned_view
 
 TURN_FRAMES = 8  # frames the camera's turn is fitted on
 TURN_STEP_DEG = 0.5  # the finite difference of that fit
+TURN_ITERATIONS = 8  # Gauss-Newton steps at most ...
+TURN_CONVERGED_DEG = 0.05  # ... until a step is smaller than this
 MAX_TURN_DEG = 6.0  # a larger turn is a calibration to redo, not a correction to learn
 TURN_CONDITION = 0.2  # a turn direction that moves the pins' readings less than this share of the best seen one is not fitted
 TURN_GAIN = 0.8  # the fit must lower the straight pins' mean |tip deviation| to this share, or it is not kept
@@ -34,12 +36,17 @@ def fit_camera_turn(bundle: Bundle, frames: list[Frame], readings: list[Reading]
     (a DE-9's tails 0.3-0.5 mm at 2 deg), alike on every frame: the part, held in a stable grasp, cannot
     tilt so, the camera can.  Its turn about the optical centre is a slip of the part and its roll a turn
     in the fingers, which no frame can tell from the robot's own; the turn about the view's centre it can.
-    Gauss-Newton on every pin's signed tip deviation, finite differences of ``TURN_STEP_DEG``, directions the
+    Gauss-Newton on every pin's signed tip deviation and on where its tip end lies along it (``Reading.along``:
+    the turn about an axis across parallel leads, an elevation for leads down the image, shifts the body
+    against the tips along the leads, which the deviations barely see: a DE-9 fitted -0.23 deg on them
+    alone against the true -1.5), finite differences of ``TURN_STEP_DEG``, directions the
     pins hardly see (``TURN_CONDITION``) left alone; kept when it
     lowers the mean |deviation| to ``TURN_GAIN`` of what it was, within ``MAX_TURN_DEG``.
     """
     def keyed(rs):
-        return {(r.name, i): v for r in rs for i, v in r.signed.items()}
+        out = {(r.name, i): v for r in rs for i, v in r.signed.items()}
+        out.update({(r.name, "end", i): v for r in rs for i, v in r.along.items()})
+        return out
 
     def signed(turn):
         return keyed(read_all(Inspector(with_manifest(bundle, lenient(turned(bundle.manifest, turn)))), frames))
@@ -50,7 +57,7 @@ def fit_camera_turn(bundle: Bundle, frames: list[Frame], readings: list[Reading]
     turn = np.zeros(2)
     at = keyed(readings)
     start = best = mean_abs(at)
-    for _ in range(3):
+    for _ in range(TURN_ITERATIONS):
         probes = [signed(turn + TURN_STEP_DEG * e) for e in np.eye(2)]
         keys = [k for k in at if all(k in p for p in probes)]
         if len(keys) < 3:
@@ -68,6 +75,8 @@ def fit_camera_turn(bundle: Bundle, frames: list[Frame], readings: list[Reading]
         if mean_abs(trial) >= best:
             break
         turn, at, best = new, trial, mean_abs(trial)
+        if np.abs(step).max() < TURN_CONVERGED_DEG:
+            break
     if best > TURN_GAIN * start:
         return (0.0, 0.0), start, start
     return (float(turn[0]), float(turn[1])), start, best

@@ -8,6 +8,8 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from service.bundle.archive import Bundle
+from service.vision.pins.model import inspection_crop
+from service.vision.pins.tip_ends import tip_ends
 from service.vision.pipeline import Inspector
 from service.vision.result import ResultCode
 from setup_tools.commission.frames import Frame
@@ -18,7 +20,8 @@ FIND_MIN_SCORE = 0.35  # the score a frame must reach to be found while commissi
 @dataclass(frozen=True)
 class Reading:
     """One frame as the inspection read it: found?, score, and per inspected pin (signed tip deviation,
-    tilt against the others at the tip; None where the pin was not observable), mm."""
+    tilt against the others at the tip, |deviation| as judged; where the pin was observable) and per pin
+    whose tip end the frame shows, where it ends along the pin against the pose (``pins.tip_ends``), mm."""
 
     name: str
     code: ResultCode
@@ -28,6 +31,7 @@ class Reading:
     relative: dict = field(default_factory=dict)
     deviation: dict = field(default_factory=dict)
     message: str = ""
+    along: dict = field(default_factory=dict)
 
     @property
     def found(self) -> bool:
@@ -45,8 +49,18 @@ def read_all(inspector: Inspector, frames: list[Frame]) -> list[Reading]:
                 signed[p.index], relative[p.index] = p.scores["signed_mm"], p.scores["relative_mm"]
                 deviation[p.index] = p.tip_deviation_mm
         pose = None if r.g_T_obj is None else np.reshape(r.g_T_obj, (4, 4))
-        out.append(Reading(f.name, r.code, float(r.match_score), pose, signed, relative, deviation, r.message))
+        along = {} if pose is None else _tip_ends(inspector, f.images[0], pose)
+        out.append(Reading(f.name, r.code, float(r.match_score), pose, signed, relative, deviation, r.message, along))
     return out
+
+
+def _tip_ends(inspector: Inspector, image: np.ndarray, g_T_obj: np.ndarray) -> dict:
+    """``pins.tip_ends`` of the inspected pins at the found pose, on the crop the pin check takes."""
+    model = inspector.model
+    cam_T_obj = model.cam_T_g @ g_T_obj
+    pins = [p for p in inspector.pins if p.inspect]
+    crop = inspection_crop(image, model.camera, cam_T_obj, pins, unseen=model.finger_mask, body=inspector.body)
+    return tip_ends(crop, model.camera, cam_T_obj, pins)
 
 
 def with_manifest(bundle: Bundle, manifest: dict) -> Bundle:
