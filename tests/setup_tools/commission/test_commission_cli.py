@@ -14,7 +14,6 @@ from service.bundle.archive import read_bundle
 from service.bundle.contract import SCHEMA_VERSION
 from service.core import transforms as T
 from service.vision.match_parameters import DEFAULT
-from service.vision.pins.stations import deviation_directions
 from service.vision.pipeline import Inspector
 from setup_tools.build.bundle_builder import build_bundle
 from setup_tools.build.pin_models import STANDARD_DISTURBANCES, across_sight_directions
@@ -123,42 +122,67 @@ def test_frames_of_another_part_are_refused(cell, tmp_path):
     assert "frames show a straight part the bundle finds" in p.stderr or "no accept margin" in p.stderr
 
 
-def test_a_de9_whose_pose_scatters_more_than_its_pins_commissions_against_its_pins(tmp_path):
-    """Under the held-out look a DE-9's pose scatters by more than its 0.05 mm allowance moving every lead
-    alike: read against the pose no accept margin is left (refused before), read against the other pins
-    the cell's straight parts pass.  The second search's threshold is learned from the same frames."""
+@pytest.fixture(scope="module")
+def de9(tmp_path_factory):
+    """A DE-9 bundle, 20 held-out frames of it (with their truth) and the bundle commissioned on them."""
+    root = tmp_path_factory.mktemp("de9")
     part = make_part("dsub9")
     grasp = default_grasp(part, CELL.gripper)
-    build_bundle(part, CELL, grasp, tmp_path / "dsub9.pinb", hole_diameter_mm=1.1, version=1)
-    truth = held_out_frames(part, grasp, tmp_path / "good", frames=20, seed=21)
-    p = run("commission", tmp_path / "dsub9.pinb", tmp_path / "good", "-o", tmp_path / "dsub9-2.pinb", "--json")
+    build_bundle(part, CELL, grasp, root / "dsub9.pinb", hole_diameter_mm=1.1, version=1)
+    truth = held_out_frames(part, grasp, root / "good", frames=20, seed=21)
+    p = run("commission", root / "dsub9.pinb", root / "good", "-o", root / "dsub9-2.pinb", "--json")
     assert p.returncode == 0, p.stderr
-    r = json.loads(p.stdout)
+    images = {f.stem: cv2.imread(str(f), cv2.IMREAD_UNCHANGED) for f in sorted((root / "good").glob("*.png"))}
+    return root, json.loads(p.stdout), truth, images
+
+
+def _tips_error(inspector, result, truth_g_T_obj):
+    """(P, 3) mm: where the true tips lie in the measured object frame, against the model's tips."""
+    tips = np.array([q.tip_mm for q in inspector.pins])
+    return T.apply(T.invert(np.reshape(result.g_T_obj, (4, 4))) @ np.asarray(truth_g_T_obj), tips) - tips
+
+
+def test_a_de9_commissions_and_read_against_its_pins_its_pose_goes_to_the_tips(de9):
+    """Commissioned on held-out frames, a DE-9 accepts every straight part of the cell, the second search rare.
+    Read against the other pins (what commissioning chooses where the pose scatters by more than the 0.05 mm
+    allowance: the benchmark's random looks; here the fitted turn leaves the pose a margin), the pose is moved
+    to where the tips are: across the leads by their common shift, along them to where they end."""
+    root, r, truth, images = de9
     assert r["after"]["accepted"] == r["frames_used"] >= 18, r["after"]
-    assert any("against the other pins" in c for c in r["changes"]), r["changes"]
-    m = read_bundle(tmp_path / "dsub9-2.pinb").manifest
-    assert m["inspection"]["pin_reference"] == "pins"
+    bundle = read_bundle(root / "dsub9-2.pinb")
+    m = bundle.manifest
     gate = m["search"]["second_search_below"]
     assert gate is None or gate < DEFAULT.second_search_below
     # the commissioned bundle on the cell's frames: every straight part accepted, the second search rare
-    bundle = read_bundle(tmp_path / "dsub9-2.pinb")
     ins = Inspector(bundle)
-    images = {f.stem: cv2.imread(str(f), cv2.IMREAD_UNCHANGED) for f in sorted((tmp_path / "good").glob("*.png"))}
     results = {name: ins.inspect(image) for name, image in images.items()}
     assert all(x.accept for x in results.values()), [x.message for x in results.values() if not x.accept]
     assert sum("match_second_search" in x.timings_ms for x in results.values()) <= 1, [x.match_score for x in results.values()]
-    # read against the pins, the pose goes where the tips are: along the pins' measuring directions the tips'
-    # error is smaller than the pose's own (0.0030 against 0.0045 mm when written)
-    m = bundle.manifest
+    # against the pins the tips' error, across the leads and along them, is smaller than the pose's own
+    # (mean over the leads' errors, mm: 0.0056 against 0.0070 when written)
     as_posed = Inspector(replace(bundle, manifest={**m, "inspection": {**m["inspection"], "pin_reference": "pose"}}))
+    to_pins = Inspector(replace(bundle, manifest={**m, "inspection": {**m["inspection"], "pin_reference": "pins"}}))
 
-    def across_error(inspector, result, name):
-        g = np.reshape(result.g_T_obj, (4, 4))
-        d = deviation_directions(inspector.model.camera, inspector.model.cam_T_g @ g, inspector.pins)
-        tips = np.array([q.tip_mm for q in inspector.pins])
-        error = T.apply(T.invert(g) @ np.asarray(truth[name]["g_T_obj"]), tips) - tips  # true tips in the measured object frame
-        return float(np.mean(np.abs(np.einsum("ij,ij->i", error, d))))
+    def error(inspector, name):
+        e = _tips_error(inspector, inspector.inspect(images[name]), truth[name]["g_T_obj"])
+        return float(np.mean(np.linalg.norm(e, axis=1)))
 
-    moved = np.mean([across_error(ins, r, n) for n, r in results.items()])
-    posed = np.mean([across_error(as_posed, as_posed.inspect(images[n]), n) for n in results])
-    assert moved < 0.85 * posed, (moved, posed)
+    moved = np.mean([error(to_pins, n) for n in images])
+    posed = np.mean([error(as_posed, n) for n in images])
+    assert moved < 0.9 * posed, (moved, posed)
+
+
+def test_a_de9s_camera_turn_across_its_leads_comes_from_their_tip_ends(de9):
+    """The camera turned across the leads (its elevation, the leads running down the image) shifts the body
+    against the tips along the leads, which the across-pin readings barely see (fitted +0.43 deg against the
+    true -1.0 before, -1.03 now); the leads' tip ends see it: the tips' error along the leads is under 0.02 mm
+    (0.002 mm when written)."""
+    root, r, truth, images = de9
+    bundle = read_bundle(root / "dsub9-2.pinb")
+    azimuth, elevation = bundle.manifest["commissioning"]["camera_turn_deg"]
+    assert abs(azimuth - TURN[0]) < 0.3 and abs(elevation - TURN[1]) < 0.3, (azimuth, elevation)
+    ins = Inspector(bundle)
+    axes = np.array([(q.tip_mm - q.base_mm) / q.length_mm for q in ins.pins])
+    along = [float(np.mean(np.einsum("ij,ij->i", _tips_error(ins, ins.inspect(image), truth[name]["g_T_obj"]), axes)))
+             for name, image in images.items()]
+    assert np.mean(np.abs(along)) < 0.02, along
