@@ -40,8 +40,10 @@ def fit_camera_turn(bundle: Bundle, frames: list[Frame], readings: list[Reading]
     the turn about an axis across parallel leads, an elevation for leads down the image, shifts the body
     against the tips along the leads, which the deviations barely see: a DE-9 fitted -0.23 deg on them
     alone against the true -1.5), finite differences of ``TURN_STEP_DEG``, directions the
-    pins hardly see (``TURN_CONDITION``) left alone; kept when it
-    lowers the mean |deviation| to ``TURN_GAIN`` of what it was, within ``MAX_TURN_DEG``.
+    pins hardly see (``TURN_CONDITION``) left alone, up to ``TURN_ITERATIONS`` steps (3 stopped an LED's
+    azimuth at 1.4 of its 2 deg); kept when it lowers the mean |reading| to ``TURN_GAIN`` of what it was,
+    within ``MAX_TURN_DEG``.  Leads that all lie at one depth cannot tell a turn across them from a look
+    that shifts the body's edges along them (a radial capacitor's can: 0.33 mm), which it takes as a turn.
     """
     def keyed(rs):
         out = {(r.name, i): v for r in rs for i, v in r.signed.items()}
