@@ -68,11 +68,14 @@ class MatchModel(PartModel):
     (the compiled form once warm).  The manifest's ``search.min_score`` is what a found pose must score;
     its ``search.second_search_below``, where commissioning learned one from the cell's good parts, replaces
     the parameters' (a look that scores right poses lower than the set-up's would run the second search
-    on most frames).
+    on most frames); a part with ``short_pins`` does not consult it (its first search starts from the whole
+    pins already).
     """
 
     def __init__(self, manifest: dict, arrays: dict, params: MatchParameters = DEFAULT, kernels=None):
         super().__init__(manifest, arrays)
+        # every template's first fit holds the pins whole (a DE-9's tails, a header's: ``first_fit_whole``)
+        self.short_pins = all(len(r) == self.offsets[k + 1] - self.offsets[k] for k, r in enumerate(self.refine_rows))
         learned = manifest["search"].get("second_search_below")
         self.params = params if learned is None else replace(params, second_search_below=float(learned))
         self.min_score = float(manifest["search"]["min_score"])
@@ -104,7 +107,9 @@ class MatchModel(PartModel):
         of the fit.  A part whose body the fingers hide (``whole_pins_first``) is searched with its
         whole pins at once: the pin stubs and a sliver of body cannot fix its angle, and the second
         search ran on 63-87 % of an LED's random-look frames (one search instead: same accuracy); its
-        pin bases are searched only when the whole model finds nothing (a lead bent far off it).
+        pin bases are searched only when the whole model finds nothing (a lead bent far off it).  A part
+        with short pins (``short_pins``: a DE-9, a header) starts its first fit from the whole pins' coarse
+        and mid search, as the second search would, so a second one runs only when nothing is found.
         """
         t0 = time.perf_counter()
         timings, frame = {}, image
@@ -137,8 +142,8 @@ class MatchModel(PartModel):
                 second = self._without_one_pin(frame, second)
                 timings["without_one_pin"] = _ms(t)
             return second if second.found else result
-        if result.found and result.score >= p.second_search_below:
-            return result
+        if result.found and (result.score >= p.second_search_below or self.short_pins):
+            return result  # a short-pin part's first search started from its whole pins already
         t = time.perf_counter()
         second = self._search(frame, True, {})
         timings["second_search"] = _ms(t)
@@ -154,14 +159,19 @@ class MatchModel(PartModel):
     def _search(self, frame: SearchFrame, whole_pins: bool, timings: dict) -> MatchResult:
         """Coarse, mid and fine stages on one prepared frame; ``timings`` (ms) filled per stage."""
         p = self.params
+        # where the first fit holds short pins whole, the start is the whole pins' too: on a held-out look
+        # (a commissioned DE-9) the pin-base rows, mostly body, started 0.2-0.3 mm off along dx on 15/200
+        # frames, a second minimum of the fit where the body's edges and the pins' disagree; from the
+        # whole pins' start 1/200 (0.12 mm at the tips), tips' max error 0.31 -> 0.19 mm
+        start_whole = whole_pins or self.short_pins
         t = time.perf_counter()
-        candidates = self.search.coarse(frame, whole_pins=whole_pins)
+        candidates = self.search.coarse(frame, whole_pins=start_whole)
         timings["coarse"] = _ms(t)
         if not candidates:
             return MatchResult(False, 0.0, failure=MatchFailure.NO_EDGES, reason=MatchFailure.NO_EDGES.value)
 
         t = time.perf_counter()
-        hypotheses = self.search.mid(frame, candidates, whole_pins=whole_pins)
+        hypotheses = self.search.mid(frame, candidates, whole_pins=start_whole)
         timings["mid"] = _ms(t)
 
         # refine the best distinct hypotheses and keep the better fit: when little of the part is

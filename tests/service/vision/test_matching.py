@@ -65,22 +65,27 @@ def test_noisy_blurred_frames_stay_within_the_noise_goal(header):
     assert pos.mean() <= 0.05 and pos.max() <= 0.15, pos
 
 
-def test_a_part_with_its_body_in_view_searches_pin_bases_first(header):
-    """A bent lead must not steer the first search where the body can fix the pose (header, DE-9)."""
+def test_a_part_with_its_body_in_view_is_not_searched_as_leads_alone(header):
+    """Where the body can fix the pose (header, DE-9) the part is not searched as its leads alone."""
     assert not Inspector(header["bundle"]).model.whole_pins_first
 
 
-def test_short_pins_score_the_first_fit_once_and_every_fallback_is_a_stage(header):
+def test_short_pins_score_the_first_fit_once_and_start_it_from_the_whole_pins(header):
     """A header's pins are whole in the first fit: its whole-model score is the fit's (computed once), the
-    polish has nothing to add, and a second search forced by a high bar shows in ``timings_ms``."""
+    polish has nothing to add, and its start is the whole pins' search: a high bar runs no second search
+    (it would repeat the first), a pose that scores too low still gets one."""
     model = Inspector(header["bundle"]).model
     _, image = next(_frames(header["root"] / "noisy"))
     r = model.match(image)
-    assert model.first_fit_whole(np.radians(r.dtheta_deg)) and r.score == r.fit_score
+    assert model.short_pins and model.first_fit_whole(np.radians(r.dtheta_deg)) and r.score == r.fit_score
     assert model.polish(image, r) is r
+    whole = model.match(image, whole_pins=True)
+    assert (r.dx_mm, r.dy_mm) == pytest.approx((whole.dx_mm, whole.dy_mm), abs=0.005)
     strict = Inspector(header["bundle"]).model
     strict.params = dataclasses.replace(strict.params, second_search_below=1.01)
-    assert "second_search" in strict.match(image).timings_ms and "second_search" not in r.timings_ms
+    assert "second_search" not in strict.match(image).timings_ms
+    strict.min_score = 1.01
+    assert "second_search" in strict.match(image).timings_ms
 
 
 def test_same_frame_same_answer(header):
