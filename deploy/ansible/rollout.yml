@@ -13,7 +13,9 @@
         tasks_from: select.yml
 
 - name: Roll the bundle out, canary first
-  hosts: pinspect_rollout
+  # in the inventory's order (the group alone lists the boxes in the order their selection finished:
+  # the canary changed from run to run)
+  hosts: "pinspect:&pinspect_rollout"
   gather_facts: false
   serial: "{{ rollout_batches | default([1, '50%']) }}"
   max_fail_percentage: 0
