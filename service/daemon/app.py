@@ -56,6 +56,7 @@ log = logging.getLogger("pinspect")
 _CAMERA_FIRST_OPEN_S = 15.0  # longest wait for the camera's first open before going online anyway
 _SWITCH_INTERVAL_S = 0.0005  # GIL hand-over while the daemon runs (Python's default is 5 ms)
 _LAST_RESULT_PERIOD_S = 1.0  # last_result.json is rewritten at most this often (flash wear), the newest wins
+_SETTLE_S = 5.0  # at most this long for the last cycle's background work before a recipe is loaded
 _IDLE_QUIET_S = 0.5  # the page's live view takes a frame only this long after the last command ended
 
 
@@ -361,7 +362,14 @@ class Daemon:
         await self.cycle.trigger(self.recipe, args)
 
     async def _load_recipe(self, number: int) -> ErrorCode | None:
-        """Load ``number``'s bundle and inspector (``RecipeBook.load``); on failure the active recipe keeps serving."""
+        """Load ``number``'s bundle and inspector (``RecipeBook.load``); on failure the active recipe keeps serving.
+
+        The last cycle's work after its result (its overlay, drawn with the serving inspector) ends first: the
+        serving inspector is let go before the new one is built, and that work held it (two alive at once,
+        caught by a test in a clean clone's CI run)."""
+        pending = list(self._background_tasks)
+        if pending:
+            await asyncio.wait(pending, timeout=_SETTLE_S)
         loaded = await self.recipes.load(number, self.recipe)
         if isinstance(loaded, ErrorCode):
             return loaded
