@@ -110,8 +110,10 @@ class PyramidSearch(PartStage):
         starts = np.concatenate([[0], np.cumsum(sizes[:-1])])
         pix = np.concatenate(pix)
         base = (pix[:, 1] + reach) * stride + pix[:, 0] + reach
-        idx = np.clip(base[:, None] + shift[None, :], 0, len(valid) - 1)
-        seen = np.add.reduceat(valid[idx], starts, axis=0)  # (templates, shifts)
+        # (templates, shifts), one template at a time: all rows x shifts at once was the largest array of an
+        # inspector's build (~70 MiB with the largest bundle the caps allow: the daemon's memory peak)
+        seen = np.stack([valid[np.clip(base[s:s + n, None] + shift[None, :], 0, len(valid) - 1)].sum(axis=0)
+                         for s, n in zip(starts, sizes)])
         flat = np.concatenate(bins) * len(valid) + np.clip(base, reach * (stride + 1), len(valid) - 1 - reach * (stride + 1))
         return _CoarsePlan(np.array(ks), flat.astype(np.int32), shift.astype(np.int32), starts, sizes, seen,
                            du.ravel(), dv.ravel())

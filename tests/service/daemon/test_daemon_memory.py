@@ -34,8 +34,7 @@ from service.modbus.client import PlcClient
 from service.modbus.plc_sim import run_plc_sim
 from service.modbus.registers import ErrorCode
 
-BUDGET_BYTES = 300_000_000  # the issue's "<= 300 MB RSS for the daemon": its steady RSS, at start and after recipe changes
-PEAK_MEASURED_BYTES = 320_000_000  # the peak as clean clones' CI runs measured it (303, 313 MB): over the budget, see below
+BUDGET_BYTES = 300_000_000  # the issue's "<= 300 MB RSS for the daemon": its RSS and its peak, start and recipe changes
 UNIT = Path(__file__).resolve().parents[3] / "deploy" / "pinspect.service"
 COPIES = 3  # the LED's rows this many times: the most that stays within every cap
 
@@ -117,10 +116,10 @@ def test_the_daemon_with_compiled_kernels_and_the_largest_bundle_stays_within_30
           f"after three recipe changes RSS {after['VmRSS'] / 1024:.0f} MiB, peak {after['VmHWM'] / 1024:.0f} MiB = "
           f"{after['VmHWM'] * 1024 / 1e6:.0f} MB; {[line.split(': ', 1)[1].strip() for line in log if ' memory: ' in line]}")
     assert mem["VmRSS"] * 1024 <= BUDGET_BYTES and after["VmRSS"] * 1024 <= BUDGET_BYTES, (mem, after)
-    # the peak (start-up and recipe changes in it): 263-279 MB in three runs on the loaded development machine,
-    # but 303 and 313 MB in two clean clones' CI runs on the quiet one: held to what was measured, named in the
-    # README's known limits, not hidden (main's code before: 349 MB)
-    assert after["VmHWM"] * 1024 <= PEAK_MEASURED_BYTES, after
+    # the peak, start-up and recipe changes in it: in a fresh venv (libraries just written by pip: large page-cache
+    # folios on ext4 from Linux 6.16, ~50 MiB more of them mapped) it was 303-317 MB while the coarse plan's
+    # rows x shifts array (~70 MiB) was one temporary, 275 MB since; main's code before this round: 349 MB
+    assert after["VmHWM"] * 1024 <= BUDGET_BYTES, after
 
 
 def test_a_recipe_change_builds_the_new_inspector_alone_and_a_failed_build_keeps_the_old_recipe_serving(tmp_path):
