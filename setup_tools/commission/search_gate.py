@@ -3,10 +3,17 @@
 The matcher's threshold (``MatchParameters.second_search_below``) is the set-up look's: right poses
 score >= 0.98 there.  Under the cell's own look right poses may score 0.80-0.99, and the second search
 then runs on most frames for nothing (a DE-9 under a held-out look: 40 % of frames).  On the
-commissioning frames (straight parts, each found) both searches run: where the second search does not
-move the pose, the first search's score is a right pose's score in this cell; the learned threshold
-sits ``GATE_MARGIN`` under the lowest of them, above every first score the second search did improve,
-and never above the matcher's own (lowered only).
+commissioning frames (straight parts, each found) the commissioned bundle inspects each frame twice, as
+the device would with the second search (and the second start) on every frame and on none.  The second
+search was needed on a frame where its answer is the better one for a straight part: accepted where the
+other is rejected, or its pins read straighter by more than ``BETTER_MM``.  The learned threshold sits
+``GATE_MARGIN`` under the lowest first-search score of the frames that did not need it, above every
+first score of one that did, and never above the matcher's own (lowered only).  Judged on the answer,
+not on the search's own pose: the polish after it absorbs most of what a second search moves, and a
+move is not a rescue (a radial capacitor under a held-out look: moved 0.08-0.29 mm before the polish on
+14 of 40 frames, the answer by 0.04 mm once, and there its pins read 0.05 mm bent against 0.02 without
+it; a threshold from the search's moves ran it on 64 % of the cell's frames, one from the answers on
+none, with the same poses and decisions on 150 straight and 60 bent parts).
 """
 
 from __future__ import annotations
@@ -17,12 +24,13 @@ import numpy as np
 
 from service.bundle.archive import Bundle
 from service.vision.match_parameters import DEFAULT
-from service.vision.matching import MatchModel
+from service.vision.pipeline import Inspector
+from service.vision.result import InspectionResult
 from setup_tools.commission.frames import Frame
 
 GATE_MARGIN = 0.02  # the learned threshold sits this far below the good parts' lowest first-search score
-SAME_POSE_MM = 0.005  # the second search "moved" the pose when it moved it more than this (dx or dy) ...
-SAME_POSE_DEG = 0.01  # ... or turned it more than this
+BETTER_MM = 0.01  # a second search was needed where its answer read the straight pins straighter by this (the pose goal's mean)
+NEVER, ALWAYS = 0.0, 1.01  # second_search_below: no second search (nor second start); one on every frame
 
 
 def learn_second_search(bundle: Bundle, frames: list[Frame]) -> tuple[float | None, dict]:
@@ -30,28 +38,43 @@ def learn_second_search(bundle: Bundle, frames: list[Frame]) -> tuple[float | No
 
     None for a part searched with its whole pins first (its second search runs only when nothing is
     found) and where the good parts' scores leave no room under the matcher's own threshold."""
-    manifest = {**bundle.manifest, "search": {**bundle.manifest["search"], "second_search_below": None}}
-    first = MatchModel(manifest, bundle.arrays)
-    if first.whole_pins_first:
+    never, always = (_with_gate(bundle, g) for g in (NEVER, ALWAYS))
+    if never.model.whole_pins_first:
         return None, {"rule": "not used: the part is searched with its whole pins first"}
-    both = MatchModel(manifest, bundle.arrays, replace(DEFAULT, second_search_below=1.01))
-    kept, moved = [], []
+    kept, needed = [], []
     for f in frames:
-        frame = first.prepare(f.images[0])
-        a, b = first.first_search(frame), both.match(frame)
-        if not a.found:
+        first = never.model.first_search(never.model.prepare(f.images[0]))
+        a, b = never.inspect(f.images[0]), always.inspect(f.images[0])
+        if not first.found or a.g_T_obj is None:
             continue
-        same = (abs(a.dx_mm - b.dx_mm) <= SAME_POSE_MM and abs(a.dy_mm - b.dy_mm) <= SAME_POSE_MM
-                and abs(a.dtheta_deg - b.dtheta_deg) <= SAME_POSE_DEG)
-        (kept if same or not b.found else moved).append(a.score)
-    figures = {"frames": len(kept) + len(moved), "second_search_moved": len(moved),
+        (needed if _better(b, a) else kept).append(first.score)
+    figures = {"frames": len(kept) + len(needed), "second_search_needed": len(needed),
                "first_score_min": round(min(kept), 4) if kept else None,
                "first_score_median": round(float(np.median(kept)), 4) if kept else None}
     if not kept:
         return None, {**figures, "rule": "kept: no frame's first search held"}
     gate = min(kept) - GATE_MARGIN
-    if moved:
-        gate = max(gate, max(moved) + GATE_MARGIN / 4)
+    if needed:
+        gate = max(gate, max(needed) + GATE_MARGIN / 4)
     if gate >= DEFAULT.second_search_below:
         return None, {**figures, "rule": "kept: the good parts score like the set-up's"}
     return round(float(gate), 4), {**figures, "rule": f"{GATE_MARGIN:g} under the good parts' lowest first-search score"}
+
+
+def _with_gate(bundle: Bundle, gate: float) -> Inspector:
+    m = bundle.manifest
+    return Inspector(replace(bundle, manifest={**m, "search": {**m["search"], "second_search_below": gate}}))
+
+
+def _better(b: InspectionResult, a: InspectionResult) -> bool:
+    """Whether ``b`` is the better answer for a straight part: accepted where ``a`` is not, or its worst pin
+    reads straighter by more than ``BETTER_MM``."""
+    if a.accept != b.accept:
+        return b.accept
+    return _worst_reading(a) - _worst_reading(b) > BETTER_MM
+
+
+def _worst_reading(r: InspectionResult) -> float:
+    """The largest tip deviation read on the observable pins (mm; infinite where none was read)."""
+    read = [p.tip_deviation_mm for p in r.pins if p.observable and p.tip_deviation_mm is not None]
+    return max(read) if read else float("inf")

@@ -21,6 +21,7 @@ from setup_tools.cell.description import default_cell
 from setup_tools.cell.grasp import default_grasp
 from setup_tools.commission.learn import MIN_FRAMES
 from setup_tools.parts import make_part
+from setup_tools.sim.appearance import AppearanceRange
 from setup_tools.sim.simulate import BendRange, SimulationSpec, simulate_set
 
 CELL = default_cell()
@@ -28,12 +29,12 @@ TURN = (1.0, -1.0)  # deg: the real camera off its calibrated pose
 GOOD = 14
 
 
-def held_out_frames(part, grasp, out, *, frames, seed, bends=BendRange()):
-    """Frames as a real cell gives them: held-out shading, camera turned, the standard disturbances; only the
-    images kept (an integrator's folder has no truth)."""
+def held_out_frames(part, grasp, out, *, frames, seed, bends=BendRange(), cell=CELL):
+    """Frames as a real cell gives them: held-out shading, camera turned, the standard disturbances (``cell``'s
+    look: the set-up's by default); only the images kept (an integrator's folder has no truth)."""
     spec = SimulationSpec(frames=frames, seed=seed, disturbances=STANDARD_DISTURBANCES, shading="heldout",
                           camera_turn_deg=TURN, jitter=1, bends=bends)
-    simulate_set(part, CELL, grasp, spec, out, show_progress=False)
+    simulate_set(part, cell, grasp, spec, out, show_progress=False)
     truth = {}
     for f in sorted(out.glob("frame_*.json")):
         truth[f.stem] = json.loads(f.read_text())
@@ -120,6 +121,36 @@ def test_frames_of_another_part_are_refused(cell, tmp_path):
     p = run("commission", root / "header.pinb", tmp_path / "led", "-o", tmp_path / "x.pinb")
     assert_user_error(p)
     assert "frames show a straight part the bundle finds" in p.stderr or "no accept margin" in p.stderr
+
+
+def test_a_capacitors_second_search_runs_only_where_it_gives_the_better_answer(tmp_path):
+    """Under a random look a radial capacitor's right poses score 0.83-0.97 in its first search, and its second
+    search moves them before the polish but seldom betters the answer: a threshold learned from the search's own
+    moves ran it on 64 % of the cell's frames.  Learned from the answers (straight parts: the better one reads
+    its pins straighter), it runs on at most one of ten other frames, with the decisions and, within 0.01 mm,
+    the tips' error that a second search on every frame gives."""
+    part = make_part("cap_radial")
+    grasp = default_grasp(part, CELL.gripper)
+    build_bundle(part, CELL, grasp, tmp_path / "cap.pinb", version=1)
+    real = replace(CELL, lighting=AppearanceRange().draw(np.random.default_rng([27, 1]),
+                                                          replace(CELL.lighting, model="heldout")))
+    held_out_frames(part, grasp, tmp_path / "good", frames=GOOD, seed=31, cell=real)
+    truth = held_out_frames(part, grasp, tmp_path / "other", frames=10, seed=32, cell=real)
+    p = run("commission", tmp_path / "cap.pinb", tmp_path / "good", "-o", tmp_path / "cap-2.pinb", "--json")
+    assert p.returncode == 0, p.stderr
+    bundle = read_bundle(tmp_path / "cap-2.pinb")
+    m = bundle.manifest
+    always = Inspector(replace(bundle, manifest={**m, "search": {**m["search"], "second_search_below": 1.01}}))
+    learned = Inspector(bundle)
+    second = 0
+    for name, t in truth.items():
+        image = cv2.imread(str(tmp_path / "other" / f"{name}.png"), cv2.IMREAD_UNCHANGED)
+        a, b = learned.inspect(image), always.inspect(image)
+        second += "match_second_search" in a.timings_ms
+        assert (a.code, [q.ok for q in a.pins]) == (b.code, [q.ok for q in b.pins]), (name, a.message, b.message)
+        error = [np.linalg.norm(_tips_error(learned, r, t["g_T_obj"]), axis=1).max() for r in (a, b)]
+        assert error[0] <= error[1] + 0.01, (name, error)
+    assert second <= 1, (second, m["search"]["second_search_below"])
 
 
 @pytest.fixture(scope="module")
