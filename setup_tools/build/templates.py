@@ -83,14 +83,24 @@ WELD_MM = 0.05  # over a vendor exporter's cracks (0.001-0.05 mm), far under the
 
 
 def welded(vertices: np.ndarray, faces: np.ndarray, tol_mm: float) -> tuple[np.ndarray, np.ndarray]:
-    """(vertices, faces) with vertices closer than ``tol_mm`` joined at their mean; faces that lose a corner
-    to the join are dropped."""
+    """(vertices, faces) with the vertices of open edges (an edge only one face uses: where an exporter meshed
+    faces apart) closer than ``tol_mm`` joined at their mean; faces that lose a corner to the join are dropped.
+    A closed surface is left exactly as it is: joining every close pair chained a finely tessellated dome's
+    vertices into one and moved an LED's template points by up to 0.09 mm, and its commissioned camera turn
+    by 2 deg."""
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import connected_components
     from scipy.spatial import cKDTree
 
-    pairs = cKDTree(vertices).query_pairs(tol_mm, output_type="ndarray")
+    vertices, same = np.unique(vertices, axis=0, return_inverse=True)  # a triangle soup's copies of one corner
+    faces = same.reshape(-1)[faces]
+    edges = np.sort(faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
+    unique, uses = np.unique(edges, axis=0, return_counts=True)
+    open_vertices = np.unique(unique[uses == 1])
     n = len(vertices)
+    pairs = open_vertices[cKDTree(vertices[open_vertices]).query_pairs(tol_mm, output_type="ndarray")]
+    if not len(pairs):
+        return vertices, faces
     count, label = connected_components(coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(n, n)),
                                         directed=False)
     joined = np.zeros((count, 3))

@@ -268,7 +268,8 @@ def commission(bundle: Bundle, frames: list[Frame], *, bundle_sha256: str = "") 
     if gate is not None:
         changes.append(f"second search below score {gate:.3f}, was {DEFAULT.second_search_below:.2f} (good parts' lowest "
                        f"first-search score {gate_figures['first_score_min']:.3f}; the second search was "
-                       f"needed on {gate_figures['second_search_needed']} of {gate_figures['frames']})")
+                       f"needed on {gate_figures['second_search_needed']} of {gate_figures['frames']}, worsened "
+                       f"{gate_figures['second_search_worsened']})")
     m1["search"]["second_search_below"] = gate
 
     # the commissioned bundle on the same frames, as the device runs it
