@@ -24,6 +24,7 @@ would refuse.  Every refusal is a ``BundleError`` with one line naming the file.
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import io
 import re
@@ -94,6 +95,12 @@ class Bundle:
             return self.arrays[name]
         except KeyError:
             raise BundleError(f"{self.path}: bundle has no array '{name}'") from None
+
+    def with_search(self, **values) -> "Bundle":
+        """This bundle with its manifest's ``search`` entries ``values`` replaced (a recipe's minimum score,
+        commissioning's trial thresholds); arrays shared, nothing re-verified."""
+        m = self.manifest
+        return dataclasses.replace(self, manifest={**m, "search": {**m["search"], **values}})
 
     def nbytes(self) -> int:
         """Memory held by the arrays."""

@@ -10,7 +10,6 @@ what ``RecipeBook.load`` returns to the register image, the metrics and the stat
 from __future__ import annotations
 
 import asyncio
-import dataclasses
 import functools
 import gc
 import logging
@@ -73,8 +72,7 @@ def with_min_score(bundle: Bundle, min_score: float | None) -> Bundle:
     """The bundle as the recipe uses it: its search's minimum match score replaced by the recipe's, if given."""
     if min_score is None:
         return bundle
-    m = bundle.manifest
-    return dataclasses.replace(bundle, manifest={**m, "search": {**m["search"], "min_score": float(min_score)}})
+    return bundle.with_search(min_score=float(min_score))
 
 
 class RecipeBook:

@@ -20,8 +20,6 @@ decisions on 150 straight and 60 bent parts).
 
 from __future__ import annotations
 
-from dataclasses import replace
-
 import numpy as np
 
 from service.bundle.archive import Bundle
@@ -40,7 +38,7 @@ def learn_second_search(bundle: Bundle, frames: list[Frame]) -> tuple[float | No
 
     None for a part searched with its whole pins first (its second search runs only when nothing is
     found) and where the good parts' scores leave no room under the matcher's own threshold."""
-    never, always = (_with_gate(bundle, g) for g in (NEVER, ALWAYS))
+    never, always = (Inspector(bundle.with_search(second_search_below=g)) for g in (NEVER, ALWAYS))
     if never.model.whole_pins_first:
         return None, {"rule": "not used: the part is searched with its whole pins first"}
     kept, rescued, bettered, worsened = [], [], [], 0
@@ -67,11 +65,6 @@ def learn_second_search(bundle: Bundle, frames: list[Frame]) -> tuple[float | No
     if gate >= DEFAULT.second_search_below:
         return None, {**figures, "rule": "kept: the good parts score like the set-up's"}
     return round(float(gate), 4), {**figures, "rule": f"{GATE_MARGIN:g} under the good parts' lowest first-search score"}
-
-
-def _with_gate(bundle: Bundle, gate: float) -> Inspector:
-    m = bundle.manifest
-    return Inspector(replace(bundle, manifest={**m, "search": {**m["search"], "second_search_below": gate}}))
 
 
 def _gain(b: InspectionResult, a: InspectionResult) -> float:

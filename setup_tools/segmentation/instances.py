@@ -63,7 +63,7 @@ from setup_tools.segmentation import DEFAULT_MODEL
 from setup_tools.segmentation.checks import pin_warnings
 from setup_tools.segmentation.infer import load_net
 from setup_tools.segmentation.leads import split_leads
-from setup_tools.segmentation.part_frame import HINT, PART_EXTENT_MM, THT_MIN_LEAD_MM, part_frame
+from setup_tools.segmentation.part_frame import HINT, JOIN_MM, PART_EXTENT_MM, SLAB_MM, THT_MIN_LEAD_MM, near_pairs, part_frame
 from setup_tools.segmentation.sampling import sample_surface
 
 log = logging.getLogger(__name__)
@@ -502,8 +502,6 @@ def _missed(name: str, pins: tuple, sections_mm: np.ndarray, net_T_obj: np.ndarr
     reach the pins' tips over half their length (a vendor 2x31 socket's lead the network left out: 61 pins, that lead never inspected)."""
     from scipy.sparse.csgraph import connected_components
 
-    from setup_tools.segmentation.part_frame import JOIN_MM, SLAB_MM, _near_pairs
-
     free = np.ones(len(sections_mm), dtype=bool)
     for pin in pins:
         rel = sections_mm - pin.base_mm
@@ -512,7 +510,7 @@ def _missed(name: str, pins: tuple, sections_mm: np.ndarray, net_T_obj: np.ndarr
     loose = sections_mm[free]
     if len(loose) < 2:
         return []
-    group = connected_components(_near_pairs(loose[:, :2], JOIN_MM), directed=False)[1]
+    group = connected_components(near_pairs(loose[:, :2], JOIN_MM), directed=False)[1]
     tips = np.median([p.tip_mm[2] for p in pins]) if pins else -np.inf
     length = np.median([p.length_mm for p in pins]) if pins else 0.0
     out = []

@@ -291,7 +291,7 @@ def lead_end(points: np.ndarray, axis: np.ndarray) -> LeadEnd | None:
     centres = centres[kept, :2] / sizes[kept, None]
     # one position per lead: the cross-section centres of all slabs joined where closer than the finest pitch,
     # seen in two slabs at least (a fragment of a sparse cross-section is no lead)
-    joined = connected_components(_near_pairs(centres, JOIN_MM), directed=False)[1]
+    joined = connected_components(near_pairs(centres, JOIN_MM), directed=False)[1]
     slabs_seen = [len(np.unique(cluster_slab[kept[joined == j]])) for j in range(joined.max() + 1)]
     groups = [j for j, seen in enumerate(slabs_seen) if seen >= 2]
     if not groups:
@@ -307,7 +307,7 @@ def _sections(uv: np.ndarray, height: np.ndarray):
     from scipy.sparse.csgraph import connected_components
 
     slab = np.floor(height / SLAB_MM)
-    cluster = connected_components(_near_pairs(np.column_stack([uv, slab * 10.0 * SCAN_MM]), GAP_MM),
+    cluster = connected_components(near_pairs(np.column_stack([uv, slab * 10.0 * SCAN_MM]), GAP_MM),
                                    directed=False)[1]
     count = int(cluster.max()) + 1 if len(cluster) else 0
     return cluster, fits_square(uv, cluster, count, SECTION_MAX_MM)
@@ -328,7 +328,8 @@ def refined_axis(points: np.ndarray, normals: np.ndarray, end: LeadEnd) -> np.nd
     return d if d @ end.axis > 0 else -d
 
 
-def _near_pairs(xy: np.ndarray, radius: float):
+def near_pairs(xy: np.ndarray, radius: float):
+    """The (N, N) sparse adjacency of the points ``xy`` closer than ``radius``: what ``connected_components`` joins."""
     from scipy.sparse import coo_matrix
     from scipy.spatial import cKDTree
 

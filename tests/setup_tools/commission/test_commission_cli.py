@@ -139,9 +139,7 @@ def test_a_capacitors_second_search_runs_only_where_it_gives_the_better_answer(t
     p = run("commission", tmp_path / "cap.pinb", tmp_path / "good", "-o", tmp_path / "cap-2.pinb", "--json")
     assert p.returncode == 0, p.stderr
     bundle = read_bundle(tmp_path / "cap-2.pinb")
-    m = bundle.manifest
-    always = Inspector(replace(bundle, manifest={**m, "search": {**m["search"], "second_search_below": 1.01}}))
-    learned = Inspector(bundle)
+    always, learned = Inspector(bundle.with_search(second_search_below=1.01)), Inspector(bundle)
     second = 0
     for name, t in truth.items():
         image = cv2.imread(str(tmp_path / "other" / f"{name}.png"), cv2.IMREAD_UNCHANGED)
@@ -150,7 +148,7 @@ def test_a_capacitors_second_search_runs_only_where_it_gives_the_better_answer(t
         assert (a.code, [q.ok for q in a.pins]) == (b.code, [q.ok for q in b.pins]), (name, a.message, b.message)
         error = [np.linalg.norm(_tips_error(learned, r, t["g_T_obj"]), axis=1).max() for r in (a, b)]
         assert error[0] <= error[1] + 0.01, (name, error)
-    assert second <= 1, (second, m["search"]["second_search_below"])
+    assert second <= 1, (second, bundle.manifest["search"]["second_search_below"])
 
 
 @pytest.fixture(scope="module")
